@@ -1,0 +1,266 @@
+"""Typed, validated scenario configuration (scenarios/*.toml) and the seeded spawn logic.
+
+A scenario file holds every parameter of an experiment. ``load_scenario("moderate", ["shield.barrier=braking"])``
+reads ``scenarios/moderate.toml``, applies ``--set`` overrides and validates: an unknown key or a bad value is a
+:class:`ScenarioError` naming the file, the key and what is allowed.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from marl_hss_sumo.paths import data_dir
+
+
+class ScenarioError(ValueError):
+    """A scenario file or override is invalid; the message names the key and the allowed values."""
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class TrafficConfig(_Section):
+    cav_count_draws: list[tuple[int, int]] = Field(
+        min_length=1, description="inclusive ranges of uniform draws"
+    )
+    main_spawn_x: list[float] = Field(min_length=1)
+    ramp_spawn_x: list[float] = Field(min_length=1)
+    spawn_noise: float = Field(4.0, ge=0.0, le=20.0)
+    initial_speed: tuple[float, float] = (25.0, 27.0)
+
+    @model_validator(mode="after")
+    def _consistent(self) -> TrafficConfig:
+        for low, high in self.cav_count_draws:
+            if not 0 <= low <= high:
+                raise ValueError(f"cav_count_draws: each range needs 0 <= low <= high, got [{low}, {high}]")
+        lo, hi = self.initial_speed
+        if not 0.0 <= lo <= hi <= 40.0:
+            raise ValueError(f"initial_speed: need 0 <= low <= high <= 40 m/s, got [{lo}, {hi}]")
+        if self.max_cavs > len(self.main_spawn_x) + len(self.ramp_spawn_x):
+            raise ValueError(
+                f"cav_count_draws allow {self.max_cavs} CAVs but there are only "
+                f"{len(self.main_spawn_x) + len(self.ramp_spawn_x)} spawn points"
+            )
+        for label, points in (("main_spawn_x", self.main_spawn_x), ("ramp_spawn_x", self.ramp_spawn_x)):
+            spacing = np.diff(sorted(points))
+            if len(spacing) and spacing.min() - 2 * self.spawn_noise < 10.0:
+                raise ValueError(
+                    f"{label}: points closer than 10 m + 2·spawn_noise would spawn cars on each other"
+                )
+        return self
+
+    @property
+    def max_cavs(self) -> int:
+        return sum(high for _, high in self.cav_count_draws)
+
+    @property
+    def min_cavs(self) -> int:
+        return sum(low for low, _ in self.cav_count_draws)
+
+
+class VehicleConfig(_Section):
+    length: float = Field(5.0, gt=0.0, le=20.0)
+    width: float = Field(2.0, gt=0.0, le=4.0)
+    max_speed: float = Field(40.0, gt=0.0, le=70.0, description="vType maxSpeed; above every target speed")
+    max_speed_lat: float = Field(3.0, gt=0.0, le=10.0, description="lateral speed limit in the sublane model")
+    accel_lat: float = Field(3.0, gt=0.0, le=20.0, description="lateral acceleration limit (lcAccelLat)")
+
+
+class SimulationConfig(_Section):
+    step_length: float = Field(1 / 15, gt=0.0, le=1.0, description="requested; SUMO rounds to whole ms")
+    policy_period: int = Field(3, ge=1, le=100, description="SUMO steps per policy step")
+    episode_policy_steps: int = Field(100, ge=1, le=100_000)
+    backend: Literal["libsumo", "traci"] = "libsumo"
+    lateral_resolution: float = Field(
+        0.8, gt=0.0, le=4.0, description="sublane width of SUMO's sublane model"
+    )
+    collision_action: Literal["warn", "remove"] = "remove"
+    end_on_crash: bool = Field(True, description="a crash ends the episode for all agents (as the reference)")
+
+
+class MotionConfig(_Section):
+    target_speeds: list[float] = Field([10.0, 15.0, 20.0, 25.0, 30.0], min_length=2)
+    speed_gain: float = Field(1 / 0.6, gt=0.0, le=100.0, description="K in a_ll = K (v_target - v)")
+    initial_target_speed_index: int = Field(3, ge=0)
+
+    @model_validator(mode="after")
+    def _index_in_range(self) -> MotionConfig:
+        if self.initial_target_speed_index >= len(self.target_speeds):
+            raise ValueError(f"initial_target_speed_index must be < {len(self.target_speeds)}")
+        if list(self.target_speeds) != sorted(self.target_speeds) or min(self.target_speeds) < 0:
+            raise ValueError("target_speeds must be non-negative and increasing")
+        return self
+
+
+class ShieldConfig(_Section):
+    barrier: Literal["paper", "braking"] = "paper"
+    solver: Literal["closed_form", "cvxpy"] = "closed_form"
+    tau: float = Field(0.5, gt=0.0, le=10.0)
+    eta: float = Field(0.0325, gt=0.0, le=1.0)
+    a_min: float = Field(-12.5, lt=0.0, ge=-50.0)
+    a_max: float = Field(6.0, gt=0.0, le=50.0)
+    slack_weight: float = Field(1e6, gt=0.0, le=1e12)
+
+
+class ObservationConfig(_Section):
+    neighbours: int = Field(4, ge=0, le=32)
+    perception_range: float = Field(180.0, gt=0.0, le=2000.0)
+    x_scale: float = Field(150.0, gt=0.0)
+    y_scale: float = Field(12.0, gt=0.0)
+    v_scale: float = Field(45.0, gt=0.0)
+    heading_scale: float = Field(math.pi / 2, gt=0.0)
+
+
+class RewardConfig(_Section):
+    collision: float = Field(200.0, ge=0.0)
+    high_speed: float = Field(1.0, ge=0.0)
+    headway: float = Field(4.0, ge=0.0)
+    merging_lane: float = Field(4.0, ge=0.0)
+    headway_time: float = Field(0.5, gt=0.0, le=10.0)
+    reward_speed_range: tuple[float, float] = (10.0, 30.0)
+    merging_lane_scale: float = Field(1000.0, gt=0.0, description="r_m = -exp(-(x - x_end)^2 / scale)")
+    headway_cap: float = Field(60.0, gt=0.0)
+
+
+class EvaluationConfig(_Section):
+    training_eval_seed_start: int = Field(1_000_000, ge=0)
+    training_eval_episodes: int = Field(20, ge=1, le=10_000)
+    policy_eval_seed_start: int = Field(2_000_000, ge=0)
+    policy_eval_episodes: int = Field(100, ge=1, le=100_000)
+
+
+class Scenario(_Section):
+    name: str
+    description: str = ""
+    traffic: TrafficConfig
+    vehicle: VehicleConfig = VehicleConfig()
+    simulation: SimulationConfig = SimulationConfig()
+    motion: MotionConfig = MotionConfig()
+    shield: ShieldConfig = ShieldConfig()
+    observation: ObservationConfig = ObservationConfig()
+    reward: RewardConfig = RewardConfig()
+    evaluation: EvaluationConfig = EvaluationConfig()
+
+    def to_dict(self) -> dict[str, Any]:
+        return self.model_dump(mode="json")
+
+
+def scenario_path(name_or_path: str | Path) -> Path:
+    candidate = Path(name_or_path)
+    if candidate.suffix == ".toml" or candidate.exists():
+        if not candidate.is_file():
+            raise ScenarioError(f"scenario file {candidate} does not exist")
+        return candidate
+    folder = data_dir("scenarios")
+    path = folder / f"{name_or_path}.toml"
+    if not path.is_file():
+        known = ", ".join(sorted(p.stem for p in folder.glob("*.toml")))
+        raise ScenarioError(
+            f"unknown scenario {name_or_path!r}; use one of [{known}] or a path to a .toml file"
+        )
+    return path
+
+
+def _parse_value(text: str) -> Any:
+    try:
+        return tomllib.loads(f"value = {text}")["value"]
+    except tomllib.TOMLDecodeError:
+        return text  # bare words such as braking or cvxpy
+
+
+def apply_overrides(
+    raw: dict[str, Any], overrides: list[str], template: type[BaseModel] = Scenario
+) -> dict[str, Any]:
+    """Apply ``key.sub=value`` overrides; an unknown key is an error that lists the known ones."""
+    data = copy.deepcopy(raw)
+    for item in overrides:
+        if "=" not in item:
+            raise ScenarioError(f"--set {item!r}: expected KEY=VALUE, e.g. --set shield.barrier=braking")
+        key, value = item.split("=", 1)
+        parts = key.strip().split(".")
+        model: type[BaseModel] | None = template
+        node = data
+        for depth, part in enumerate(parts):
+            fields = model.model_fields if model is not None else {}
+            if part not in fields:
+                prefix = ".".join(parts[:depth])
+                known = ", ".join(f"{prefix}.{f}" if prefix else f for f in fields)
+                raise ScenarioError(f"--set {key}: unknown key {part!r}; known keys here: {known}")
+            annotation = fields[part].annotation
+            model = annotation if isinstance(annotation, type) and issubclass(annotation, BaseModel) else None
+            if depth == len(parts) - 1:
+                if model is not None:
+                    raise ScenarioError(f"--set {key}: {key} is a section; set one of its keys")
+                node[part] = _parse_value(value.strip())
+            else:
+                node = node.setdefault(part, {})
+    return data
+
+
+def _format_errors(err: ValidationError, source: str) -> str:
+    lines = []
+    for item in err.errors():
+        key = ".".join(str(p) for p in item["loc"]) or "(top level)"
+        if item["type"] == "extra_forbidden":
+            lines.append(f"{source}: unknown key {key!r}")
+        else:
+            given = item.get("input")
+            shown = "" if isinstance(given, dict) else f" (got {given!r})"
+            lines.append(f"{source}: {key}: {item['msg']}{shown}")
+    return "\n".join(lines)
+
+
+def load_scenario(name_or_path: str | Path = "moderate", overrides: list[str] | None = None) -> Scenario:
+    path = scenario_path(name_or_path)
+    try:
+        raw = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as err:
+        raise ScenarioError(f"{path}: not valid TOML: {err}") from None
+    raw = apply_overrides(raw, overrides or [])
+    try:
+        return Scenario.model_validate(raw)
+    except ValidationError as err:
+        raise ScenarioError(_format_errors(err, str(path))) from None
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Spawning
+
+
+@dataclass(frozen=True)
+class Spawn:
+    """One CAV's initial state: on the main road (``on_ramp=False``) or the ramp, at longitudinal x."""
+
+    on_ramp: bool
+    x: float
+    speed: float
+
+
+def draw_spawns(traffic: TrafficConfig, seed: int) -> list[Spawn]:
+    """The reference's spawn rule: count = sum of uniform draws; half (rounded down) on the main road;
+    grid points without replacement, ±noise, uniform initial speeds. Main-road CAVs first, then ramp CAVs."""
+    rng = np.random.default_rng(seed)
+    count = int(sum(rng.integers(low, high + 1) for low, high in traffic.cav_count_draws))
+    n_main = count // 2 if count != 1 else int(rng.integers(0, 2))
+    n_ramp = count - n_main
+    if n_main > len(traffic.main_spawn_x) or n_ramp > len(traffic.ramp_spawn_x):
+        n_main = min(n_main, len(traffic.main_spawn_x))
+        n_ramp = count - n_main
+    main_x = np.sort(rng.choice(traffic.main_spawn_x, size=n_main, replace=False))
+    ramp_x = np.sort(rng.choice(traffic.ramp_spawn_x, size=n_ramp, replace=False))
+    speeds = rng.uniform(*traffic.initial_speed, size=count)
+    noise = rng.uniform(-traffic.spawn_noise, traffic.spawn_noise, size=count)
+    xs = np.concatenate([main_x, ramp_x]) + noise
+    return [
+        Spawn(on_ramp=i >= n_main, x=float(xs[i]), speed=float(speeds[i]))
+        for i in range(count)  # main-road cars first, then ramp cars, each group front-to-back sorted by grid
+    ]

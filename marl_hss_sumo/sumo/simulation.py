@@ -1,0 +1,359 @@
+"""One SUMO simulation run: start, seeded reset, step, read a numpy snapshot, actuate, close.
+
+SUMO does not protect anyone here (DESIGN §3.3): every CAV runs with speed mode 0 and lane-change mode 0, so an
+unsafe controller really crashes. Collisions are physical contact (``--collision.mingap-factor 0``), and reaching
+the dead end of the acceleration lane, which SUMO would silently stop at, is reported as a crash.
+Lateral motion uses the sublane model and ``changeSublane``: the only lateral command that can be aborted midway.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import ModuleType
+
+import numpy as np
+
+from marl_hss_sumo.paths import cache_dir
+from marl_hss_sumo.scenario import Scenario, Spawn
+from marl_hss_sumo.sumo import network as road
+from marl_hss_sumo.sumo.locate import SumoError, SumoInstall, find_sumo, import_backend, import_sumolib
+
+# Road lane codes of a snapshot (one code per lane family of the on-ramp).
+MAIN, ACCEL, RAMP = 0, 1, 2
+LANE_END_TOLERANCE = 0.05  # [m] SUMO stops a car exactly at the dead end; within this it has hit the wall
+VTYPE_ID = "cav"
+ROUTES = {  # route id -> edges; a car departs on the first edge
+    "r_main": (road.MAIN_IN, road.MERGE, road.MAIN_OUT),
+    "r_ramp": (road.RAMP_IN, road.RAMP_MERGE, road.MERGE, road.MAIN_OUT),
+    "r_ramp_late": (road.RAMP_MERGE, road.MERGE, road.MAIN_OUT),
+    "r_merge": (road.MERGE, road.MAIN_OUT),
+    "r_out": (road.MAIN_OUT,),
+}
+
+
+@dataclass
+class Snapshot:
+    """All CAVs of one step, as arrays in the order of ``names``.
+
+    ``x``/``y`` are SUMO's vehicle position: the centre of the front bumper. ``heading`` is the yaw relative to
+    the road direction (+x), positive to the left, in radians. ``lane`` is MAIN, ACCEL or RAMP.
+    """
+
+    time: float
+    names: list[str]
+    x: np.ndarray
+    y: np.ndarray
+    lane: np.ndarray
+    lane_pos: np.ndarray
+    lateral_offset: np.ndarray
+    speed: np.ndarray
+    lateral_speed: np.ndarray
+    heading: np.ndarray
+    length: np.ndarray
+    lane_ids: list[str] = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def index(self) -> dict[str, int]:
+        return {name: i for i, name in enumerate(self.names)}
+
+    def as_array(self) -> np.ndarray:
+        """Numeric columns stacked (N, 9), for hashing and comparisons."""
+        return np.column_stack(
+            [self.x, self.y, self.lane, self.lane_pos, self.lateral_offset, self.speed, self.lateral_speed,
+             self.heading, self.length]
+        )  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Crash:
+    names: tuple[str, ...]
+    kind: str  # "rear-end", "side" or "lane-end"
+    time: float
+
+
+@dataclass
+class StepEvents:
+    crashes: list[Crash] = field(default_factory=list)
+    left: list[str] = field(default_factory=list)  # reached the end of the road
+
+
+def _routes_file(scenario: Scenario) -> Path:
+    vehicle = scenario.vehicle
+    vtype = (
+        f'    <vType id="{VTYPE_ID}" length="{vehicle.length}" width="{vehicle.width}" minGap="2.5" '
+        f'maxSpeed="{vehicle.max_speed}" maxSpeedLat="{vehicle.max_speed_lat}" lcAccelLat="{vehicle.accel_lat}" '
+        'accel="6" decel="12.5" emergencyDecel="12.5" sigma="0" latAlignment="center" '
+        'lcStrategic="-1" lcCooperative="-1" lcSpeedGain="0" lcKeepRight="0"/>\n'
+    )
+    routes = "".join(f'    <route id="{rid}" edges="{" ".join(edges)}"/>\n' for rid, edges in ROUTES.items())
+    text = f"<routes>\n{vtype}{routes}</routes>\n"
+    path = cache_dir() / "routes" / f"cav-{hashlib.sha256(text.encode()).hexdigest()[:12]}.rou.xml"
+    if not path.is_file():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+        with os.fdopen(fd, "w") as handle:
+            handle.write(text)
+        os.replace(tmp, path)
+    return path
+
+
+@functools.cache
+def _road_geometry(net_file: str) -> tuple[dict[str, int], float, np.ndarray, np.ndarray]:
+    """Lane id -> road lane code (internal lanes take the code of the lane they lead to), the acceleration
+    lane's length, and the converging ramp lane's (x, arc length) table for placing ramp cars by x."""
+    sumolib = import_sumolib()
+    net = sumolib.net.readNet(net_file, withInternal=True)
+    family = {road.MAIN_IN: MAIN, road.MAIN_OUT: MAIN, road.RAMP_IN: RAMP, road.RAMP_MERGE: RAMP}
+    codes: dict[str, int] = {}
+    for edge in net.getEdges(withInternal=False):
+        for lane in edge.getLanes():
+            if edge.getID() == road.MERGE:
+                codes[lane.getID()] = ACCEL if lane.getID() == road.ACCEL_LANE else MAIN
+            else:
+                codes[lane.getID()] = family[edge.getID()]
+    for edge in net.getEdges(withInternal=False):
+        for lane in edge.getLanes():
+            for conn in lane.getOutgoing():
+                if conn.getViaLaneID():
+                    codes[conn.getViaLaneID()] = codes[conn.getToLane().getID()]
+    accel_length = net.getLane(road.ACCEL_LANE).getLength()
+    shape = np.asarray(net.getLane(f"{road.RAMP_MERGE}_0").getShape())
+    arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(shape, axis=0).T))])
+    return codes, accel_length, shape[:, 0], arc
+
+
+class Simulation:
+    """One SUMO process (libsumo: in this process; traci: a child process) for many episodes.
+
+    ``reset`` removes the previous episode's cars and inserts the new ones in the running simulation
+    (≈ 0.3 ms, no new process); an episode that writes FCD reloads SUMO with the FCD option instead.
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        *,
+        backend: str | None = None,
+        gui: bool = False,
+        install: SumoInstall | None = None,
+        extra_args: list[str] | None = None,
+    ) -> None:
+        self.scenario = scenario
+        self.install = install or find_sumo()
+        self.backend_name = "traci" if gui else (backend or scenario.simulation.backend)
+        self.gui = gui
+        self.api: ModuleType = import_backend(self.backend_name)
+        self.net = road.build_network(install=self.install)
+        self.routes = _routes_file(scenario)
+        self.extra_args = list(extra_args or [])
+        self._lane_code, self.accel_lane_length, self._ramp_x, self._ramp_arc = _road_geometry(
+            str(self.net.net_file)
+        )
+        self._running = False
+        self._fcd_file: Path | None = None
+        self._episode = 0
+        self._sumo_id: dict[str, str] = {}  # caller's name -> SUMO vehicle id of this episode
+        self._name: dict[str, str] = {}
+        self.dt = float("nan")
+
+    # ----------------------------------------------------------------------------------------------------------
+    def command(self, seed: int, fcd_file: Path | None = None) -> list[str]:
+        sim = self.scenario.simulation
+        binary = self.install.binary("sumo-gui" if self.gui else "sumo")
+        cmd = [str(binary), "-n", str(self.net.net_file), "-r", str(self.routes)]
+        cmd += ["--step-length", repr(sim.step_length), "--lateral-resolution", repr(sim.lateral_resolution)]
+        cmd += ["--collision.mingap-factor", "0", "--collision.action", sim.collision_action]
+        cmd += ["--collision.check-junctions", "true", "--time-to-teleport", "-1", "--seed", str(seed)]
+        cmd += ["--no-step-log", "true", "--no-warnings", "true", "--duration-log.disable", "true"]
+        if fcd_file is not None:
+            cmd += ["--fcd-output", str(fcd_file), "--fcd-output.acceleration", "true"]
+        return cmd + self.extra_args
+
+    def start(self, seed: int = 0, fcd_file: Path | None = None) -> None:
+        cmd = self.command(seed, fcd_file)
+        try:
+            if self._running:
+                self.api.load(cmd[1:])
+            else:
+                self.api.start(cmd)
+        except (
+            Exception
+        ) as err:  # SUMO raises its own exception types (libsumo.TraCIException, FatalTraCIError)
+            raise SumoError(f"SUMO failed to start with `{' '.join(cmd)}`: {err}") from None
+        self._running = True
+        self._fcd_file = fcd_file
+        self.dt = float(self.api.simulation.getDeltaT())
+        self._sumo_id.clear()
+        self._name.clear()
+
+    def close(self) -> None:
+        if self._running:
+            self.api.close()
+            self._running = False
+
+    def __enter__(self) -> Simulation:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ----------------------------------------------------------------------------------------------------------
+    def reset(self, cars: list[tuple[str, Spawn]], seed: int, fcd_file: Path | None = None) -> Snapshot:
+        """Start a new episode with ``cars`` = [(name, spawn)]; returns the snapshot after insertion."""
+        if not self._running or fcd_file is not None or self._fcd_file is not None:
+            self.start(seed, fcd_file)  # a fresh run, so the FCD file holds just this episode
+        else:
+            for sumo_id in self._sumo_id.values():
+                if sumo_id in self.api.vehicle.getIDList():
+                    self.api.vehicle.remove(sumo_id)
+            self._sumo_id.clear()
+            self._name.clear()
+        self._episode += 1
+        for name, spawn in cars:
+            self._add(name, spawn)
+        # Insert standing (SUMO's insertion check would refuse a fast car close behind a slow one), then give
+        # every car its speed at once; SUMO inserts at the end of a step.
+        self.api.simulationStep()
+        pending = [self._name[v] for v in self.api.simulation.getPendingVehicles() if v in self._name]
+        if pending:
+            raise SumoError(f"SUMO could not insert {pending}: cars overlap at their spawn positions")
+        for name, spawn in cars:
+            self.api.vehicle.setPreviousSpeed(self._sumo_id[name], spawn.speed)
+        return self.snapshot()
+
+    def _add(self, name: str, spawn: Spawn) -> None:
+        api, half = self.api, self.scenario.vehicle.length / 2
+        sumo_id = f"{name}.{self._episode}"
+        route, lane, pos = self._place(
+            spawn.on_ramp, spawn.x + half
+        )  # spawns are centres; SUMO uses the front
+        api.vehicle.add(
+            sumo_id, route, typeID=VTYPE_ID, depart="now", departLane=str(lane), departPos=f"{pos:.6f}",
+            departSpeed="0",
+        )  # fmt: skip
+        api.vehicle.setSpeedMode(sumo_id, 0)  # no safe speed, no accel limits: the shield alone keeps it safe
+        api.vehicle.setLaneChangeMode(sumo_id, 0)  # no lane changes of SUMO's own; ours are never vetoed
+        api.vehicle.setSpeed(sumo_id, spawn.speed)
+        self._sumo_id[name] = sumo_id
+        self._name[sumo_id] = name
+
+    def _place(self, on_ramp: bool, front_x: float) -> tuple[str, int, float]:
+        """(route, lane index, lane position) of a car whose front bumper is at ``front_x``."""
+        merge_begin = road.MERGE_START_X + 0.1  # after the 0.1 m junction
+        if front_x > road.MERGE_END_X + 0.1:
+            if on_ramp:
+                raise SumoError(
+                    f"a ramp car cannot start at x = {front_x:.1f} m, past the acceleration lane's end"
+                )
+            return "r_out", 0, front_x - (road.MERGE_END_X + 0.1)
+        if front_x > merge_begin:
+            return "r_merge", 0 if on_ramp else 1, front_x - merge_begin
+        if not on_ramp:
+            return "r_main", 0, front_x
+        if front_x <= road.RAMP_STRAIGHT_END_X:
+            return "r_ramp", 0, front_x
+        return "r_ramp_late", 0, float(np.interp(front_x, self._ramp_x, self._ramp_arc))
+
+    # ----------------------------------------------------------------------------------------------------------
+    @property
+    def names(self) -> list[str]:
+        return list(self._sumo_id)
+
+    @property
+    def time(self) -> float:
+        return float(self.api.simulation.getTime())
+
+    def snapshot(self) -> Snapshot:
+        vehicle = self.api.vehicle
+        names = list(self._sumo_id)
+        n = len(names)
+        cols = np.empty((8, n))
+        lane = np.empty(n, dtype=np.int8)
+        lane_ids = []
+        for i, name in enumerate(names):
+            vid = self._sumo_id[name]
+            x, y = vehicle.getPosition(vid)
+            lane_id = vehicle.getLaneID(vid)
+            lane_ids.append(lane_id)
+            lane[i] = self._lane_code.get(lane_id, MAIN)
+            cols[:, i] = (
+                x, y, vehicle.getLanePosition(vid), vehicle.getLateralLanePosition(vid), vehicle.getSpeed(vid),
+                vehicle.getLateralSpeed(vid), vehicle.getAngle(vid), 0.0,
+            )  # fmt: skip
+        heading = np.radians(90.0 - cols[6])  # SUMO angles are compass degrees: 90 = east = +x
+        length = np.full(n, self.scenario.vehicle.length)
+        return Snapshot(
+            self.time,
+            names,
+            cols[0],
+            cols[1],
+            lane,
+            cols[2],
+            cols[3],
+            cols[4],
+            cols[5],
+            heading,
+            length,
+            lane_ids,
+        )
+
+    def set_speeds(self, names: list[str], speeds: np.ndarray) -> None:
+        set_speed = self.api.vehicle.setSpeed
+        for name, speed in zip(names, speeds, strict=True):
+            set_speed(self._sumo_id[name], float(speed))
+
+    def move_lateral(self, name: str, lateral_distance: float) -> None:
+        """Ask SUMO to shift the car sideways by ``lateral_distance`` (m, + = left), at its lateral limits.
+        Calling it again with the distance back to the origin lane aborts a manoeuvre midway."""
+        self.api.vehicle.changeSublane(self._sumo_id[name], float(lateral_distance))
+
+    def remove(self, names: list[str]) -> None:
+        present = set(self.api.vehicle.getIDList())
+        for name in names:
+            sumo_id = self._sumo_id.pop(name, None)
+            if sumo_id is not None:
+                self._name.pop(sumo_id, None)
+                if sumo_id in present:
+                    self.api.vehicle.remove(sumo_id)
+
+    def step(self, before: Snapshot | None = None) -> StepEvents:
+        """Advance SUMO one step and report crashes (contact, lane end) and cars that left the road.
+        Crashed cars are removed from the simulation and from ``names``. ``before``, the snapshot taken
+        before this step, tells a rear-end from a side collision (SUMO 1.15 does not)."""
+        self.api.simulationStep()
+        events = StepEvents()
+        time = self.time
+        seen: set[str] = set()
+        for collision in self.api.simulation.getCollisions():
+            pair = tuple(self._name[v] for v in (collision.collider, collision.victim) if v in self._name)
+            if not pair or any(p in seen for p in pair):
+                continue
+            seen.update(pair)
+            kind = "side" if collision.type == "side" else "rear-end"
+            if before is not None and len(pair) == 2:
+                where = before.index()
+                if pair[0] in where and pair[1] in where:
+                    lateral = abs(before.y[where[pair[0]]] - before.y[where[pair[1]]])
+                    kind = "rear-end" if lateral < 0.5 * self.scenario.vehicle.width else "side"
+            events.crashes.append(Crash(pair, kind, time))
+        alive = set(self.api.vehicle.getIDList())
+        for sumo_id, name in list(self._name.items()):
+            if name in seen:
+                continue
+            if sumo_id not in alive:
+                events.left.append(name)
+            elif (
+                self.api.vehicle.getLaneID(sumo_id) == road.ACCEL_LANE
+                and self.api.vehicle.getLanePosition(sumo_id) >= self.accel_lane_length - LANE_END_TOLERANCE
+            ):
+                seen.add(name)
+                events.crashes.append(Crash((name,), "lane-end", time))
+        self.remove([n for n in seen] + events.left)
+        return events
