@@ -1,0 +1,178 @@
+"""Run one episode of a PettingZoo ``ParallelEnv`` with the shared actor, record it as a ``Trajectory``.
+
+Pure numpy (no torch): the rollout uses a numpy copy of the actor MLP. For the ≤ 8 × 30 inputs of one policy step a
+numpy forward is ≈ 2× faster than a torch one (no dispatcher, no autograd bookkeeping), and worker processes skip
+importing torch altogether. The learner recomputes log-probabilities with torch; both agree to ~1e-7.
+
+Episode randomness is explicit: the env is reset with ``seed`` and the policy samples from a numpy ``Generator``
+built from ``episode_rng_seed``, so an episode depends only on (actor weights, env seed, sampling seed), never on
+which process ran it or what ran before.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from .buffer import Trajectory
+
+
+@dataclass(frozen=True)
+class EnvSpec:
+    """What the learner needs to know about an env: the agent pool and the (shared) space sizes."""
+
+    agents: tuple[str, ...]  # env.possible_agents, the fixed pool; trajectories are indexed in this order
+    obs_dim: int  # flattened observation size, the same for every agent
+    state_dim: int  # size of env.state()
+    n_actions: int  # Discrete(n), the same for every agent
+
+    @classmethod
+    def from_env(cls, env: Any) -> EnvSpec:
+        agents = tuple(env.possible_agents)
+        obs_shapes = {tuple(env.observation_space(a).shape) for a in agents}
+        action_ns = {int(env.action_space(a).n) for a in agents}
+        if len(obs_shapes) != 1 or len(action_ns) != 1:
+            raise ValueError(
+                "MAPPO with a shared actor needs the same observation and Discrete action space for all agents"
+            )
+        state_space = getattr(env, "state_space", None)
+        if state_space is not None and getattr(state_space, "shape", None):
+            state_dim = int(np.prod(state_space.shape))
+        else:  # no declared state space: look at one state
+            env.reset(seed=0)
+            state_dim = int(np.asarray(env.state()).size)
+        return cls(agents, int(np.prod(obs_shapes.pop())), state_dim, action_ns.pop())
+
+
+class NumpyActor:
+    """The actor MLP (Linear-ReLU-...-Linear, logits) evaluated with numpy; built from ``MAPPO.actor_params()``."""
+
+    def __init__(self, params: Sequence[np.ndarray]):
+        # params = [W0, b0, W1, b1, ...] as in torch (W: [out, in]); keep W transposed for x @ W.
+        self.layers = [
+            (np.ascontiguousarray(params[k].T, dtype=np.float32), np.asarray(params[k + 1], np.float32))
+            for k in range(0, len(params), 2)
+        ]
+
+    def log_probs(self, obs: np.ndarray) -> np.ndarray:
+        h = obs
+        for k, (w, b) in enumerate(self.layers):
+            h = h @ w + b
+            if k < len(self.layers) - 1:
+                np.maximum(h, 0.0, out=h)
+        h = h - h.max(axis=1, keepdims=True)
+        return h - np.log(np.exp(h).sum(axis=1, keepdims=True))
+
+    def act(
+        self, obs: np.ndarray, rng: np.random.Generator, deterministic: bool
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Actions and their log-probabilities for a batch of observations ``[n, obs_dim]``."""
+        logp = self.log_probs(obs)
+        if deterministic:
+            actions = logp.argmax(axis=1)
+        else:  # inverse-CDF sampling: one uniform per agent, so the stream is fixed by the rng alone
+            cdf = np.cumsum(np.exp(logp), axis=1)
+            u = rng.random((obs.shape[0], 1)) * cdf[:, -1:]
+            actions = np.minimum((cdf < u).sum(axis=1), logp.shape[1] - 1)
+        return actions, logp[np.arange(obs.shape[0]), actions]
+
+
+def run_episode(
+    env: Any,
+    policy: NumpyActor,
+    seed: int,
+    *,
+    deterministic: bool = False,
+    episode_rng_seed: Sequence[int] | int | None = None,
+    options: dict[str, Any] | None = None,
+    spec: EnvSpec | None = None,
+    max_steps: int = 100_000,
+) -> tuple[Trajectory, dict[str, float]]:
+    """Play one episode; return its trajectory and metrics.
+
+    ``episode_rng_seed`` seeds the policy's sampling (``numpy.random.SeedSequence`` entropy, default ``seed``).
+    Metrics: ``reward`` (sum over steps of the mean raw reward of the agents that acted), ``length`` (policy steps),
+    ``n_agents`` (agents at reset), plus every item of ``env.episode_metrics()`` when the env has that method.
+    """
+    spec = spec or EnvSpec.from_env(env)
+    index = {a: i for i, a in enumerate(spec.agents)}
+    n_pool = len(spec.agents)
+    rng = np.random.default_rng(
+        np.random.SeedSequence(seed if episode_rng_seed is None else episode_rng_seed)
+    )
+
+    obs_dict, _ = env.reset(seed=seed, options=options)
+    n_agents_start = len(env.agents)
+
+    def obs_row(d: dict[str, Any]) -> np.ndarray:
+        row = np.zeros((n_pool, spec.obs_dim), np.float32)
+        for a, o in d.items():
+            row[index[a]] = np.asarray(o, np.float32).reshape(-1)
+        return row
+
+    obs_rows = [obs_row(obs_dict)]
+    states = [np.asarray(env.state(), np.float32).reshape(-1)]
+    actions, logps, rewards, alive, terms, truncs = [], [], [], [], [], []
+    total_reward = 0.0
+    while env.agents:
+        if len(actions) >= max_steps:
+            raise RuntimeError(f"episode did not end within {max_steps} steps")
+        agents = list(env.agents)
+        ids = np.array([index[a] for a in agents])
+        # One batched forward for all agents; the observations are already in the row built from the last step.
+        act, lp = policy.act(obs_rows[-1][ids], rng, deterministic)
+        obs_dict, rew, term, trunc, _ = env.step({a: int(act[j]) for j, a in enumerate(agents)})
+
+        a_row = np.zeros(n_pool, np.int64)
+        lp_row = np.zeros(n_pool, np.float32)
+        r_row = np.zeros(n_pool, np.float32)
+        alive_row = np.zeros(n_pool, bool)
+        term_row = np.zeros(n_pool, bool)
+        trunc_row = np.zeros(n_pool, bool)
+        a_row[ids], lp_row[ids], alive_row[ids] = act, lp, True
+        still_there = set(env.agents)
+        for a, i in zip(agents, ids, strict=True):
+            r_row[i] = rew[a]
+            term_row[i] = bool(term[a])
+            trunc_row[i] = bool(trunc[a])
+            if a not in still_there and not (term_row[i] or trunc_row[i]):
+                term_row[i] = (
+                    True  # gone without a flag: treat as terminal (no bootstrap from an unknown future)
+                )
+        total_reward += float(r_row[ids].mean())
+
+        actions.append(a_row)
+        logps.append(lp_row)
+        rewards.append(r_row)
+        alive.append(alive_row)
+        terms.append(term_row)
+        truncs.append(trunc_row)
+        obs_rows.append(obs_row(obs_dict))
+        states.append(np.asarray(env.state(), np.float32).reshape(-1))
+
+    traj = Trajectory(
+        obs=np.stack(obs_rows),
+        state=np.stack(states),
+        actions=np.stack(actions) if actions else np.zeros((0, n_pool), np.int64),
+        logp=np.stack(logps) if logps else np.zeros((0, n_pool), np.float32),
+        rewards=np.stack(rewards) if rewards else np.zeros((0, n_pool), np.float32),
+        alive=np.stack(alive) if alive else np.zeros((0, n_pool), bool),
+        terminated=np.stack(terms) if terms else np.zeros((0, n_pool), bool),
+        truncated=np.stack(truncs) if truncs else np.zeros((0, n_pool), bool),
+        env_seed=int(seed),
+    )
+    metrics: dict[str, float] = {
+        "reward": total_reward,
+        "length": float(traj.length),
+        "n_agents": float(n_agents_start),
+    }
+    episode_metrics = getattr(env, "episode_metrics", None)
+    if callable(episode_metrics):
+        for key, value in episode_metrics().items():
+            if key in ("reward", "length", "n_agents"):
+                key = f"env_{key}"  # never let the env overwrite the rollout's own columns
+            metrics[key] = float(value)
+    return traj, metrics

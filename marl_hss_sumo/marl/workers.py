@@ -1,0 +1,234 @@
+"""Parallel rollouts: N worker processes, each holding ONE env built from a picklable ``env_factory``.
+
+Why processes: libsumo runs one simulation per process. Why 'spawn': a forked copy of a parent that has imported
+torch (OpenMP threads) or opened SUMO is not safe; spawn starts clean interpreters. Workers never import torch
+(see ``rollout.py``), so they start in about a second.
+
+Protocol, one ``Pipe`` per worker:
+    parent -> worker  ("weights", [W0, b0, ...])   once per batch, before its episodes
+                      ("run", EpisodeTask)
+                      ("close",)
+    worker -> parent  ("ready", EnvSpec)            once, after building the env
+                      ("result", task_id, trajectory | None, metrics)
+                      ("error", traceback_text)
+
+Results do not depend on the number of workers: every task carries its own env seed and sampling seed, every task
+of a call to ``run`` uses the same weights, and results come back in task order. Tasks are handed out dynamically
+(two in flight per worker) because episodes differ in length (a crash ends one early).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing as mp
+import signal
+import time
+import traceback
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from multiprocessing.connection import Connection, wait
+from typing import Any
+
+import numpy as np
+
+from .buffer import Trajectory
+from .rollout import EnvSpec, NumpyActor, run_episode
+
+EnvFactory = Callable[[], Any]
+EpisodeResult = tuple[Trajectory | None, dict[str, float]]
+
+
+class WorkerError(RuntimeError):
+    """An exception inside a rollout worker; the message carries the worker's traceback."""
+
+
+@dataclass(frozen=True)
+class EpisodeTask:
+    """One episode to play: env seed, sampling seed, greedy or not, and options for ``env.reset``."""
+
+    env_seed: int  # passed to env.reset(seed=...)
+    rng_seed: tuple[int, ...]  # numpy SeedSequence entropy for the policy's sampling
+    deterministic: bool = False  # greedy actions (argmax) instead of sampling
+    options: dict[str, Any] | None = field(default=None)  # passed to env.reset(options=...), e.g. an FCD path
+    keep_trajectory: bool = True  # evaluation episodes only need the metrics
+
+
+def _play(env: Any, spec: EnvSpec, policy: NumpyActor, task: EpisodeTask) -> EpisodeResult:
+    traj, metrics = run_episode(
+        env,
+        policy,
+        task.env_seed,
+        deterministic=task.deterministic,
+        episode_rng_seed=task.rng_seed,
+        options=task.options,
+        spec=spec,
+    )
+    return (traj if task.keep_trajectory else None), metrics
+
+
+def _worker_main(conn: Connection, env_factory: EnvFactory) -> None:
+    # Ctrl-C goes to the whole process group; only the parent handles it (it checkpoints, then closes us).
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    env = None
+    try:
+        env = env_factory()
+        spec = EnvSpec.from_env(env)
+        conn.send(("ready", spec))
+        policy: NumpyActor | None = None
+        while True:
+            msg = conn.recv()
+            if msg[0] == "close":
+                break
+            if msg[0] == "weights":
+                policy = NumpyActor(msg[1])
+            elif msg[0] == "run":
+                task_id, task = msg[1], msg[2]
+                if policy is None:
+                    raise RuntimeError("worker got an episode before any weights")
+                traj, metrics = _play(env, spec, policy, task)
+                conn.send(("result", task_id, traj, metrics))
+    except (EOFError, BrokenPipeError):
+        pass  # the parent went away; nothing to report to
+    except BaseException:
+        with contextlib.suppress(OSError, BrokenPipeError):
+            conn.send(("error", traceback.format_exc()))
+    finally:
+        if env is not None:
+            with contextlib.suppress(Exception):
+                env.close()
+        conn.close()
+
+
+class RolloutWorkers:
+    """Plays batches of episodes on ``n`` workers; ``n == 1`` plays them in this process (no subprocess).
+
+    Use as a context manager (or call ``close``). ``spec`` describes the env (read from worker 0).
+    """
+
+    def __init__(
+        self,
+        env_factory: EnvFactory,
+        n: int = 1,
+        *,
+        start_method: str = "spawn",
+        start_timeout: float = 120.0,
+    ):
+        if n < 1:
+            raise ValueError(f"workers must be >= 1, got {n}")
+        self.n = n
+        self._local_env: Any = None
+        self._procs: list[mp.process.BaseProcess] = []
+        self._conns: list[Connection] = []
+        if n == 1:
+            self._local_env = env_factory()
+            self.spec = EnvSpec.from_env(self._local_env)
+            return
+        ctx = mp.get_context(start_method)
+        try:
+            for k in range(n):
+                parent_conn, child_conn = ctx.Pipe()
+                proc = ctx.Process(
+                    target=_worker_main, args=(child_conn, env_factory), name=f"rollout-{k}", daemon=True
+                )
+                proc.start()
+                child_conn.close()
+                self._procs.append(proc)
+                self._conns.append(parent_conn)
+            specs = [self._recv(k, timeout=start_timeout) for k in range(n)]
+        except BaseException:
+            self.close()
+            raise
+        for k, msg in enumerate(specs):
+            if msg[0] != "ready":
+                self.close()
+                raise WorkerError(f"rollout worker {k} sent {msg[0]!r} instead of 'ready'")
+            if msg[1] != specs[0][1]:
+                self.close()
+                raise WorkerError(
+                    f"rollout worker {k} built an env unlike worker 0's: {msg[1]} vs {specs[0][1]}"
+                )
+        self.spec: EnvSpec = specs[0][1]
+
+    def _recv(self, k: int, timeout: float | None = None) -> tuple:
+        conn = self._conns[k]
+        if timeout is not None and not conn.poll(timeout):
+            raise WorkerError(f"rollout worker {k} did not answer within {timeout:.0f} s")
+        try:
+            msg = conn.recv()
+        except EOFError:
+            code = self._procs[k].exitcode
+            raise WorkerError(f"rollout worker {k} died (exit code {code})") from None
+        if msg[0] == "error":
+            raise WorkerError(f"rollout worker {k} failed:\n{msg[1]}")
+        return msg
+
+    def run(self, params: Sequence[np.ndarray], tasks: Sequence[EpisodeTask]) -> list[EpisodeResult]:
+        """Play ``tasks`` with the actor ``params`` (sent once to each worker); results in task order."""
+        if self._local_env is not None:
+            policy = NumpyActor(params)
+            return [_play(self._local_env, self.spec, policy, task) for task in tasks]
+
+        for conn in self._conns:
+            conn.send(("weights", list(params)))
+        results: list[EpisodeResult | None] = [None] * len(tasks)
+        next_task = 0
+        in_flight = [0] * self.n
+
+        def submit(k: int) -> None:
+            nonlocal next_task
+            self._conns[k].send(("run", next_task, tasks[next_task]))
+            in_flight[k] += 1
+            next_task += 1
+
+        # Two tasks in flight per worker hide the round trip without hurting the balance at the batch's end.
+        for _ in range(2):
+            for k in range(self.n):
+                if next_task < len(tasks):
+                    submit(k)
+        remaining = len(tasks)
+        while remaining:
+            ready = wait(
+                [c for k, c in enumerate(self._conns) if in_flight[k]] + [p.sentinel for p in self._procs]
+            )
+            for k, conn in enumerate(self._conns):
+                if conn in ready or (self._procs[k].sentinel in ready and conn.poll()):
+                    msg = self._recv(k)
+                    _, task_id, traj, metrics = msg
+                    results[task_id] = (traj, metrics)
+                    in_flight[k] -= 1
+                    remaining -= 1
+                    if next_task < len(tasks):
+                        submit(k)
+                elif self._procs[k].sentinel in ready:
+                    raise WorkerError(f"rollout worker {k} died (exit code {self._procs[k].exitcode})")
+        return results  # type: ignore[return-value]
+
+    def close(self, timeout: float = 10.0) -> None:
+        """Stop the workers (they close their envs); drains pending results so nobody blocks on a full pipe."""
+        if self._local_env is not None:
+            env, self._local_env = self._local_env, None
+            env.close()
+            return
+        for conn in self._conns:
+            with contextlib.suppress(OSError, BrokenPipeError):
+                conn.send(("close",))
+        deadline = time.monotonic() + timeout
+        for proc, conn in zip(self._procs, self._conns, strict=True):
+            while proc.is_alive() and time.monotonic() < deadline:
+                try:
+                    if conn.poll(0.05):
+                        conn.recv()  # a result of an abandoned batch: discard
+                except (EOFError, OSError):
+                    proc.join(0.5)
+                    break
+            if proc.is_alive():
+                proc.terminate()
+            proc.join(1.0)
+            conn.close()
+        self._procs, self._conns = [], []
+
+    def __enter__(self) -> RolloutWorkers:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
