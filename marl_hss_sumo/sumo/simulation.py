@@ -344,16 +344,27 @@ class Simulation:
                     kind = "rear-end" if lateral < 0.5 * self.scenario.vehicle.width else "side"
             events.crashes.append(Crash(pair, kind, time))
         alive = set(self.api.vehicle.getIDList())
+        near_wall = None
+        if before is not None:  # only cars that were on the acceleration lane within a step of its end
+            reach = self.scenario.vehicle.max_speed * self.dt + 1.0
+            near_wall = {
+                name for name, lane, x in zip(before.names, before.lane, before.x, strict=True)
+                if lane == ACCEL and x > road.MERGE_END_X - reach
+            }  # fmt: skip
         for sumo_id, name in list(self._name.items()):
             if name in seen:
                 continue
             if sumo_id not in alive:
                 events.left.append(name)
-            elif (
-                self.api.vehicle.getLaneID(sumo_id) == road.ACCEL_LANE
-                and self.api.vehicle.getLanePosition(sumo_id) >= self.accel_lane_length - LANE_END_TOLERANCE
-            ):
+            elif (near_wall is None or name in near_wall) and self._at_lane_end(sumo_id):
                 seen.add(name)
                 events.crashes.append(Crash((name,), "lane-end", time))
         self.remove([n for n in seen] + events.left)
         return events
+
+    def _at_lane_end(self, sumo_id: str) -> bool:
+        vehicle = self.api.vehicle
+        return (
+            vehicle.getLaneID(sumo_id) == road.ACCEL_LANE
+            and vehicle.getLanePosition(sumo_id) >= self.accel_lane_length - LANE_END_TOLERANCE
+        )
