@@ -34,6 +34,7 @@ rows / TensorBoard events past that point are discarded, so nothing is duplicate
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import json
@@ -60,7 +61,7 @@ from .workers import EnvFactory, EpisodeTask, RolloutWorkers
 
 TRAIN_SEED_STRIDE = 1_000_000
 EVAL_SEED_BASE = 2_000_000_000
-TEST_SEED_BASE = 2_100_000_000
+HELDOUT_SEED_BASE = 2_100_000_000
 CHECKPOINT_FORMAT = 1
 
 # ------------------------------------------------------------------------------------------------- configuration
@@ -97,7 +98,7 @@ class TrainConfig:
             "episodes": 1 <= self.episodes <= TRAIN_SEED_STRIDE,
             "episodes_per_update": self.episodes_per_update >= 1,
             "eval_every": self.eval_every >= 1,
-            "eval_episodes": 0 <= self.eval_episodes < TEST_SEED_BASE - EVAL_SEED_BASE,
+            "eval_episodes": 0 <= self.eval_episodes < HELDOUT_SEED_BASE - EVAL_SEED_BASE,
             "seed": 0 <= self.seed < EVAL_SEED_BASE // TRAIN_SEED_STRIDE,
             "workers": self.workers >= 1,
             "torch_threads": self.torch_threads >= 1,
@@ -124,9 +125,9 @@ def eval_seeds(n: int) -> list[int]:
     return [EVAL_SEED_BASE + i for i in range(n)]
 
 
-def test_seeds(n: int = 100) -> list[int]:
+def heldout_seeds(n: int = 100) -> list[int]:
     """Default env seeds of ``evaluate_checkpoint``: unique, disjoint from training and intermediate evaluations."""
-    return [TEST_SEED_BASE + i for i in range(n)]
+    return [HELDOUT_SEED_BASE + i for i in range(n)]
 
 
 # ---------------------------------------------------------------------------------------------- results, progress
@@ -480,7 +481,8 @@ class Trainer:
         finally:
             if writer is not None:
                 writer.close()
-        self._report("done" if status == "completed" else "interrupted", t_start, episodes_at_start)
+        with contextlib.suppress(KeyboardInterrupt):  # a second Ctrl-C while reporting must not raise
+            self._report("done" if status == "completed" else "interrupted", t_start, episodes_at_start)
         return TrainResult(status, self.run_dir, self.episodes_done, self.last_eval, self.best)
 
     def _loop(
@@ -692,7 +694,7 @@ def evaluate_checkpoint(
 ) -> tuple[pd.DataFrame, dict[str, float]]:
     """Evaluate a checkpoint's actor: one episode per env seed; returns (per-episode DataFrame, ``summarize`` dict).
 
-    ``seeds`` default ``test_seeds(100)``. ``deterministic`` default: the run's ``eval_deterministic``.
+    ``seeds`` default ``heldout_seeds(100)``. ``deterministic`` default: the run's ``eval_deterministic``.
     ``options(i, seed)`` gives the ``env.reset`` options of episode ``i`` (e.g. ``{"fcd_path": ...}`` for the first
     K) or None. ``sampling_seed`` (default the run's seed) seeds stochastic evaluation: ``SeedSequence([s, 1, i])``.
     DataFrame columns: eval_episode, env_seed, reward, length, n_agents, then the env's ``episode_metrics()`` keys.
@@ -702,7 +704,7 @@ def evaluate_checkpoint(
     spec = EnvSpec(**{**ckpt["env_spec"], "agents": tuple(ckpt["env_spec"]["agents"])})
     agent = MAPPO(spec, MAPPOConfig.from_dict(ckpt["mappo_config"]), seed=tcfg.seed)
     agent.actor.load_state_dict(ckpt["agent"]["actor"])
-    seeds = list(test_seeds(100) if seeds is None else seeds)
+    seeds = list(heldout_seeds(100) if seeds is None else seeds)
     with RolloutWorkers(env_factory, workers) as pool:
         if pool.spec != spec:
             raise ValueError(

@@ -22,6 +22,7 @@ from __future__ import annotations
 import contextlib
 import multiprocessing as mp
 import signal
+import threading
 import time
 import traceback
 from collections.abc import Callable, Sequence
@@ -99,6 +100,10 @@ def _worker_main(conn: Connection, env_factory: EnvFactory) -> None:
         conn.close()
 
 
+def _main_thread() -> bool:
+    return threading.current_thread() is threading.main_thread()  # signal.signal works only there
+
+
 class RolloutWorkers:
     """Plays batches of episodes on ``n`` workers; ``n == 1`` plays them in this process (no subprocess).
 
@@ -124,6 +129,10 @@ class RolloutWorkers:
             self.spec = EnvSpec.from_env(self._local_env)
             return
         ctx = mp.get_context(start_method)
+        # Ignore SIGINT while starting the workers: an ignored signal stays ignored across exec and Python keeps it
+        # so, hence a Ctrl-C during their (slow) imports cannot kill them with a traceback. Only for these few ms
+        # does the parent not see Ctrl-C.
+        old_handler = signal.signal(signal.SIGINT, signal.SIG_IGN) if _main_thread() else None
         try:
             for k in range(n):
                 parent_conn, child_conn = ctx.Pipe()
@@ -134,10 +143,16 @@ class RolloutWorkers:
                 child_conn.close()
                 self._procs.append(proc)
                 self._conns.append(parent_conn)
+            if old_handler is not None:
+                signal.signal(signal.SIGINT, old_handler)
+                old_handler = None
             specs = [self._recv(k, timeout=start_timeout) for k in range(n)]
         except BaseException:
             self.close()
             raise
+        finally:
+            if old_handler is not None:
+                signal.signal(signal.SIGINT, old_handler)
         for k, msg in enumerate(specs):
             if msg[0] != "ready":
                 self.close()

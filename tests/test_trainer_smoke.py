@@ -1,0 +1,223 @@
+"""The training machinery on the toy env: run directory, resume, Ctrl-C, determinism, workers, evaluation."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+
+from marl_hss_sumo.marl.mappo import MAPPOConfig
+from marl_hss_sumo.marl.toy_env import CueMatchEnv, make_cue_match_env
+from marl_hss_sumo.marl.trainer import (
+    Progress,
+    TrainConfig,
+    evaluate_checkpoint,
+    load_checkpoint,
+    resume,
+    train,
+)
+from marl_hss_sumo.marl.workers import EpisodeTask, RolloutWorkers, WorkerError
+
+# --- env factories: top-level functions, so that spawned workers can unpickle them ---------------------------
+
+
+class _OptionsEnv(CueMatchEnv):
+    """Reports whether reset() received an ``fcd_file`` option."""
+
+    def reset(self, seed=None, options=None):
+        self._got_fcd = float(bool(options and "fcd_file" in options))
+        return super().reset(seed=seed, options=options)
+
+    def episode_metrics(self) -> dict[str, float]:
+        return {**super().episode_metrics(), "got_fcd": self._got_fcd}
+
+
+def make_options_env() -> CueMatchEnv:
+    return _OptionsEnv()
+
+
+class _FailingEnv(CueMatchEnv):
+    def reset(self, seed=None, options=None):
+        if seed == 3:
+            raise RuntimeError("boom at seed 3")
+        return super().reset(seed=seed, options=options)
+
+
+def make_failing_env() -> CueMatchEnv:
+    return _FailingEnv()
+
+
+class _InterruptingEnv(CueMatchEnv):
+    """Simulates Ctrl-C in the middle of the third batch (episode 20)."""
+
+    def reset(self, seed=None, options=None):
+        if seed == 20:
+            raise KeyboardInterrupt
+        return super().reset(seed=seed, options=options)
+
+
+def make_interrupting_env() -> CueMatchEnv:
+    return _InterruptingEnv()
+
+
+# --- helpers ----------------------------------------------------------------------------------------------------
+
+
+def _cfg(run_dir: Path, **kw: Any) -> TrainConfig:
+    base = dict(
+        episodes=24,
+        episodes_per_update=8,
+        eval_every=16,
+        eval_episodes=4,
+        seed=0,
+        workers=1,
+        run_dir=str(run_dir),
+    )
+    return TrainConfig(**{**base, **kw})
+
+
+def _rows(path: Path, drop: tuple[str, ...] = ("time_s",)) -> list[dict[str, str]]:
+    with open(path, newline="") as f:
+        return [{k: v for k, v in r.items() if k not in drop} for r in csv.DictReader(f)]
+
+
+def _actor(run_dir: Path) -> dict[str, torch.Tensor]:
+    return load_checkpoint(run_dir / "checkpoints" / "last.pt")["agent"]["actor"]
+
+
+# --- tests ------------------------------------------------------------------------------------------------------
+
+
+def test_run_directory_resume_and_worker_independence(tmp_path):
+    run = tmp_path / "run"
+    seen: list[Progress] = []
+    result = train(
+        make_cue_match_env,
+        MAPPOConfig(),
+        _cfg(run, workers=2),
+        run_config={"scenario": "toy"},
+        manifest_extra={"sumo": "none"},
+        progress=seen.append,
+    )
+    assert result.status == "completed" and result.episodes_done == 24
+    for rel in (
+        "config.json",
+        "manifest.json",
+        "metrics/episodes.csv",
+        "metrics/evaluations.csv",
+        "checkpoints/last.pt",
+        "checkpoints/best.pt",
+    ):
+        assert (run / rel).is_file(), rel
+    assert list((run / "tb").glob("events.out.tfevents.*"))
+    assert not list(run.rglob(".*.tmp-*")), "no temporary files left behind"
+    config = json.loads((run / "config.json").read_text())
+    assert (
+        config["run"] == {"scenario": "toy"}
+        and config["train"]["episodes"] == 24
+        and config["mappo"]["gamma"] == 0.99
+    )
+    manifest = json.loads((run / "manifest.json").read_text())
+    assert {"git", "python", "packages", "seeds", "workers", "extra"} <= set(manifest)
+    assert (
+        manifest["extra"] == {"sumo": "none"} and manifest["workers"] == 2 and manifest["packages"]["torch"]
+    )
+    assert [int(r["episode"]) for r in _rows(run / "metrics/episodes.csv")] == list(range(24))
+    assert [int(r["episode"]) for r in _rows(run / "metrics/evaluations.csv")] == [
+        16,
+        24,
+    ]  # every 16 and at the end
+    assert [p.phase for p in seen] == ["train", "eval", "eval", "done"]
+    assert seen[-1].episodes_done == 24 and seen[-1].last_eval is not None
+
+    # Resume with another worker count and a longer schedule: the counter continues, no CSV row twice.
+    result = resume(run, make_cue_match_env, workers=1, episodes=40)
+    assert result.status == "completed" and result.episodes_done == 40
+    assert [int(r["episode"]) for r in _rows(run / "metrics/episodes.csv")] == list(range(40))
+    assert [int(r["episode"]) for r in _rows(run / "metrics/evaluations.csv")] == [16, 24, 32, 40]
+    assert len(json.loads((run / "manifest.json").read_text())["resumes"]) == 1
+
+    # The same 40 episodes in one go on 1 worker: identical episodes, evaluations and weights.
+    straight = tmp_path / "straight"
+    train(make_cue_match_env, MAPPOConfig(), _cfg(straight, episodes=40, workers=1))
+    assert _rows(straight / "metrics/episodes.csv") == _rows(run / "metrics/episodes.csv")
+    evals_straight = {r["episode"]: r for r in _rows(straight / "metrics/evaluations.csv")}
+    evals_resumed = {r["episode"]: r for r in _rows(run / "metrics/evaluations.csv")}
+    for ep in ("16", "32", "40"):
+        assert evals_straight[ep] == evals_resumed[ep]
+    for key, value in _actor(straight).items():
+        assert torch.equal(value, _actor(run)[key]), key
+
+
+def test_same_seed_same_first_evaluation_and_workers_do_not_matter(tmp_path):
+    firsts = []
+    for name, seed, workers in (("a", 5, 1), ("b", 5, 1), ("c", 5, 2), ("d", 6, 1)):
+        train(
+            make_cue_match_env,
+            MAPPOConfig(),
+            _cfg(tmp_path / name, episodes=16, seed=seed, workers=workers, eval_episodes=6),
+        )
+        firsts.append(_rows(tmp_path / name / "metrics/evaluations.csv")[0])
+    assert firsts[0] == firsts[1] == firsts[2]
+    assert firsts[3] != firsts[0]  # another seed is another run
+
+
+def test_keyboard_interrupt_keeps_last_update_and_resume_drops_extra_rows(tmp_path):
+    run = tmp_path / "run"
+    result = train(make_interrupting_env, MAPPOConfig(), _cfg(run, episodes=32, eval_every=8))
+    assert result.status == "interrupted" and result.episodes_done == 16
+    assert load_checkpoint(run / "checkpoints/last.pt")["episodes_done"] == 16
+    # Rows written after the checkpoint (or half-written) must not survive a resume.
+    with open(run / "metrics/episodes.csv", "a") as f:
+        f.write("16,16,3,0.1,1.0,5.0,2.0,0.0,0.0,0.5\n17,17,3,0.1,1.")
+    with open(run / "metrics/evaluations.csv", "a") as f:
+        f.write("24,1.0,4.0,9.0,9.0,2.0,0.0,0.0,1.0,0.1,0.0\n")
+    result = resume(run, make_cue_match_env)
+    assert result.status == "completed" and result.episodes_done == 32
+    assert [int(r["episode"]) for r in _rows(run / "metrics/episodes.csv")] == list(range(32))
+    assert [int(r["episode"]) for r in _rows(run / "metrics/evaluations.csv")] == [8, 16, 24, 32]
+
+
+def test_train_refuses_a_non_empty_run_dir(tmp_path):
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "something").write_text("x")
+    with pytest.raises(FileExistsError):
+        train(make_cue_match_env, MAPPOConfig(), _cfg(tmp_path / "run"))
+
+
+def test_worker_error_is_reraised_with_its_traceback():
+    with RolloutWorkers(make_failing_env, 2) as pool:
+        from marl_hss_sumo.marl.mappo import MAPPO
+
+        params = MAPPO(pool.spec, MAPPOConfig()).actor_params()
+        ok = pool.run(params, [EpisodeTask(s, (0, s)) for s in (0, 1)])
+        assert len(ok) == 2
+        with pytest.raises(WorkerError, match=r"(?s)failed:.*Traceback.*boom at seed 3"):
+            pool.run(params, [EpisodeTask(s, (0, s)) for s in (1, 2, 3, 4)])
+
+
+def test_evaluate_checkpoint_with_options_and_workers(tmp_path):
+    run = tmp_path / "run"
+    train(make_options_env, MAPPOConfig(), _cfg(run, episodes=8, eval_every=8))
+    seeds = [11, 12, 13, 14, 15]
+
+    def options(i: int, seed: int) -> dict[str, str] | None:
+        return {"fcd_file": str(tmp_path / f"fcd-{i}.xml")} if i < 2 else None
+
+    df, summary = evaluate_checkpoint(
+        run / "checkpoints/best.pt", make_options_env, seeds, workers=2, options=options
+    )
+    assert list(df["env_seed"]) == seeds and list(df["got_fcd"]) == [1.0, 1.0, 0.0, 0.0, 0.0]
+    assert {"reward_mean", "reward_se", "crash_count", "episodes", "checkpoint_episode"} <= set(summary)
+    df1, summary1 = evaluate_checkpoint(
+        run / "checkpoints/best.pt", make_options_env, seeds, workers=1, deterministic=False
+    )
+    df2, _ = evaluate_checkpoint(
+        run / "checkpoints/best.pt", make_options_env, seeds, workers=2, deterministic=False
+    )
+    np.testing.assert_array_equal(df1["reward"], df2["reward"])
