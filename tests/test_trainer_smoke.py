@@ -221,3 +221,27 @@ def test_evaluate_checkpoint_with_options_and_workers(tmp_path):
         run / "checkpoints/best.pt", make_options_env, seeds, workers=2, deterministic=False
     )
     np.testing.assert_array_equal(df1["reward"], df2["reward"])
+
+
+def test_unpicklable_env_factory_is_a_clear_error():
+    with pytest.raises(TypeError, match="picklable"):
+        RolloutWorkers(lambda: CueMatchEnv(), 2)
+
+
+@pytest.mark.slow
+def test_learns_with_two_workers_and_stochastic_evaluation(tmp_path):
+    result = train(
+        make_cue_match_env,
+        MAPPOConfig(),
+        _cfg(
+            tmp_path / "run",
+            episodes=960,
+            episodes_per_update=32,
+            eval_every=320,
+            eval_episodes=20,
+            workers=2,
+            eval_deterministic=False,
+        ),
+    )
+    assert result.status == "completed"
+    assert result.last_eval["match_rate_mean"] > 0.85 and result.last_eval["reward_mean"] > 6.0

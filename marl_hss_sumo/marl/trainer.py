@@ -142,7 +142,7 @@ class Progress:
     )
     episodes_done: int  # training episodes completed in the run (including before a resume)
     episodes_total: int  # TrainConfig.episodes
-    elapsed_s: float  # wall time of this call of train()/resume()
+    elapsed_s: float  # wall time of this call of train()/resume() since the workers were ready
     episodes_per_s: float  # training episodes per second in this call (updates and evaluations included)
     eta_s: float | None  # remaining wall time at that rate
     last_eval: dict[str, float] | None  # summary of the latest evaluation (see ``summarize``), with "episode"
@@ -474,6 +474,7 @@ class Trainer:
                 writer = SummaryWriter(
                     str(self.run_dir / "tb"), purge_step=self.episodes_done if self.resuming else None
                 )
+                t_start = time.perf_counter()  # rates and ETA from here: worker start-up is a one-off
                 self._loop(pool, agent, episodes_log, evals_log, writer, t_start, episodes_at_start)
                 status = "completed"
         except KeyboardInterrupt:

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing as mp
+import pickle
 import signal
 import threading
 import time
@@ -139,7 +140,13 @@ class RolloutWorkers:
                 proc = ctx.Process(
                     target=_worker_main, args=(child_conn, env_factory), name=f"rollout-{k}", daemon=True
                 )
-                proc.start()
+                try:
+                    proc.start()
+                except (pickle.PicklingError, AttributeError, TypeError) as e:
+                    raise TypeError(
+                        "env_factory must be picklable for worker processes: a top-level function, or "
+                        f"functools.partial of one with picklable arguments ({e})"
+                    ) from e
                 child_conn.close()
                 self._procs.append(proc)
                 self._conns.append(parent_conn)
