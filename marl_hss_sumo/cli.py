@@ -129,5 +129,52 @@ def build_net(
     console.print(f"{state}: {built.net_file} (SUMO {built.sumo_version})", highlight=False)
 
 
+@app.command()
+def stress(
+    scenario: ScenarioOpt = "moderate",
+    overrides: SetOpt = None,
+    policy: Annotated[
+        str, typer.Option(help="Built-in policy: random, or aggressive (always faster, merge asap).")
+    ] = "aggressive",
+    episodes: Annotated[int, typer.Option(min=1, help="Number of seeded episodes.")] = 50,
+    shield: Annotated[
+        str, typer.Option(help="hss (Hybrid Safety Shield) or none (unsafe baseline).")
+    ] = "hss",
+    barrier: Annotated[
+        str | None, typer.Option(help="Shield barrier: paper or braking (default: the scenario's).")
+    ] = None,
+    seed: Annotated[int, typer.Option(help="Episode k uses seed SEED + k.")] = 0,
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+) -> None:
+    """Safety audit: run seeded episodes with a built-in policy and count collisions, headways, interventions."""
+    from marl_hss_sumo.env.audit import POLICIES, run_audit
+    from marl_hss_sumo.env.merge_env import MergeEnv
+
+    if policy not in POLICIES:
+        raise fail(f"--policy {policy!r}: use one of {', '.join(POLICIES)}")
+    if shield not in ("hss", "none"):
+        raise fail(f"--shield {shield!r}: use hss or none")
+    if barrier is not None:
+        if barrier not in ("paper", "braking"):
+            raise fail(f"--barrier {barrier!r}: use paper or braking")
+        overrides = [*(overrides or []), f"shield.barrier={barrier}"]
+    config = scenario_or_exit(scenario, overrides)
+    try:
+        env = MergeEnv(config, shield=shield)
+        result = run_audit(env, policy, episodes, seed)
+        env.close()
+    except SumoError as err:
+        raise fail(str(err)) from None
+    if as_json:
+        print(json.dumps(result.as_dict()))
+        return
+    table = Table(title=f"stress: {config.name}, shield {shield}, policy {policy}, {episodes} episodes")
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    for key, value in result.as_dict().items():
+        table.add_row(key, f"{value:.4g}" if isinstance(value, float) else str(value))
+    console.print(table)
+
+
 if __name__ == "__main__":
     app()

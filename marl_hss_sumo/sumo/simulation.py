@@ -12,6 +12,7 @@ import functools
 import hashlib
 import os
 import tempfile
+import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import ModuleType
@@ -25,6 +26,7 @@ from marl_hss_sumo.sumo.locate import SumoError, SumoInstall, find_sumo, import_
 
 # Road lane codes of a snapshot (one code per lane family of the on-ramp).
 MAIN, ACCEL, RAMP = 0, 1, 2
+_LIBSUMO_OWNER: weakref.ref | None = None  # the Simulation holding this process's one libsumo instance
 LANE_END_TOLERANCE = 0.05  # [m] SUMO stops a car exactly at the dead end; within this it has hit the wall
 VTYPE_ID = "cav"
 ROUTES = {  # route id -> edges; a car departs on the first edge
@@ -149,7 +151,9 @@ class Simulation:
         self.install = install or find_sumo()
         self.backend_name = "traci" if gui else (backend or scenario.simulation.backend)
         self.gui = gui
-        self.api: ModuleType = import_backend(self.backend_name)
+        self._module: ModuleType = import_backend(self.backend_name)
+        self.api = self._module  # libsumo: the module; traci: this simulation's own connection
+        self._label = f"marl-hss-sumo-{id(self):x}"
         self.net = road.build_network(install=self.install)
         self.routes = _routes_file(scenario)
         self.extra_args = list(extra_args or [])
@@ -178,15 +182,26 @@ class Simulation:
 
     def start(self, seed: int = 0, fcd_file: Path | None = None) -> None:
         cmd = self.command(seed, fcd_file)
+        global _LIBSUMO_OWNER
+        if self.backend_name == "libsumo" and not self._running:
+            owner = _LIBSUMO_OWNER() if _LIBSUMO_OWNER is not None else None
+            if owner is not None and owner is not self and owner._running:
+                raise SumoError(
+                    "libsumo runs one simulation per process and another one is still open: close it first, "
+                    "use worker processes, or use the traci backend (--set simulation.backend=traci)"
+                )
         try:
             if self._running:
                 self.api.load(cmd[1:])
+            elif self.backend_name == "traci":
+                self._module.start(cmd, label=self._label)
+                self.api = self._module.getConnection(self._label)
             else:
                 self.api.start(cmd)
-        except (
-            Exception
-        ) as err:  # SUMO raises its own exception types (libsumo.TraCIException, FatalTraCIError)
+        except Exception as err:  # SUMO's own exception types: libsumo.TraCIException, FatalTraCIError
             raise SumoError(f"SUMO failed to start with `{' '.join(cmd)}`: {err}") from None
+        if self.backend_name == "libsumo":
+            _LIBSUMO_OWNER = weakref.ref(self)
         self._running = True
         self._fcd_file = fcd_file
         self.dt = float(self.api.simulation.getDeltaT())
@@ -195,8 +210,14 @@ class Simulation:
 
     def close(self) -> None:
         if self._running:
-            self.api.close()
             self._running = False
+            self.api.close()
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:  # interpreter shutdown: SUMO may be gone already
+            pass
 
     def __enter__(self) -> Simulation:
         return self

@@ -1,0 +1,212 @@
+"""The co-simulation env on a real SUMO: PettingZoo conformance, safety with the shield, the unsafe baseline,
+merging and aborting, determinism."""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+
+import numpy as np
+import pytest
+from pettingzoo.test import parallel_api_test, parallel_seed_test
+
+from marl_hss_sumo.env.audit import run_audit
+from marl_hss_sumo.env.merge_env import IDLE, LANE_LEFT, SLOWER, MergeEnv
+from marl_hss_sumo.scenario import Spawn, load_scenario
+from marl_hss_sumo.sumo.simulation import ACCEL, MAIN
+
+pytestmark = pytest.mark.sumo
+
+TAU = 0.5
+
+
+@pytest.fixture
+def make():
+    """Build envs that are closed after the test (libsumo allows one simulation per process)."""
+    envs = []
+
+    def build(scenario="light", shield="hss", overrides=(), **kwargs):
+        env = MergeEnv(load_scenario(scenario, list(overrides)), shield=shield, **kwargs)
+        envs.append(env)
+        return env
+
+    yield build
+    for env in envs:
+        env.close()
+
+
+@pytest.mark.parametrize("scenario", ["light", "moderate"])
+@pytest.mark.parametrize("shield", ["hss", "none"])
+def test_pettingzoo_parallel_api(make, scenario, shield):
+    parallel_api_test(make(scenario, shield), num_cycles=120)
+
+
+def _traci_env(scenario: str, shield: str) -> MergeEnv:
+    return MergeEnv(load_scenario(scenario, ["simulation.backend=traci"]), shield=shield)
+
+
+@pytest.mark.parametrize("shield", ["hss", "none"])
+def test_pettingzoo_seed_test(shield):
+    # parallel_seed_test steps two envs side by side: libsumo allows one simulation per process, traci many
+    parallel_seed_test(functools.partial(_traci_env, "light", shield), num_cycles=30)
+
+
+def test_agents_are_a_pool_never_revived(make):
+    env = make("moderate", "none")
+    assert len(env.possible_agents) == 8
+    seen_done = set()
+    for seed in range(5):
+        _, _ = env.reset(seed=seed)
+        assert 4 <= len(env.agents) <= 8 and set(env.agents) <= set(env.possible_agents)
+        seen_done.clear()
+        while env.agents:
+            _, _, terms, truncs, _ = env.step(
+                {a: int(np.random.default_rng(seed).integers(5)) for a in env.agents}
+            )
+            seen_done |= {a for a in terms if terms[a] or truncs[a]}
+            assert not (set(env.agents) & seen_done)
+
+
+def test_episode_is_100_policy_steps_of_3_sumo_steps_and_ends_in_truncation(make):
+    env = make("light", "hss")
+    env.reset(seed=3)
+    steps, t0 = 0, env.sim.time
+    while env.agents:
+        _, _, terms, truncs, infos = env.step(dict.fromkeys(env.agents, IDLE))
+        steps += 1
+    assert steps == 100 and not any(terms.values()) and all(truncs.values())
+    assert env.sim.time - t0 == pytest.approx(300 * env.dt)
+    assert env.state().shape == env.state_space.shape
+
+
+@pytest.mark.parametrize("scenario", ["light", "moderate"])
+@pytest.mark.parametrize("policy", ["random", "aggressive"])
+def test_shield_keeps_every_episode_collision_free_with_the_braking_barrier(
+    make, scenario, policy, record_property
+):
+    env = make(scenario, "hss", ("shield.barrier=braking",))
+    result = run_audit(env, policy, episodes=50, seed=100)
+    assert result.collisions == 0, result
+    assert result.min_time_headway >= TAU - 0.01, result
+    record_property("infeasible_qps", result.infeasible_qps)  # rare: a lane-change abort next to a neighbour
+
+
+@pytest.mark.parametrize("scenario", ["light", "moderate"])
+@pytest.mark.parametrize("policy", ["random", "aggressive"])
+def test_shield_keeps_every_episode_collision_free_with_the_paper_barrier(
+    make, scenario, policy, record_property
+):
+    env = make(scenario, "hss", ("shield.barrier=paper",))
+    result = run_audit(env, policy, episodes=50, seed=100)
+    assert result.collisions == 0, result
+    # not forward invariant under the acceleration limits (docs/shield.md): measured and reported, not asserted
+    record_property("min_time_headway", result.min_time_headway)
+    record_property("infeasible_qps", result.infeasible_qps)
+    assert result.min_time_headway > 0.0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("barrier", ["paper", "braking"])
+@pytest.mark.parametrize("scenario", ["light", "moderate"])
+def test_shield_many_episodes(make, scenario, barrier):
+    env = make(scenario, "hss", (f"shield.barrier={barrier}",))
+    for policy in ("random", "aggressive"):
+        result = run_audit(env, policy, episodes=500, seed=10_000)
+        assert result.collisions == 0, result
+        if barrier == "braking":
+            assert result.min_time_headway >= TAU - 0.01, result
+
+
+def test_without_the_shield_the_aggressive_policy_crashes(make):
+    env = make("moderate", "none")
+    result = run_audit(env, "aggressive", episodes=10, seed=0)
+    assert result.episodes_with_collision >= 5
+    assert result.min_time_headway < 0.0  # bodies overlapped
+
+
+def _run(env, spawns, actions_at, steps=40):
+    env.reset(seed=0, options={"spawns": spawns})
+    trace = []
+    for k in range(steps):
+        if not env.agents:
+            break
+        _, _, _, _, infos = env.step({a: actions_at(k, a) for a in env.agents})
+        snap = env.sim.snapshot()
+        trace.append({n: (snap.y[i], snap.lane[i]) for i, n in enumerate(snap.names)} | {"infos": infos})
+    return trace
+
+
+def test_ramp_car_merges_when_the_gap_is_safe(make):
+    env = make("light", "hss")
+    trace = _run(env, [Spawn(True, 330.0, 20.0), Spawn(False, 250.0, 20.0)], lambda k, a: LANE_LEFT)
+    y, lane = trace[-1]["cav_0"]
+    assert lane == MAIN and y == pytest.approx(-2.0, abs=0.05)
+    assert env.episode_metrics()["crashes"] == 0 and env.episode_metrics()["merges"] == 1
+
+
+def test_ramp_car_is_held_back_while_a_car_is_alongside(make):
+    env = make("light", "hss")
+    # a main-road car right beside it at the same speed: the lateral rule refuses every request
+    trace = _run(env, [Spawn(True, 340.0, 20.0), Spawn(False, 341.0, 20.0)], lambda k, a: LANE_LEFT, steps=4)
+    assert all(step["cav_0"][1] == ACCEL for step in trace)
+    assert sum(step["infos"]["cav_0"]["lane_change_refused"] for step in trace) >= 4
+    # without the shield the same request drives into the neighbour
+    env_none = make("light", "none")
+    env.close()
+    _run(env_none, [Spawn(True, 340.0, 20.0), Spawn(False, 341.0, 20.0)], lambda k, a: LANE_LEFT, steps=20)
+    assert env_none.episode_metrics()["crashes_side"] == 1
+
+
+def test_unsafe_lane_change_is_aborted_midway_and_the_car_returns(make):
+    env = make("light", "hss")
+    # the target-lane leader brakes hard once the merge has started: the lateral rule fails midway
+    trace = _run(
+        env,
+        [Spawn(True, 340.0, 20.0), Spawn(False, 364.0, 20.0)],
+        lambda k, a: (LANE_LEFT if k == 0 else IDLE) if a == "cav_0" else (SLOWER if k >= 2 else IDLE),
+        steps=25,
+    )
+    aborted_at = next(k for k, step in enumerate(trace) if step["infos"]["cav_0"]["lane_change_aborted"])
+    peak = max(step["cav_0"][0] for step in trace)
+    assert peak > -6.0 + 0.5  # it really had moved towards the main lane
+    assert peak < -4.0  # and never crossed the lane border
+    y, lane = trace[-1]["cav_0"]
+    assert aborted_at >= 1 and lane == ACCEL and y == pytest.approx(-6.0, abs=0.05)
+    assert env.episode_metrics()["crashes"] == 0
+
+
+def _trajectory_hash(env, seed):
+    env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    digest = hashlib.sha256()
+    while env.agents:
+        obs, rewards, *_ = env.step({a: int(rng.integers(5)) for a in env.agents})
+        for agent in sorted(obs):
+            digest.update(obs[agent].tobytes())
+            digest.update(np.float64(rewards[agent]).tobytes())
+    return digest.hexdigest()
+
+
+def test_same_seed_same_policy_same_trajectory(make):
+    env = make("moderate", "hss")
+    first = _trajectory_hash(env, 5)
+    _trajectory_hash(env, 6)
+    assert _trajectory_hash(env, 5) == first
+    assert _trajectory_hash(env, 6) != first
+
+
+def test_rewards_and_metrics_are_reported(make):
+    env = make("light", "hss")
+    env.reset(seed=1)
+    _, rewards, _, _, infos = env.step(dict.fromkeys(env.agents, IDLE))
+    info = next(iter(infos.values()))
+    assert {"speed", "time_headway", "intervened", "reward_collision", "reward_high_speed"} <= set(info)
+    assert all(np.isfinite(r) for r in rewards.values())
+    metrics = env.episode_metrics()
+    assert {"avg_speed", "crashed", "min_time_headway", "shield_interventions", "merge_rate"} <= set(metrics)
+
+
+def test_second_libsumo_simulation_in_one_process_is_a_clear_error(make):
+    make("light", "hss").reset(seed=0)
+    with pytest.raises(Exception, match="one simulation per process"):
+        make("light", "hss").reset(seed=0)
