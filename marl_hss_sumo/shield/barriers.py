@@ -67,6 +67,10 @@ class SpeedConstraint:
         """h(t+1) at next speed v under the worst case (identity: h(t+1) = (1 - eta)·h(t) + K - g(v))."""
         return (1.0 - self.eta) * self.h_now + self.bound - self.lhs(v)
 
+    def decay(self, v: FloatArray) -> FloatArray:
+        """h(t+1) + (eta - 1)·h(t) = K - g(v): >= 0 is the invariance condition (+inf: no vehicle)."""
+        return self.bound - self.lhs(v)
+
 
 def worst_case_leader_speed(v_leader: FloatArray, params: ShieldParams, dt: float) -> FloatArray:
     """v_o^ll = max(0, v_o + a_min·dt): the vehicle ahead brakes as hard as it can."""
@@ -99,9 +103,10 @@ def leader_constraint(
         h_now = gap - tau * v_ego - x_buff
         return SpeedConstraint(cos_heading * dt, 0.0, w, eta * h_now + dt * w, h_now, eta)
     excess_now = stopping_excess(v_ego, v_leader, params)
-    h_now = gap - tau * v_ego - x_buff - excess_now
+    reserve = tau * v_ego + excess_now  # the speed-dependent part of x_safe now
+    h_now = gap - x_buff - reserve
     # K = Δx + dt·w - x_buff - (1 - eta)·H(t), regrouped so that Δx = +inf gives K = +inf (not inf - inf).
-    bound = eta * (gap - x_buff) + dt * w + (1.0 - eta) * (tau * v_ego + excess_now)
+    bound = eta * (gap - x_buff) + dt * w + (1.0 - eta) * reserve
     return SpeedConstraint(cos_heading * dt + tau, 1.0 / (2.0 * params.brake), w, bound, h_now, eta)
 
 
@@ -113,27 +118,35 @@ def rear_barrier(
     v_ego: FloatArray,
     cos_heading: FloatArray,
     v_ego_next: FloatArray,
-) -> tuple[FloatArray, FloatArray]:
-    """(h(t), h(t+1)) of the target-rear vehicle following the ego, the ego moving at ``v_ego_next``.
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """(h(t), h(t+1), h(t+1) + (eta - 1)·h(t)) of the target-rear vehicle following the ego, the ego moving at
+    ``v_ego_next``; +inf throughout where there is no rear vehicle.
 
     The rear vehicle's worst case is accelerating at a_max; ``paper`` uses that speed in x_safe (Eq. 21 as the
     reference reads it), ``braking`` evaluates the barrier at the present and at the worst-case next state.
     """
     x_buff = params.x_buff(dt)
+    eta, tau = params.eta, params.tau
     v_rear_next = worst_case_rear_speed(v_rear, params, dt)
     closing = dt * (cos_heading * v_ego_next - v_rear_next)  # change of the gap over the step
     if params.barrier == "paper":
-        h_now = gap - params.tau * v_rear_next - x_buff
-        return h_now, h_now + closing
-    h_now = gap - params.tau * v_rear - x_buff - stopping_excess(v_rear, v_ego, params)
-    h_next = (
-        gap + closing - params.tau * v_rear_next - x_buff - stopping_excess(v_rear_next, v_ego_next, params)
+        h_now = gap - tau * v_rear_next - x_buff
+        return h_now, h_now + closing, eta * h_now + closing
+    excess_now = stopping_excess(v_rear, v_ego, params)
+    excess_next = stopping_excess(v_rear_next, v_ego_next, params)
+    h_now = gap - tau * v_rear - x_buff - excess_now
+    h_next = gap + closing - tau * v_rear_next - x_buff - excess_next
+    # regrouped so that gap = +inf gives +inf, not inf - inf
+    decay = (
+        eta * (gap - x_buff)
+        + closing
+        - tau * v_rear_next
+        - excess_next
+        + (1.0 - eta) * (tau * v_rear + excess_now)
     )
-    return h_now, h_next
+    return h_now, h_next, decay
 
 
-def invariance_holds(h_now: FloatArray, h_next: FloatArray, eta: float, tolerance: float) -> np.ndarray:
-    """h(t) >= 0 and h(t+1) + (eta - 1)·h(t) >= 0 (Eq. 20), NaN-free for absent vehicles (h = +inf)."""
-    absent = np.isinf(h_now)
-    decay = np.where(absent, 0.0, h_next - (1.0 - eta) * np.where(absent, 0.0, h_now))
-    return absent | ((h_now >= -tolerance) & (decay >= -tolerance))
+def invariance_holds(h_now: FloatArray, decay: FloatArray, tolerance: float) -> np.ndarray:
+    """h(t) >= 0 and h(t+1) + (eta - 1)·h(t) >= 0 (Eq. 20); +inf (no vehicle) passes."""
+    return (h_now >= -tolerance) & (decay >= -tolerance)

@@ -10,6 +10,7 @@ Per step and per vehicle (paper Section IV-A/B):
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -47,7 +48,7 @@ class HybridSafetyShield:
         v_request = np.asarray(v_ll, dtype=float)
         if v_request.shape != v.shape:
             raise ValueError(f"certify: v_ll must have shape {v.shape} like state.v, got {v_request.shape}")
-        if not np.all(np.isfinite(v_request)):
+        if not np.isfinite(v_request).all():
             raise ValueError("certify: v_ll must be finite")
         tolerance = params.tolerance
 
@@ -72,26 +73,33 @@ class HybridSafetyShield:
             v_safe = _clip_to_barrier(v_ref, v_barrier, v_min, v_max)
 
         infeasible = v_barrier < v_min - tolerance
-        slack = lead.shortfall(v_safe)
-        h_lead_next = lead.h_next(v_safe)
+        lhs = lead.lhs(v_safe)
+        slack = np.maximum(lhs - lead.bound, 0.0)  # barrier shortfall (1 - eta)·h(t) - h(t+1) [m]
+        h_lead_next = (1.0 - params.eta) * lead.h_now + lead.bound - lhs
 
-        lc_allowed, h_tl, h_tl_next, h_tr, h_tr_next = self._lateral(state, v_safe, dt)
         lane_change = state.lane_change
-        refused = lane_change & ~lc_allowed
+        if lane_change.any():
+            lc_allowed, h_tl, h_tl_next, h_tr, h_tr_next = self._lateral(state, v_safe, dt)
+            refused = lane_change & ~lc_allowed
+            lc_refused, lc_aborted = refused & ~state.lc_in_progress, refused & state.lc_in_progress
+        else:  # nothing to check: shared read-only telemetry arrays (cheap; writes raise instead of leaking)
+            lc_allowed, never, unchecked = _constants(v.shape[0])
+            h_tl = h_tl_next = h_tr = h_tr_next = unchecked
+            lc_refused = lc_aborted = never
         return ShieldResult(
             v_safe=v_safe,
             a_safe=(v_safe - v) / dt,
             v_requested=v_request,
             v_barrier=v_barrier,
-            intervened=np.abs(v_safe - v_ref) > tolerance,
+            intervened=(v_ref - v_safe) > tolerance,  # v_safe <= v_ref always: the barrier only lowers
             limited=np.abs(v_ref - v_request) > tolerance,
             infeasible=infeasible,
             slack=slack,
             h_lead=lead.h_now,
             h_lead_next=h_lead_next,
             lc_allowed=lc_allowed,
-            lc_refused=refused & ~state.lc_in_progress,
-            lc_aborted=refused & state.lc_in_progress,
+            lc_refused=lc_refused,
+            lc_aborted=lc_aborted,
             h_tl=h_tl,
             h_tl_next=h_tl_next,
             h_tr=h_tr,
@@ -104,21 +112,19 @@ class HybridSafetyShield:
         self, state: NeighbourState, v_safe: np.ndarray, dt: float
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Paper Eq. 20-21 with the selected barrier family, evaluated at the certified speed v_safe."""
-        n = v_safe.shape[0]
         lane_change = state.lane_change
-        if not lane_change.any():
-            unchecked = np.full(n, np.inf)
-            return np.ones(n, dtype=bool), unchecked, unchecked, unchecked.copy(), unchecked.copy()
         params = self.params
         # Vehicles that do not change lanes are not checked: mask their neighbours out as absent.
         tl_gap = np.where(lane_change, state.tl_gap, np.inf)
         tr_gap = np.where(lane_change, state.tr_gap, np.inf)
         target_lead = leader_constraint(params, dt, tl_gap, state.v, state.tl_v, state.cos_heading)
         h_tl, h_tl_next = target_lead.h_now, target_lead.h_next(v_safe)
-        h_tr, h_tr_next = rear_barrier(params, dt, tr_gap, state.tr_v, state.v, state.cos_heading, v_safe)
+        h_tr, h_tr_next, tr_decay = rear_barrier(
+            params, dt, tr_gap, state.tr_v, state.v, state.cos_heading, v_safe
+        )
         tol = params.tolerance
-        allowed = invariance_holds(h_tl, h_tl_next, params.eta, tol) & invariance_holds(
-            h_tr, h_tr_next, params.eta, tol
+        allowed = invariance_holds(h_tl, target_lead.decay(v_safe), tol) & invariance_holds(
+            h_tr, tr_decay, tol
         )
         return allowed, h_tl, h_tl_next, h_tr, h_tr_next
 
@@ -138,6 +144,15 @@ class HybridSafetyShield:
         else:
             solved = program.solve_problem(constraint, v_ref, v_min, v_max, dt)
         return None if solved is None else solved[0]
+
+
+@functools.lru_cache(maxsize=64)
+def _constants(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Read-only (all True, all False, all +inf) arrays of length n."""
+    arrays = (np.ones(n, dtype=bool), np.zeros(n, dtype=bool), np.full(n, np.inf))
+    for array in arrays:
+        array.flags.writeable = False
+    return arrays
 
 
 def _clip_to_barrier(

@@ -1,0 +1,122 @@
+"""Microseconds per shield step (all N vehicles of one simulation step), closed form vs cvxpy + Clarabel.
+
+    PYTHONPATH=. python scripts/bench_shield.py [--repeats 300] [--sizes 1 8 32]
+
+Methods, each for both barriers:
+- closed form: the exact clip, vectorised numpy (the training default);
+- cvxpy compiled: the DPP problem built once per N, parameters applied through cvxpy's compiled parameter
+  program straight into an in-place Clarabel update (``cvxpy_mode="compiled"``);
+- cvxpy DPP solve: the same problem, ``Problem.solve`` each step (``cvxpy_mode="problem"``);
+- cvxpy rebuild: a fresh problem built and solved each step (what a naive user would write).
+Reference: the paper's code solves one cvxopt QP per vehicle, ≈ 0.3-0.45 ms per vehicle per step (measured
+before this project), i.e. ≈ 3 ms for 8 vehicles.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from marl_hss_sumo.shield import HybridSafetyShield, NeighbourState, ShieldParams
+from marl_hss_sumo.shield.barriers import leader_constraint
+from marl_hss_sumo.shield.cvxpy_qp import solve_rebuilding
+
+DT = 0.067
+REFERENCE_MS_PER_VEHICLE = (0.30, 0.45)
+
+
+def scenario_states(n: int, count: int, seed: int) -> list[tuple[NeighbourState, np.ndarray]]:
+    """Step snapshots that look like the on-ramp: followers near their barrier, free vehicles, lane changes."""
+    rng = np.random.default_rng(seed)
+    states = []
+    for _ in range(count):
+        v = rng.uniform(20, 30, n)
+        lead_v = np.clip(v + rng.normal(0, 2, n), 0, None)
+        lead_gap = np.where(rng.random(n) < 0.25, np.inf, 0.5 * v + rng.exponential(8.0, n))
+        lane_change = rng.random(n) < 0.2
+        state = NeighbourState(
+            v=v,
+            lead_gap=lead_gap,
+            lead_v=lead_v,
+            tl_gap=rng.uniform(5, 80, n),
+            tl_v=np.clip(v + rng.normal(0, 2, n), 0, None),
+            tr_gap=rng.uniform(5, 80, n),
+            tr_v=np.clip(v + rng.normal(0, 2, n), 0, None),
+            lane_change=lane_change,
+            cos_heading=np.where(lane_change, np.cos(rng.uniform(0, 0.1, n)), 1.0),
+        )
+        states.append((state, v + rng.uniform(-3, 6, n) * DT))
+    return states
+
+
+def median_us(call: Callable[[NeighbourState, np.ndarray], object], states: list, repeats: int) -> float:
+    for state, v_ll in states[:5]:  # warm-up: compile, caches
+        call(state, v_ll)
+    samples = []
+    for i in range(repeats):
+        state, v_ll = states[i % len(states)]
+        start = time.perf_counter()
+        call(state, v_ll)
+        samples.append(time.perf_counter() - start)
+    return statistics.median(samples) * 1e6
+
+
+def rebuild_call(params: ShieldParams) -> Callable[[NeighbourState, np.ndarray], object]:
+    """The naive user's step: build the cvxpy problem from scratch and solve it."""
+
+    def call(state: NeighbourState, v_ll: np.ndarray, dt: float) -> object:
+        v_min = np.maximum(state.v + params.a_min * dt, 0.0)
+        v_max = state.v + params.a_max * dt
+        constraint = leader_constraint(params, dt, state.lead_gap, state.v, state.lead_v, state.cos_heading)
+        return solve_rebuilding(
+            constraint, np.clip(v_ll, v_min, v_max), v_min, v_max, dt, params.slack_weight
+        )
+
+    return call
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--repeats", type=int, default=300, help="timed steps per cell (median reported)")
+    parser.add_argument("--sizes", type=int, nargs="+", default=[1, 8, 32], help="vehicles per step")
+    args = parser.parse_args()
+
+    header = (
+        f"{'barrier':8} {'N':>3} {'method':18} {'µs/step':>10} {'× closed':>9} {'speed-up vs ref':>16}  "
+        "(reference: cvxopt, one QP per vehicle)"
+    )
+    print(header)
+    print("-" * len(header))
+    for barrier in ("paper", "braking"):
+        for n in args.sizes:
+            states = scenario_states(n, 64, seed=n)
+            base = ShieldParams(barrier=barrier)
+            methods: dict[str, Callable] = {
+                "closed form": HybridSafetyShield(base).certify,
+                "cvxpy compiled": HybridSafetyShield(
+                    ShieldParams(barrier=barrier, solver="cvxpy", cvxpy_mode="compiled")
+                ).certify,
+                "cvxpy DPP solve": HybridSafetyShield(
+                    ShieldParams(barrier=barrier, solver="cvxpy", cvxpy_mode="problem")
+                ).certify,
+                "cvxpy rebuild": rebuild_call(base),
+            }
+            closed = None
+            reference_lo, reference_hi = (ms * n * 1e3 for ms in REFERENCE_MS_PER_VEHICLE)
+            for name, certify in methods.items():
+                repeats = args.repeats if name != "cvxpy rebuild" else max(20, args.repeats // 10)
+                us = median_us(lambda s, v, c=certify: c(s, v, DT), states, repeats)
+                closed = us if closed is None else closed
+                faster = f"{reference_lo / us:.1f}-{reference_hi / us:.1f}x"
+                print(f"{barrier:8} {n:>3} {name:18} {us:>10.1f} {us / closed:>8.1f}x {faster:>16}")
+        print()
+
+
+if __name__ == "__main__":
+    main()
