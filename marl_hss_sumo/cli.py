@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 import json
+import math
+import os
 import sys
+import time
+from pathlib import Path
 from typing import Annotated
 
 import typer
@@ -174,6 +178,260 @@ def stress(
     for key, value in result.as_dict().items():
         table.add_row(key, f"{value:.4g}" if isinstance(value, float) else str(value))
     console.print(table)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# training, evaluation, replay, plots
+
+
+def _sumo_extra() -> dict[str, object]:
+    install = find_sumo()
+    return {
+        "sumo_version": install.version_string,
+        "sumo_source": install.source,
+        "sumo_home": str(install.home),
+    }
+
+
+def _progress_printer(total_hint: int):
+    """A rich progress bar fed by the trainer's progress callback: episodes, episodes/s, ETA, last evaluation."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    bar = Progress(
+        TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[rate]} ep/s"),
+        TextColumn("ETA {task.fields[eta]}"), TimeElapsedColumn(), TextColumn("{task.fields[eval]}"),
+        console=console, transient=False,
+    )  # fmt: skip
+    task = bar.add_task("train", total=total_hint, rate="-", eta="-", eval="")
+
+    def update(p) -> None:
+        evaluation = ""
+        if p.last_eval:
+            e = p.last_eval
+            evaluation = (
+                f"eval@{int(e.get('episode', 0))}: R {e.get('reward_mean', float('nan')):.1f}, "
+                f"v {e.get('avg_speed_mean', float('nan')):.1f} m/s, crashes {int(e.get('crash_count', 0))}, "
+                f"minTH {e.get('min_time_headway_min', float('nan')):.2f} s"
+            )
+        eta = "-" if p.eta_s is None else f"{int(p.eta_s // 60)}m{int(p.eta_s % 60):02d}s"
+        bar.update(
+            task, total=p.episodes_total, completed=p.episodes_done, rate=f"{p.episodes_per_s:.1f}", eta=eta,
+            eval=evaluation,
+        )  # fmt: skip
+
+    return bar, update
+
+
+def _env_factory(scenario_dict: dict, shield: str):
+    import functools
+
+    from marl_hss_sumo.env.merge_env import env_from_config
+
+    return functools.partial(env_from_config, scenario_dict, shield)
+
+
+def _default_workers() -> int:
+    return max(1, os.cpu_count() or 1)
+
+
+@app.command()
+def train(
+    scenario: ScenarioOpt = "moderate",
+    shield: Annotated[
+        str, typer.Option(help="hss: MARL-HSS (shielded); none: the unsafe MARL baseline.")
+    ] = "hss",
+    seed: Annotated[
+        int, typer.Option(min=0, max=1999, help="Run seed: weights, sampling, training env seeds.")
+    ] = 0,
+    episodes: Annotated[int, typer.Option(min=1, help="Training episodes (paper: 20,000).")] = 20_000,
+    workers: Annotated[
+        int | None, typer.Option(min=1, help="Rollout worker processes, one SUMO each (default: CPU cores).")
+    ] = None,
+    out: Annotated[Path, typer.Option(help="Folder in which the run directory is created.")] = Path("runs"),
+    name: Annotated[
+        str | None, typer.Option(help="Run directory name (default: scenario-shield-seed-time).")
+    ] = None,
+    eval_every: Annotated[
+        int, typer.Option(min=1, help="Evaluate every N training episodes (paper: 200).")
+    ] = 200,
+    eval_episodes: Annotated[int, typer.Option(min=0, help="Episodes per evaluation (paper: 20).")] = 20,
+    episodes_per_update: Annotated[int, typer.Option(min=1, help="Episodes per MAPPO update.")] = 16,
+    resume: Annotated[
+        Path | None,
+        typer.Option(help="Continue the interrupted run in this directory (other options ignored)."),
+    ] = None,
+    overrides: SetOpt = None,
+) -> None:
+    """Train MARL-HSS (MAPPO + Hybrid Safety Shield) on the on-ramp; Ctrl-C saves a checkpoint and stops."""
+    from marl_hss_sumo.marl import trainer as tr
+
+    try:
+        if resume is not None:
+            if not (resume / "config.json").is_file():
+                raise fail(
+                    f"{resume} is not a run directory (no config.json); give the folder `train` created"
+                )
+            run = tr.read_run_config(resume).get("run", {})
+            factory = _env_factory(run["scenario"], run["shield"])
+            total = int(tr.read_run_config(resume)["train"]["episodes"])
+            bar, update = _progress_printer(total)
+            with bar:
+                result = tr.resume(
+                    resume, factory, workers=workers, manifest_extra=_sumo_extra(), progress=update
+                )
+        else:
+            config = scenario_or_exit(scenario, overrides)
+            if shield not in ("hss", "none"):
+                raise fail(f"--shield {shield!r}: use hss or none")
+            run_name = name or f"{config.name}-{shield}-seed{seed}-{time.strftime('%Y%m%d-%H%M%S')}"
+            run_dir = out / run_name
+            tcfg = tr.TrainConfig(
+                episodes=episodes, episodes_per_update=episodes_per_update, eval_every=eval_every,
+                eval_episodes=eval_episodes, seed=seed, workers=workers or _default_workers(), run_dir=str(run_dir),
+            )  # fmt: skip
+            run_config = {"scenario": config.to_dict(), "shield": shield, "command": sys.argv}
+            bar, update = _progress_printer(episodes)
+            console.print(f"run directory: {run_dir}", highlight=False)
+            with bar:
+                result = tr.train(
+                    _env_factory(config.to_dict(), shield), None, tcfg, run_config=run_config,
+                    manifest_extra=_sumo_extra(), progress=update,
+                )  # fmt: skip
+    except (SumoError, ScenarioError, FileNotFoundError, FileExistsError, ValueError) as err:
+        raise fail(str(err)) from None
+    console.print(
+        f"{result.status}: {result.episodes_done} episodes in {result.run_dir}"
+        + (
+            ""
+            if result.status == "completed"
+            else f"; continue with `marl-hss-sumo train --resume {result.run_dir}`"
+        ),
+        highlight=False,
+    )
+    if result.best_eval:
+        console.print(f"best evaluation: {_eval_line(result.best_eval)}", highlight=False)
+
+
+def _eval_line(summary: dict) -> str:
+    return ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in summary.items())
+
+
+def _checkpoint_path(run: Path, checkpoint: str) -> Path:
+    path = run / "checkpoints" / f"{checkpoint}.pt" if checkpoint in ("best", "last") else Path(checkpoint)
+    if not path.is_file():
+        raise fail(f"checkpoint {path} does not exist (use best, last or a path to a .pt file)")
+    return path
+
+
+def _json_safe(value):
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    return value
+
+
+@app.command()
+def evaluate(
+    run: Annotated[Path, typer.Argument(help="Run directory created by `train`.")],
+    checkpoint: Annotated[str, typer.Option(help="best, last, or a path to a checkpoint file.")] = "best",
+    episodes: Annotated[
+        int, typer.Option(min=1, help="Evaluation episodes on fixed seeds training never saw.")
+    ] = 100,
+    fcd: Annotated[
+        int, typer.Option(min=0, help="Write SUMO FCD for the first K episodes into RUN/evaluation/.")
+    ] = 0,
+    workers: Annotated[int | None, typer.Option(min=1, help="Worker processes (default: CPU cores).")] = None,
+    stochastic: Annotated[bool, typer.Option(help="Sample actions instead of the greedy policy.")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the summary as one JSON object.")] = False,
+) -> None:
+    """The paper's policy evaluation: average speed, crashes, min time headway, shield interventions, merges."""
+    from marl_hss_sumo.marl import trainer as tr
+
+    if not (run / "config.json").is_file():
+        raise fail(f"{run} is not a run directory (no config.json)")
+    path = _checkpoint_path(run, checkpoint)
+    cfg = tr.read_run_config(run)["run"]
+    out_dir = run / "evaluation" / (checkpoint if checkpoint in ("best", "last") else path.stem)
+    fcd_dir = out_dir / "fcd"
+    if fcd:
+        fcd_dir.mkdir(parents=True, exist_ok=True)
+
+    def options(i: int, seed: int):
+        return {"fcd_file": str(fcd_dir / f"episode-{i}.xml")} if i < fcd else None
+
+    try:
+        frame, summary = tr.evaluate_checkpoint(
+            path, _env_factory(cfg["scenario"], cfg["shield"]), tr.heldout_seeds(episodes),
+            workers or _default_workers(), deterministic=False if stochastic else None, options=options,
+        )  # fmt: skip
+    except (SumoError, ValueError) as err:
+        raise fail(str(err)) from None
+    out_dir.mkdir(parents=True, exist_ok=True)
+    frame.to_csv(out_dir / "episodes.csv", index=False)
+    summary = _json_safe({"checkpoint": str(path), "episodes": episodes, **summary})
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    if as_json:
+        print(json.dumps(summary))
+        return
+    table = Table(title=f"evaluation of {path} on {episodes} held-out episodes")
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    for key, value in summary.items():
+        table.add_row(key, f"{value:.4g}" if isinstance(value, float) else str(value))
+    console.print(table)
+    console.print(f"written: {out_dir}/episodes.csv, summary.json" + (f", {fcd} FCD files" if fcd else ""))
+
+
+@app.command()
+def replay(
+    target: Annotated[Path, typer.Argument(help="An FCD file, or a run directory (with --episode).")],
+    episode: Annotated[int, typer.Option(help="Episode k of RUN/evaluation/<checkpoint>/fcd/.")] = 0,
+    checkpoint: Annotated[str, typer.Option(help="Which evaluation folder of the run.")] = "best",
+    exact: Annotated[
+        bool, typer.Option(help="Place cars with moveToXY (exact; the only way on SUMO < 1.20).")
+    ] = False,
+    gui: Annotated[bool, typer.Option(help="Open sumo-gui (--no-gui replays headless, as a check).")] = True,
+) -> None:
+    """Replay an episode's FCD output in sumo-gui."""
+    from marl_hss_sumo.sumo import replay as rp
+
+    fcd = (
+        target if target.is_file() else target / "evaluation" / checkpoint / "fcd" / f"episode-{episode}.xml"
+    )
+    scenario = load_scenario("moderate")
+    if (target / "config.json").is_file():
+        from marl_hss_sumo.scenario import Scenario
+
+        scenario = Scenario.model_validate(
+            json.loads((target / "config.json").read_text())["run"]["scenario"]
+        )
+    try:
+        install = find_sumo()
+        if exact or not install.native_fcd_replay:
+            frames = rp.replay_exact(fcd, scenario, gui=gui)
+            console.print(f"replayed {frames} frames of {fcd}", highlight=False)
+        else:
+            raise typer.Exit(rp.launch_native(fcd, scenario, gui=gui))
+    except SumoError as err:
+        raise fail(str(err)) from None
+
+
+@app.command()
+def plot(
+    runs: Annotated[
+        list[Path], typer.Argument(help="Run directories; runs with the same scenario/shield are averaged.")
+    ],
+    out: Annotated[Path, typer.Option(help="Output image (PNG or PDF).")] = Path("training.png"),
+) -> None:
+    """Plot evaluation reward and minimum time headway over training (the paper's figures), mean ± s.e. over seeds."""
+    from marl_hss_sumo.plots import plot_training
+
+    try:
+        plot_training(runs, out)
+    except (FileNotFoundError, ValueError) as err:
+        raise fail(str(err)) from None
+    console.print(f"written: {out}", highlight=False)
 
 
 if __name__ == "__main__":

@@ -438,6 +438,12 @@ class MergeEnv(ParallelEnv):
         self._crashes = sum(self._crash_counter.values())
 
 
+def env_from_config(scenario: dict[str, Any], shield: str = "hss") -> MergeEnv:
+    """Env factory for worker processes: ``functools.partial(env_from_config, scenario.to_dict(), "hss")`` pickles
+    the fully resolved scenario, so every worker builds exactly the env the run directory records."""
+    return MergeEnv(Scenario.model_validate(scenario), shield=shield)
+
+
 def make_env(
     scenario: str = "moderate", shield: str = "hss", overrides: tuple[str, ...] = (), **kwargs
 ) -> MergeEnv:

@@ -8,6 +8,7 @@ Lateral motion uses the sublane model and ``changeSublane``: the only lateral co
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import os
@@ -214,10 +215,8 @@ class Simulation:
             self.api.close()
 
     def __del__(self) -> None:
-        try:
+        with contextlib.suppress(Exception):  # at interpreter shutdown SUMO may be gone already
             self.close()
-        except Exception:  # interpreter shutdown: SUMO may be gone already
-            pass
 
     def __enter__(self) -> Simulation:
         return self
