@@ -3,7 +3,8 @@
     PYTHONPATH=. python scripts/bench_shield.py [--repeats 300] [--sizes 1 8 32]
 
 Methods, each for both barriers:
-- closed form: the exact clip, vectorised numpy (the training default);
+- closed form: the exact clip, vectorised numpy (the training default); 20 % of the vehicles change lanes,
+  "no LC": the same steps without lane changes (no lateral rule to evaluate);
 - cvxpy compiled: the DPP problem built once per N, parameters applied through cvxpy's compiled parameter
   program straight into an in-place Clarabel update (``cvxpy_mode="compiled"``);
 - cvxpy DPP solve: the same problem, ``Problem.solve`` each step (``cvxpy_mode="problem"``);
@@ -18,6 +19,7 @@ import argparse
 import statistics
 import time
 from collections.abc import Callable
+from dataclasses import replace
 
 import numpy as np
 
@@ -53,16 +55,22 @@ def scenario_states(n: int, count: int, seed: int) -> list[tuple[NeighbourState,
     return states
 
 
-def median_us(call: Callable[[NeighbourState, np.ndarray], object], states: list, repeats: int) -> float:
-    for state, v_ll in states[:5]:  # warm-up: compile, caches
-        call(state, v_ll)
-    samples = []
-    for i in range(repeats):
-        state, v_ll = states[i % len(states)]
-        start = time.perf_counter()
-        call(state, v_ll)
-        samples.append(time.perf_counter() - start)
-    return statistics.median(samples) * 1e6
+def median_us(
+    calls: dict[str, tuple[Callable[[NeighbourState, np.ndarray], object], list, int]], rounds: int = 10
+) -> dict[str, float]:
+    """Median µs per call of each method; methods take turns in ``rounds`` so background load hits all alike."""
+    samples: dict[str, list[float]] = {name: [] for name in calls}
+    for call, states, _ in calls.values():
+        for state, v_ll in states[:5]:  # warm-up: compile, caches
+            call(state, v_ll)
+    for _ in range(rounds):
+        for name, (call, states, repeats) in calls.items():
+            for i in range(max(1, repeats // rounds)):
+                state, v_ll = states[i % len(states)]
+                start = time.perf_counter()
+                call(state, v_ll)
+                samples[name].append(time.perf_counter() - start)
+    return {name: statistics.median(values) * 1e6 for name, values in samples.items()}
 
 
 def rebuild_call(params: ShieldParams) -> Callable[[NeighbourState, np.ndarray], object]:
@@ -88,7 +96,7 @@ def main() -> None:
     args = parser.parse_args()
 
     header = (
-        f"{'barrier':8} {'N':>3} {'method':18} {'µs/step':>10} {'× closed':>9} {'speed-up vs ref':>16}  "
+        f"{'barrier':8} {'N':>3} {'method':19} {'µs/step':>10} {'× closed':>9} {'speed-up vs ref':>16}  "
         "(reference: cvxopt, one QP per vehicle)"
     )
     print(header)
@@ -96,9 +104,11 @@ def main() -> None:
     for barrier in ("paper", "braking"):
         for n in args.sizes:
             states = scenario_states(n, 64, seed=n)
+            straight = [(replace(state, lane_change=None), v_ll) for state, v_ll in states]
             base = ShieldParams(barrier=barrier)
             methods: dict[str, Callable] = {
                 "closed form": HybridSafetyShield(base).certify,
+                "closed form, no LC": HybridSafetyShield(base).certify,
                 "cvxpy compiled": HybridSafetyShield(
                     ShieldParams(barrier=barrier, solver="cvxpy", cvxpy_mode="compiled")
                 ).certify,
@@ -107,14 +117,20 @@ def main() -> None:
                 ).certify,
                 "cvxpy rebuild": rebuild_call(base),
             }
-            closed = None
+            calls = {
+                name: (
+                    lambda state, v_ll, c=certify: c(state, v_ll, DT),
+                    straight if name.endswith("no LC") else states,
+                    args.repeats if name != "cvxpy rebuild" else max(20, args.repeats // 10),
+                )
+                for name, certify in methods.items()
+            }
+            timings = median_us(calls)
+            closed = timings["closed form"]
             reference_lo, reference_hi = (ms * n * 1e3 for ms in REFERENCE_MS_PER_VEHICLE)
-            for name, certify in methods.items():
-                repeats = args.repeats if name != "cvxpy rebuild" else max(20, args.repeats // 10)
-                us = median_us(lambda s, v, c=certify: c(s, v, DT), states, repeats)
-                closed = us if closed is None else closed
+            for name, us in timings.items():
                 faster = f"{reference_lo / us:.1f}-{reference_hi / us:.1f}x"
-                print(f"{barrier:8} {n:>3} {name:18} {us:>10.1f} {us / closed:>8.1f}x {faster:>16}")
+                print(f"{barrier:8} {n:>3} {name:19} {us:>10.1f} {us / closed:>8.1f}x {faster:>16}")
         print()
 
 

@@ -145,8 +145,3 @@ def rear_barrier(
         + (1.0 - eta) * (tau * v_rear + excess_now)
     )
     return h_now, h_next, decay
-
-
-def invariance_holds(h_now: FloatArray, decay: FloatArray, tolerance: float) -> np.ndarray:
-    """h(t) >= 0 and h(t+1) + (eta - 1)·h(t) >= 0 (Eq. 20); +inf (no vehicle) passes."""
-    return (h_now >= -tolerance) & (decay >= -tolerance)

@@ -15,7 +15,7 @@ import math
 
 import numpy as np
 
-from .barriers import SpeedConstraint, invariance_holds, leader_constraint, rear_barrier
+from .barriers import SpeedConstraint, leader_constraint, rear_barrier
 from .params import ShieldParams
 from .state import NeighbourState, ShieldResult
 
@@ -118,14 +118,15 @@ class HybridSafetyShield:
         tl_gap = np.where(lane_change, state.tl_gap, np.inf)
         tr_gap = np.where(lane_change, state.tr_gap, np.inf)
         target_lead = leader_constraint(params, dt, tl_gap, state.v, state.tl_v, state.cos_heading)
-        h_tl, h_tl_next = target_lead.h_now, target_lead.h_next(v_safe)
+        h_tl = target_lead.h_now
+        tl_decay = target_lead.decay(v_safe)  # h(t+1) + (eta - 1)·h(t)
+        h_tl_next = (1.0 - params.eta) * h_tl + tl_decay
         h_tr, h_tr_next, tr_decay = rear_barrier(
             params, dt, tr_gap, state.tr_v, state.v, state.cos_heading, v_safe
         )
-        tol = params.tolerance
-        allowed = invariance_holds(h_tl, target_lead.decay(v_safe), tol) & invariance_holds(
-            h_tr, tr_decay, tol
-        )
+        # Eq. 20 for both neighbours at once: h(t) >= 0 and the decay >= 0 (+inf: nobody there)
+        worst = np.minimum(np.minimum(h_tl, tl_decay), np.minimum(h_tr, tr_decay))
+        allowed = worst >= -params.tolerance
         return allowed, h_tl, h_tl_next, h_tr, h_tr_next
 
     def _solve_cvxpy(

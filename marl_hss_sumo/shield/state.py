@@ -77,6 +77,32 @@ class NeighbourState:
         return self.v.shape[0]
 
     @classmethod
+    def trusted(
+        cls,
+        v: FloatArray,
+        cos_heading: FloatArray,
+        lead_gap: FloatArray,
+        lead_v: FloatArray,
+        tl_gap: FloatArray,
+        tl_v: FloatArray,
+        tr_gap: FloatArray,
+        tr_v: FloatArray,
+        lane_change: BoolArray,
+        lc_in_progress: BoolArray,
+    ) -> NeighbourState:
+        """Build without validation, for a simulator's hot loop (validation costs ~50 µs per step).
+
+        The caller guarantees what ``__post_init__`` would check: 1-D float arrays of one length, speeds finite
+        and >= 0, cos_heading in (0, 1], gaps a number or +inf, absent vehicles' speeds 0, bool flags.
+        """
+        state = object.__new__(cls)
+        state.v, state.cos_heading = v, cos_heading
+        state.lead_gap, state.lead_v, state.tl_gap, state.tl_v = lead_gap, lead_v, tl_gap, tl_v
+        state.tr_gap, state.tr_v = tr_gap, tr_v
+        state.lane_change, state.lc_in_progress = lane_change, lc_in_progress
+        return state
+
+    @classmethod
     def empty(cls, n: int) -> NeighbourState:
         """N stopped vehicles, alone on a straight road: a template to fill in place."""
         return cls(v=np.zeros(int(n)))
