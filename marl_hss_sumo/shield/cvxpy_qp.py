@@ -4,9 +4,10 @@
     subject to  k_i·v_i + beta·max(0, v_i² - w_i²) <= K_i + eps_i      (invariance, see barriers.py)
                 v_min_i <= v_i <= v_max_i,   eps_i >= 0
 
-v_ref is the request clipped to the control limits (same minimiser; it bounds the multipliers, which is what
-makes the linear slack penalty exact, see docs/shield.md). The problem is built once per (N, barrier) with
-``cp.Parameter``s; re-solving only writes parameter values.
+v_ref is the request clipped to the control limits (moved 0.5 m/s beyond a limit it sits on): the same
+minimiser, and bounded multipliers, which is what makes the linear slack penalty exact (docs/shield.md). The
+solver sees it in the scaled variable y = v - v_min (see LongitudinalProgram). The problem is built once per
+(N, barrier) with ``cp.Parameter``s; re-solving only writes parameter values.
 
 Two ways to re-solve:
 - ``problem``: ``Problem.solve`` (cvxpy re-runs its reduction chain from the cached parameter program: ≈ 1 ms).
@@ -24,19 +25,18 @@ import numpy as np
 
 from .barriers import SpeedConstraint
 
-_ACCEPTED = frozenset({"Solved"})  # "AlmostSolved" is only 5e-5 accurate: a failure (closed form answers)
-_TOLERANCE = 1e-10  # Clarabel default 1e-8; tighter so that agreement with the closed form is 1e-6 or better
-_TOLERANCE_RELATIVE = (
-    1e-14  # in a batch, one infeasible vehicle (objective K_eps·eps) would loosen a relative gap for all
-)
+# "AlmostSolved" is only ~5e-5 accurate: treated as a failure (the closed form answers, flagged).
+_ACCEPTED = frozenset({"Solved"})
+# Clarabel's default is 1e-8; tighter so that the answer agrees with the closed form to 1e-6 or better.
+_TOLERANCE = 1e-10
+# In a batch one infeasible vehicle (objective K_eps·eps) would loosen a relative gap for every vehicle.
+_TOLERANCE_RELATIVE = 1e-14
 
 
 def _clarabel_settings(clarabel: Any) -> Any:
     settings = clarabel.DefaultSettings()
     settings.verbose = False
-    settings.presolve_enable = (
-        False  # presolve forbids in-place data updates; nothing to presolve here anyway
-    )
+    settings.presolve_enable = False  # presolve forbids in-place data updates; nothing to presolve anyway
     settings.tol_gap_abs = _TOLERANCE
     settings.tol_gap_rel = _TOLERANCE_RELATIVE
     settings.tol_feas = _TOLERANCE
@@ -207,7 +207,7 @@ class LongitudinalProgram:
         q = (compiled["q_map"] @ parameter_vector)[:-1]
         solver = compiled["solver"]
         if solver is None:
-            a_matrix = sp_csc(a_data, compiled["a_indices"], compiled["a_indptr"], compiled["shape"])
+            a_matrix = _csc_matrix(a_data, compiled["a_indices"], compiled["a_indptr"], compiled["shape"])
             solver = compiled["clarabel"].DefaultSolver(
                 compiled["P"], q, a_matrix, b, compiled["cones"], compiled["settings"]
             )
@@ -225,7 +225,7 @@ class LongitudinalProgram:
         return x[y_col : y_col + n] + v_min, x[slack_col : slack_col + n].copy()
 
 
-def sp_csc(data: np.ndarray, indices: np.ndarray, indptr: np.ndarray, shape: tuple[int, int]) -> Any:
+def _csc_matrix(data: np.ndarray, indices: np.ndarray, indptr: np.ndarray, shape: tuple[int, int]) -> Any:
     import scipy.sparse as sp
 
     return sp.csc_matrix((data, indices, indptr), shape=shape)

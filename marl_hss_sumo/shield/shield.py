@@ -65,10 +65,8 @@ class HybridSafetyShield:
             if solved is None:
                 solver_fallback = True  # Clarabel gave no answer: the exact closed form answers instead
                 v_safe = _clip_to_barrier(v_ref, v_barrier, v_min, v_max)
-            else:
-                v_safe = np.minimum(
-                    np.maximum(solved, v_min), v_max
-                )  # remove solver round-off outside limits
+            else:  # clip the solver's round-off outside the limits
+                v_safe = np.minimum(np.maximum(solved, v_min), v_max)
         else:
             v_safe = _clip_to_barrier(v_ref, v_barrier, v_min, v_max)
 
