@@ -243,7 +243,12 @@ def train(
     seed: Annotated[
         int, typer.Option(min=0, max=1999, help="Run seed: weights, sampling, training env seeds.")
     ] = 0,
-    episodes: Annotated[int, typer.Option(min=1, help="Training episodes (paper: 20,000).")] = 20_000,
+    episodes: Annotated[
+        int | None,
+        typer.Option(
+            min=1, help="Training episodes (default 20,000, the paper's; with --resume: extend to N)."
+        ),
+    ] = None,
     workers: Annotated[
         int | None, typer.Option(min=1, help="Rollout worker processes, one SUMO each (default: CPU cores).")
     ] = None,
@@ -273,11 +278,16 @@ def train(
                 )
             run = tr.read_run_config(resume).get("run", {})
             factory = _env_factory(run["scenario"], run["shield"])
-            total = int(tr.read_run_config(resume)["train"]["episodes"])
+            total = episodes or int(tr.read_run_config(resume)["train"]["episodes"])
             bar, update = _progress_printer(total)
             with bar:
                 result = tr.resume(
-                    resume, factory, workers=workers, manifest_extra=_sumo_extra(), progress=update
+                    resume,
+                    factory,
+                    workers=workers,
+                    episodes=episodes,
+                    manifest_extra=_sumo_extra(),
+                    progress=update,
                 )
         else:
             config = scenario_or_exit(scenario, overrides)
@@ -285,6 +295,7 @@ def train(
                 raise fail(f"--shield {shield!r}: use hss or none")
             run_name = name or f"{config.name}-{shield}-seed{seed}-{time.strftime('%Y%m%d-%H%M%S')}"
             run_dir = out / run_name
+            episodes = episodes or 20_000
             tcfg = tr.TrainConfig(
                 episodes=episodes, episodes_per_update=episodes_per_update, eval_every=eval_every,
                 eval_episodes=eval_episodes, seed=seed, workers=workers or _default_workers(), run_dir=str(run_dir),

@@ -131,13 +131,6 @@ class RewardConfig(_Section):
     headway_cap: float = Field(60.0, gt=0.0)
 
 
-class EvaluationConfig(_Section):
-    training_eval_seed_start: int = Field(1_000_000, ge=0)
-    training_eval_episodes: int = Field(20, ge=1, le=10_000)
-    policy_eval_seed_start: int = Field(2_000_000, ge=0)
-    policy_eval_episodes: int = Field(100, ge=1, le=100_000)
-
-
 class Scenario(_Section):
     name: str
     description: str = ""
@@ -148,7 +141,6 @@ class Scenario(_Section):
     shield: ShieldConfig = ShieldConfig()
     observation: ObservationConfig = ObservationConfig()
     reward: RewardConfig = RewardConfig()
-    evaluation: EvaluationConfig = EvaluationConfig()
 
     def to_dict(self) -> dict[str, Any]:
         return self.model_dump(mode="json")

@@ -1,0 +1,90 @@
+"""The real `marl-hss-sumo` command, as a user runs it (a subprocess of the installed console script)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+CLI = [sys.executable, "-m", "marl_hss_sumo.cli"]
+
+
+def run(*args: str, check: bool = True, timeout: int = 600) -> subprocess.CompletedProcess:
+    env = {**os.environ, "COLUMNS": "200"}
+    proc = subprocess.run(
+        [*CLI, *args], capture_output=True, text=True, timeout=timeout, env=env, check=False
+    )
+    if check and proc.returncode != 0:
+        raise AssertionError(f"{args} failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}")
+    return proc
+
+
+def test_every_command_explains_its_options():
+    for command in ("doctor", "build-net", "stress", "train", "evaluate", "replay", "plot"):
+        out = run(command, "--help").stdout
+        assert "Usage" in out and "--help" in out
+
+
+def test_bad_input_is_a_clear_message_not_a_traceback(tmp_path):
+    for args, message in (
+        (["stress", "--scenario", "heavy"], "unknown scenario 'heavy'"),
+        (["stress", "--set", "shield.barier=braking"], "unknown key 'barier'"),
+        (["stress", "--set", "shield.eta=7"], "shield.eta"),
+        (["train", "--resume", str(tmp_path)], "is not a run directory"),
+        (["evaluate", str(tmp_path)], "is not a run directory"),
+    ):
+        proc = run(*args, check=False)
+        assert proc.returncode != 0
+        assert message in proc.stderr, proc.stderr
+        assert "Traceback" not in proc.stderr
+
+
+@pytest.mark.sumo
+def test_stress_json_parses():
+    report = json.loads(run("stress", "--scenario", "light", "--episodes", "2", "--json").stdout)
+    assert report["episodes"] == 2 and report["collisions"] == 0 and report["shield"] == "hss"
+
+
+@pytest.mark.sumo
+def test_train_evaluate_resume_smoke(tmp_path: Path):
+    out = tmp_path / "runs"
+    common = ["--scenario", "light", "--workers", "2", "--out", str(out), "--name", "smoke"]
+    run(
+        "train",
+        *common,
+        "--episodes",
+        "8",
+        "--episodes-per-update",
+        "4",
+        "--eval-every",
+        "4",
+        "--eval-episodes",
+        "2",
+    )
+    run_dir = out / "smoke"
+    for item in ("config.json", "manifest.json", "metrics/episodes.csv", "metrics/evaluations.csv",
+                 "checkpoints/last.pt", "checkpoints/best.pt", "tb"):  # fmt: skip
+        assert (run_dir / item).exists(), item
+    manifest = json.loads((run_dir / "manifest.json").read_text())
+    assert manifest["extra"]["sumo_version"] and manifest["workers"] == 2
+    assert json.loads((run_dir / "config.json").read_text())["run"]["scenario"]["name"] == "light"
+    assert len(pd.read_csv(run_dir / "metrics/episodes.csv")) == 8
+
+    summary = json.loads(run("evaluate", str(run_dir), "--episodes", "3", "--fcd", "1", "--json").stdout)
+    assert summary["episodes"] == 3 and summary["crash_count"] == 0
+    assert (run_dir / "evaluation/best/fcd/episode-0.xml").stat().st_size > 1000
+    assert len(pd.read_csv(run_dir / "evaluation/best/episodes.csv")) == 3
+
+    run("train", "--resume", str(run_dir), "--episodes", "12", "--workers", "1")
+    episodes = pd.read_csv(run_dir / "metrics/episodes.csv")
+    assert list(episodes["episode"]) == list(range(12))  # continued, nothing duplicated
+
+    replay = run("replay", str(run_dir), "--exact", "--no-gui").stdout
+    assert "replayed 301 frames" in replay
+    run("plot", str(run_dir), "--out", str(tmp_path / "fig.png"))
+    assert (tmp_path / "fig.png").stat().st_size > 10_000
