@@ -108,7 +108,7 @@ class ShieldConfig(_Section):
     eta: float = Field(0.0325, gt=0.0, le=1.0)
     a_min: float = Field(-12.5, lt=0.0, ge=-50.0)
     a_max: float = Field(6.0, gt=0.0, le=50.0)
-    slack_weight: float = Field(1e6, gt=0.0, le=1e12)
+    slack_weight: float = Field(100.0, ge=10.0, le=1e12)
 
 
 class ObservationConfig(_Section):
