@@ -260,7 +260,9 @@ def train(
         int, typer.Option(min=1, help="Evaluate every N training episodes (paper: 200).")
     ] = 200,
     eval_episodes: Annotated[int, typer.Option(min=0, help="Episodes per evaluation (paper: 20).")] = 20,
-    episodes_per_update: Annotated[int, typer.Option(min=1, help="Episodes per MAPPO update.")] = 16,
+    episodes_per_update: Annotated[
+        int, typer.Option(min=1, help="Episodes per MAPPO update (20 divides the evaluation period of 200).")
+    ] = 20,
     resume: Annotated[
         Path | None,
         typer.Option(help="Continue the interrupted run in this directory (other options ignored)."),
