@@ -26,6 +26,24 @@ app = typer.Typer(
 console = Console()
 err_console = Console(stderr=True)
 
+
+def _version(value: bool) -> None:
+    if value:
+        from marl_hss_sumo import __version__
+
+        console.print(f"marl-hss-sumo {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def main(
+    version: Annotated[
+        bool, typer.Option("--version", callback=_version, is_eager=True, help="Print the version and exit.")
+    ] = False,
+) -> None:
+    """MARL-HSS on SUMO: safe multi-agent lane changing for CAVs at a highway on-ramp."""
+
+
 ScenarioOpt = Annotated[
     str, typer.Option("--scenario", "-s", help="Scenario name (light, moderate) or path to a .toml file.")
 ]
