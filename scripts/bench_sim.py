@@ -27,7 +27,9 @@ EIGHT_CARS = [Spawn(False, x, 25.0) for x in (10.0, 60.0, 110.0, 160.0)] + [
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--episodes", type=int, default=31)
     parser.add_argument("--steps", type=int, default=300)
     args = parser.parse_args()
@@ -54,9 +56,13 @@ def main() -> None:
     sim.close()
 
     def row(label: str, values: list[float]) -> str:
-        return f"{label:<11} median {statistics.median(values) * 1e6:8.1f} µs   min {min(values) * 1e6:8.1f} µs"
+        return (
+            f"{label:<11} median {statistics.median(values) * 1e6:8.1f} µs   min {min(values) * 1e6:8.1f} µs"
+        )
 
-    print(f"SUMO {version} ({sim.install.source}), backend {sim.backend_name}, 8 CAVs, {args.episodes} episodes")
+    print(
+        f"SUMO {version} ({sim.install.source}), backend {sim.backend_name}, 8 CAVs, {args.episodes} episodes"
+    )
     print(row("reset", resets))
     print(row("bare step", bare))
     print(row("sim step", full))
