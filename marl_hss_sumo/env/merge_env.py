@@ -19,7 +19,7 @@ from pettingzoo import ParallelEnv
 
 from marl_hss_sumo.env import observation as obs_mod
 from marl_hss_sumo.env import reward as reward_mod
-from marl_hss_sumo.env.topology import NONE, compute_topology
+from marl_hss_sumo.env.topology import NONE, compute_topology_small
 from marl_hss_sumo.scenario import Scenario, draw_spawns, load_scenario
 from marl_hss_sumo.shield.params import ShieldParams
 from marl_hss_sumo.shield.shield import HybridSafetyShield
@@ -32,6 +32,7 @@ ACTION_NAMES = ("lane_left", "idle", "lane_right", "faster", "slower")
 LANE_CHANGE_DONE = 0.05  # [m] within this of the target lane centre a lane change is complete
 ACCEL_BAND = (road.ACCEL_LANE_Y - road.LANE_WIDTH / 2, road.ACCEL_LANE_Y + road.LANE_WIDTH / 2)
 MIN_SPEED_FOR_HEADWAY = 0.1  # [m/s] time headway = gap / max(v, this)
+STEP_STATS = ("intervened", "infeasible", "aborted", "refused")
 
 
 class MergeEnv(ParallelEnv):
@@ -65,6 +66,11 @@ class MergeEnv(ParallelEnv):
         self._target_speeds = np.asarray(cfg.motion.target_speeds, dtype=float)
         self._seed_rng = np.random.default_rng(seed)
         self._half_width = cfg.vehicle.width / 2
+        # per-episode constants of the hot loop, as Python floats (the same values numpy would compute)
+        speeds = self._target_speeds
+        self._speed_grid = (float(speeds[0]), float((speeds[-1] - speeds[0]) / (len(speeds) - 1)))
+        self._n_actions = int(self._act_space.n)
+        self._idx_cache: tuple[list[str], np.ndarray] = ([], np.zeros(0, dtype=int))
         self._allocate()
 
     # -- PettingZoo API --------------------------------------------------------------------------------------
@@ -95,6 +101,7 @@ class MergeEnv(ParallelEnv):
         self._from_ramp[slots] = [s.on_ramp for s in spawns]
         self._target_speed[slots] = self._target_speeds[self.scenario.motion.initial_target_speed_index]
         self._remember(slots, snap)
+        self._n_cars = len(spawns)  # the most cars alive at once: cars only leave during an episode
         self._policy_steps = 0
         self.seed_used = seed
         observations = self._observations(slots)
@@ -102,51 +109,48 @@ class MergeEnv(ParallelEnv):
 
     def step(self, actions: dict[str, int]):
         cfg = self.scenario
-        acting = [a for a in self.agents]
-        slots = np.array([self._slot[a] for a in acting], dtype=int)
+        sim = self.sim
+        acting = list(self.agents)
+        slot_of = self._slot
+        slots = np.array([slot_of[a] for a in acting], dtype=int)
         self._apply_actions(acting, actions)
-        step_stats = {
-            name: np.zeros(len(self.possible_agents))
-            for name in ("intervened", "infeasible", "aborted", "refused")
-        }
-        step_min_th = np.full(len(self.possible_agents), np.inf)
+        n_possible = len(self.possible_agents)
+        step_stats = {name: [0] * n_possible for name in STEP_STATS}  # counts per slot
+        step_min_th = np.full(n_possible, np.inf)
         crashed_now: list[str] = []
         left_now: list[str] = []
         for _ in range(cfg.simulation.policy_period):
-            snap = self.sim.snapshot()
+            snap = sim.kinematics()
             if not len(snap):
                 break
-            idx = np.array([self._slot[n] for n in snap.names], dtype=int)
+            idx = self._index(snap.names)
             self._remember(idx, snap)
-            topo = self._topology_of(idx)
-            v_cmd, allowed = self._motion_and_shield(idx, topo, step_stats)
+            topo = self._topology_of(idx, snap, followers=False)  # followers: only for the reward, below
+            v_cmd, allowed = self._motion_and_shield(idx, snap, topo, step_stats)
             self._lateral(snap.names, idx, allowed, step_stats)
-            self.sim.set_speeds(snap.names, v_cmd)
-            th = np.where(
-                np.isfinite(topo.physical_gap),
-                topo.physical_gap / np.maximum(snap.speed, MIN_SPEED_FOR_HEADWAY),
-                np.inf,
-            )
+            sim.set_speeds(snap.names, v_cmd)
+            # +inf (no leader) / a positive speed stays +inf
+            th = topo.physical_gap / np.maximum(snap.speed, MIN_SPEED_FOR_HEADWAY)
             step_min_th[idx] = np.minimum(step_min_th[idx], th)
-            events = self.sim.step(snap)
+            events = sim.step(snap)
             for crash in events.crashes:
                 for name in crash.names:
-                    self._crash_kind[self._slot[name]] = crash.kind
+                    self._crash_kind[slot_of[name]] = crash.kind
                     crashed_now.append(name)
                 self._crash_counter[crash.kind] += 1
             left_now += events.left
             if crashed_now and cfg.simulation.end_on_crash:
                 break
         self._policy_steps += 1
-        final = self.sim.snapshot()
+        final = sim.kinematics()  # cached: the next step's first read costs nothing
         if len(final):
-            fidx = np.array([self._slot[n] for n in final.names], dtype=int)
+            fidx = self._index(final.names)
             self._remember(fidx, final)
-            self._remember_neighbours(fidx, self._topology_of(fidx))
+            self._remember_neighbours(fidx, final, self._topology_of(fidx, final, followers=True))
         for name in crashed_now + left_now:
-            self._alive[self._slot[name]] = False
-        crashed_mask = np.zeros(len(self.possible_agents), dtype=bool)
-        crashed_mask[[self._slot[n] for n in crashed_now]] = True
+            self._alive[slot_of[name]] = False
+        crashed_mask = np.zeros(n_possible, dtype=bool)
+        crashed_mask[[slot_of[n] for n in crashed_now]] = True
 
         terms = self._local_terms(slots, crashed_mask[slots])
         local = sum(terms.values())
@@ -158,23 +162,30 @@ class MergeEnv(ParallelEnv):
         self._accumulate(slots, step_stats, step_min_th, crashed_now)
 
         obs, rewards, terminations, truncations, infos = {}, {}, {}, {}, {}
-        for i, agent in enumerate(acting):
-            slot = slots[i]
+        done = set(crashed_now) | set(left_now)
+        crashed_set = set(crashed_now)
+        speed, min_th = self._speed.tolist(), step_min_th.tolist()
+        intervened, infeasible, aborted, refused = (step_stats[k] for k in STEP_STATS)
+        regional_l, local_l = regional.tolist(), local.tolist()
+        term_lists = [(f"reward_{k}", v.tolist()) for k, v in terms.items()]
+        for i, (agent, slot) in enumerate(zip(acting, slots.tolist(), strict=True)):
             obs[agent] = observations[i]
-            rewards[agent] = float(regional[i])
-            terminations[agent] = agent in crashed_now or agent in left_now
-            truncations[agent] = episode_over and not terminations[agent]
-            infos[agent] = {
-                "speed": float(self._speed[slot]),
-                "time_headway": float(step_min_th[slot]),
-                "intervened": int(step_stats["intervened"][slot]),
-                "infeasible": int(step_stats["infeasible"][slot]),
-                "lane_change_aborted": int(step_stats["aborted"][slot]),
-                "lane_change_refused": int(step_stats["refused"][slot]),
-                "crash": self._crash_kind[slot] if agent in crashed_now else None,
-                "local_reward": float(local[i]),
-                **{f"reward_{k}": float(v[i]) for k, v in terms.items()},
+            rewards[agent] = regional_l[i]
+            terminations[agent] = terminated = agent in done
+            truncations[agent] = episode_over and not terminated
+            info = {
+                "speed": speed[slot],
+                "time_headway": min_th[slot],
+                "intervened": int(intervened[slot]),
+                "infeasible": int(infeasible[slot]),
+                "lane_change_aborted": int(aborted[slot]),
+                "lane_change_refused": int(refused[slot]),
+                "crash": self._crash_kind[slot] if agent in crashed_set else None,
+                "local_reward": local_l[i],
             }
+            for key, values in term_lists:
+                info[key] = values[i]
+            infos[agent] = info
         self.agents = [a for a in acting if not (terminations[a] or truncations[a])]
         return obs, rewards, terminations, truncations, infos
 
@@ -228,7 +239,7 @@ class MergeEnv(ParallelEnv):
             n, np.nan
         )  # lane centre SUMO steers to once started (target, or origin on abort)
         self._origin_y = np.full(n, np.nan)
-        self._x, self._y, self._speed, self._vlat = np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n)
+        self._x, self._y, self._speed = np.zeros(n), np.zeros(n), np.zeros(n)
         self._heading, self._lane, self._length = np.zeros(n), np.zeros(n, dtype=int), np.zeros(n)
         self._headway_gap = np.full(n, np.inf)
         self._neighbours = np.full((n, 4), NONE)
@@ -241,19 +252,24 @@ class MergeEnv(ParallelEnv):
         self._vehicle_steps = 0
         self._n_cars = 0
 
+    def _index(self, names: list[str]) -> np.ndarray:
+        """Slots of ``names`` (cached while the cars stay the same: do not modify the array)."""
+        cached_names, cached = self._idx_cache
+        if names != cached_names:
+            cached = np.array([self._slot[n] for n in names], dtype=int)
+            self._idx_cache = (list(names), cached)
+        return cached
+
     def _remember(self, idx: np.ndarray, snap) -> None:
-        self._x[idx], self._y[idx], self._speed[idx], self._vlat[idx] = (
-            snap.x,
-            snap.y,
-            snap.speed,
-            snap.lateral_speed,
-        )
+        self._x[idx], self._y[idx], self._speed[idx] = snap.x, snap.y, snap.speed
         self._heading[idx], self._lane[idx], self._length[idx] = snap.heading, snap.lane, snap.length
         self._merged[idx] |= snap.lane == MAIN
-        self._n_cars = max(self._n_cars, int(self._alive.sum()))
-        settled = np.abs(snap.y - self._goal_y[idx]) < LANE_CHANGE_DONE  # False where nan
+        goal = self._goal_y[idx]
+        if not (goal == goal).any():  # nobody moving sideways (all nan): nothing can settle
+            return
+        settled = np.abs(snap.y - goal) < LANE_CHANGE_DONE  # False where nan
         # past the end of the acceleration lane only the main lane is left to steer to
-        no_way_back = (snap.x > road.MERGE_END_X) & (self._goal_y[idx] == road.ACCEL_LANE_Y)
+        no_way_back = (snap.x > road.MERGE_END_X) & (goal == road.ACCEL_LANE_Y)
         self._goal_y[idx[no_way_back]] = road.MAIN_LANE_Y
         self._goal_y[idx[settled]] = np.nan
         self._target_y[idx[settled]] = np.nan
@@ -261,55 +277,68 @@ class MergeEnv(ParallelEnv):
     def _x_centre(self) -> np.ndarray:
         return self._x - 0.5 * self._length * np.cos(self._heading)
 
-    def _topology_of(self, idx: np.ndarray):
-        goal, target = self._goal_y[idx], self._target_y[idx]
+    def _topology_of(self, idx: np.ndarray, snap, followers: bool = True):
+        goal, target, y = self._goal_y[idx], self._target_y[idx], snap.y
         # the dead end matters to cars whose centre may still be on the acceleration lane when they reach it:
         # on it (or on the ramp), steering back to it, or changing lanes but still able to abort
-        committed = goal == goal  # started (x == x is False only where x is nan)
-        committed[committed] = self._committed(idx[committed])
-        sees_wall = (
-            (self._y[idx] < ACCEL_BAND[1]) | (goal == road.ACCEL_LANE_Y) | ((target == target) & ~committed)
-        )
-        topo = compute_topology(
-            self._x[idx], self._y[idx], self._length[idx], self._half_width, goal == goal, self._origin_y[idx], goal,
-            target == target, target, sees_wall, road.MERGE_END_X,
+        moving = goal == goal  # started (x == x is False only where x is nan)
+        changing = target == target
+        sees_wall = (y < ACCEL_BAND[1]) | (goal == road.ACCEL_LANE_Y)
+        if changing.any():
+            committed = moving.copy()
+            if committed.any():
+                committed[committed] = self._committed(idx[committed])
+            sees_wall |= changing & ~committed
+        topo = compute_topology_small(
+            snap.x, y, snap.length, self._half_width, moving, self._origin_y[idx], goal, changing, target,
+            sees_wall, road.MERGE_END_X, followers,
         )  # fmt: skip
         self._headway_gap[idx] = topo.physical_gap
         return topo
 
-    def _remember_neighbours(self, idx: np.ndarray, topo) -> None:
+    def _remember_neighbours(self, idx: np.ndarray, snap, topo) -> None:
         """Neighbours for the regional reward: own-path leader and follower, and the nearest vehicles ahead and
         behind in the other lane family (main road vs ramp / acceleration lane), within perception range."""
-        family_main = self._y[idx] > road.ACCEL_LANE_Y + road.LANE_WIDTH / 2
-        dx = self._x[idx][None, :] - self._x[idx][:, None]
-        other = (family_main[:, None] != family_main[None, :]) & (
-            np.abs(dx) <= self.scenario.observation.perception_range
-        )
-        rows = np.arange(len(idx))
-        columns = [topo.leader, topo.follower]
-        for masked in (np.where(other & (dx > 0), dx, np.inf), np.where(other & (dx <= 0), -dx, np.inf)):
-            j = masked.argmin(axis=1)
-            columns.append(np.where(masked[rows, j] < np.inf, j, NONE))
-        local = np.column_stack(columns)
-        self._neighbours[idx] = np.where(local >= 0, idx[np.maximum(local, 0)], NONE)
+        threshold = road.ACCEL_LANE_Y + road.LANE_WIDTH / 2
+        family_main = [y > threshold for y in snap.y.tolist()]
+        xs = snap.x.tolist()
+        reach = self.scenario.observation.perception_range
+        slots, inf = idx.tolist(), math.inf
+        leaders, followers = topo.leader.tolist(), topo.follower.tolist()
+        rows = []
+        for i, xi in enumerate(xs):
+            family = family_main[i]
+            ahead = behind = NONE
+            ahead_dx = behind_dx = inf
+            for j, xj in enumerate(xs):
+                if family_main[j] != family:
+                    dx = xj - xi
+                    if abs(dx) <= reach:
+                        if dx > 0:
+                            if dx < ahead_dx:
+                                ahead_dx, ahead = dx, j
+                        elif -dx < behind_dx:
+                            behind_dx, behind = -dx, j
+            rows.append([slots[k] if k >= 0 else NONE for k in (leaders[i], followers[i], ahead, behind)])
+        self._neighbours[idx] = rows
 
     def _apply_actions(self, acting: list[str], actions: dict[str, int]) -> None:
+        lowest, spacing = self._speed_grid
+        speeds = self._target_speeds
+        last = len(speeds) - 1
         for agent in acting:
             if agent not in actions:
                 continue  # no action: keep the targets (as IDLE)
             action = int(actions[agent])
-            if not self._act_space.contains(action):
+            if not 0 <= action < self._n_actions:
                 raise ValueError(
                     f"action {actions[agent]!r} of {agent} is not in Discrete(5) ({ACTION_NAMES})"
                 )
             slot = self._slot[agent]
             if action in (FASTER, SLOWER):
-                speeds = self._target_speeds
-                step = (speeds[-1] - speeds[0]) / (len(speeds) - 1)
-                index = int(np.round((self._speed[slot] - speeds[0]) / step)) + (
-                    1 if action == FASTER else -1
-                )
-                self._target_speed[slot] = speeds[int(np.clip(index, 0, len(speeds) - 1))]
+                # the nearest grid speed to the current speed (ties to even, as np.round), one up or down
+                index = round((float(self._speed[slot]) - lowest) / spacing) + (1 if action == FASTER else -1)
+                self._target_speed[slot] = speeds[min(max(index, 0), last)]
             elif action == LANE_LEFT and self._merge_possible(slot):
                 self._origin_y[slot] = road.ACCEL_LANE_Y
                 self._target_y[slot] = road.MAIN_LANE_Y  # starts once the lateral rule allows it
@@ -322,75 +351,91 @@ class MergeEnv(ParallelEnv):
     def _merge_possible(self, slot: int) -> bool:
         return bool(
             self._lane[slot] == ACCEL
-            and np.isnan(self._goal_y[slot])
-            and np.isnan(self._target_y[slot])
+            and math.isnan(self._goal_y[slot])
+            and math.isnan(self._target_y[slot])
             and self._x[slot] < road.MERGE_END_X
         )
 
-    def _motion_and_shield(self, idx: np.ndarray, topo, stats) -> tuple[np.ndarray, np.ndarray]:
+    def _motion_and_shield(self, idx: np.ndarray, snap, topo, stats) -> tuple[np.ndarray, np.ndarray]:
         sh = self.scenario.shield
-        v = self._speed[idx]
-        a_ll = np.clip(self.scenario.motion.speed_gain * (self._target_speed[idx] - v), sh.a_min, sh.a_max)
+        v = snap.speed
+        # np.clip without its overhead (the same for these non-zero bounds)
+        a_ll = np.minimum(
+            np.maximum(self.scenario.motion.speed_gain * (self._target_speed[idx] - v), sh.a_min), sh.a_max
+        )
         v_ll = np.maximum(0.0, v + a_ll * self.dt)
-        changing = ~np.isnan(self._target_y[idx])
+        target = self._target_y[idx]
+        changing = target == target  # not nan
         self._vehicle_steps += len(idx)
         if self.shield is None:
             return v_ll, np.ones(len(idx), dtype=bool)
         n = len(idx)
-
-        def speed_of(leader: np.ndarray) -> np.ndarray:
-            return np.where(leader >= 0, v[np.maximum(leader, 0)], 0.0)
-
         # A car can have several obstacles ahead: its leader, the dead end, and (moving sideways) the leaders
         # in the lane it left and the lane it steers to. Each extra one enters as an extra row with the same
         # ego, and the row-wise minimum of the safe speeds satisfies every constraint (exact for this
         # one-variable QP: each feasible set is an interval below a bound). The lateral rule uses primary rows.
-        rows = [(np.arange(n), topo.leader_gap, speed_of(topo.leader))]
-        for extra, gap in (
-            (topo.origin_leader, topo.origin_leader_gap),
-            (topo.goal_leader, topo.goal_leader_gap),
-        ):
-            which = np.flatnonzero((extra >= 0) & (extra != topo.leader))
-            rows.append((which, gap[which], speed_of(extra)[which]))
-        walls = np.flatnonzero(np.isfinite(topo.wall_gap))
-        rows.append((walls, topo.wall_gap[walls], np.zeros(len(walls))))
-        owner = np.concatenate([r[0] for r in rows])
-        state = NeighbourState(
-            v=v[owner],
-            # SUMO advances a car along its lane by v·dt whatever its lateral motion, so only the lane's own
-            # direction (the converging ramp) shortens its progress along x
-            cos_heading=np.where(self._lane[idx] == RAMP, np.cos(self._heading[idx]), 1.0)[owner],
-            lead_gap=np.concatenate([r[1] for r in rows]),
-            lead_v=np.concatenate([r[2] for r in rows]),
-            tl_gap=topo.target_lead_gap[owner],
-            tl_v=speed_of(topo.target_lead)[owner],
-            tr_gap=topo.target_rear_gap[owner],
-            tr_v=speed_of(topo.target_rear)[owner],
-            lane_change=np.concatenate([changing, np.zeros(len(owner) - n, dtype=bool)]),
-        )
-        full = self.shield.certify(state, v_ll[owner], self.dt)
-        v_safe, intervened, infeasible = (
-            full.v_safe[:n].copy(),
-            full.intervened[:n].copy(),
-            full.infeasible[:n].copy(),
-        )
-        if len(owner) > n:
-            extra = owner[n:]
-            np.minimum.at(v_safe, extra, full.v_safe[n:])
-            np.logical_or.at(intervened, extra, full.intervened[n:])
-            np.logical_or.at(infeasible, extra, full.infeasible[n:])
-        stats["intervened"][idx] += intervened
-        stats["infeasible"][idx] += infeasible
-        return v_safe, np.asarray(full.lc_allowed[:n], dtype=bool)
+        speeds, leader = v.tolist(), topo.leader.tolist()
+        owner, gaps = list(range(n)), topo.leader_gap.tolist()
+        lead_v = [speeds[j] if j >= 0 else 0.0 for j in leader]  # an absent vehicle's speed is 0
+        if topo.any_moving:
+            for extra, extra_gap in (
+                (topo.origin_leader, topo.origin_leader_gap),
+                (topo.goal_leader, topo.goal_leader_gap),
+            ):
+                for i, (j, gap) in enumerate(zip(extra.tolist(), extra_gap.tolist(), strict=True)):
+                    if j >= 0 and j != leader[i]:
+                        owner.append(i), gaps.append(gap), lead_v.append(speeds[j])
+        for i, gap in enumerate(topo.wall_gap.tolist()):
+            if gap < math.inf:
+                owner.append(i), gaps.append(gap), lead_v.append(0.0)
+        if changing.any():
+            tl_v = [speeds[j] if j >= 0 else 0.0 for j in topo.target_lead.tolist()]
+            tr_v = [speeds[j] if j >= 0 else 0.0 for j in topo.target_rear.tolist()]
+        else:  # nobody changing lanes: no target-lane neighbours were searched
+            tl_v = tr_v = [0.0] * n
+        # SUMO advances a car along its lane by v·dt whatever its lateral motion, so only the lane's own
+        # direction (the converging ramp) shortens its progress along x
+        cos_heading = np.where(snap.lane == RAMP, np.cos(snap.heading), 1.0)
+        per_car = np.array([v, cos_heading, topo.target_lead_gap, tl_v, topo.target_rear_gap, tr_v, v_ll])
+        rows = len(owner)
+        if rows > n:
+            per_car = per_car[:, owner]
+        lane_change = np.zeros(rows, dtype=bool)
+        lane_change[:n] = changing
+        lead = np.array([gaps, lead_v])
+        state = NeighbourState.trusted(
+            per_car[0], per_car[1], lead[0], lead[1], per_car[2], per_car[3], per_car[4], per_car[5],
+            lane_change, np.zeros(rows, dtype=bool),
+        )  # fmt: skip
+        v_safe, intervened, infeasible, allowed = self.shield.certify_speeds(state, per_car[6], self.dt)
+        v_safe, intervened, infeasible = v_safe.tolist(), intervened.tolist(), infeasible.tolist()
+        for r in range(n, rows):  # the row-wise minimum over each car's rows, flags or-ed
+            i = owner[r]
+            if v_safe[r] < v_safe[i]:
+                v_safe[i] = v_safe[r]
+            intervened[i] = intervened[i] or intervened[r]
+            infeasible[i] = infeasible[i] or infeasible[r]
+        slots = idx.tolist()
+        stats_intervened, stats_infeasible = stats["intervened"], stats["infeasible"]
+        for i in range(n):
+            if intervened[i]:
+                stats_intervened[slots[i]] += 1
+            if infeasible[i]:
+                stats_infeasible[slots[i]] += 1
+        return v_safe[:n], allowed[:n]
 
     def _lateral(self, names: list[str], idx: np.ndarray, allowed: np.ndarray, stats) -> None:
         """Start, continue, refuse or abort lane changes as the lateral rule says."""
-        for i, slot in enumerate(idx):
+        targets = self._target_y[idx]
+        requested = np.flatnonzero(targets == targets)  # not nan
+        if not len(requested):
+            return
+        slots = idx.tolist()
+        for i in requested.tolist():
+            slot = slots[i]
             target = self._target_y[slot]
-            if np.isnan(target):
-                continue
-            started = not np.isnan(self._goal_y[slot])
-            if allowed[i] or (started and self._committed(np.array([slot]))[0]):
+            started = not math.isnan(self._goal_y[slot])
+            if allowed[i] or (started and self._committed_one(slot)):
                 self._goal_y[slot] = target
                 self.sim.move_lateral(names[i], target - self._y[slot])
             elif started:  # the rule failed midway: back to the origin lane's centre
@@ -401,6 +446,11 @@ class MergeEnv(ParallelEnv):
             else:  # refused before it started: nothing moved
                 self._target_y[slot] = np.nan
                 stats["refused"][slot] += 1
+
+    def _committed_one(self, slot: int) -> bool:
+        """:meth:`_committed` of one car, on scalars (the same float operations)."""
+        y = self._y[slot]
+        return bool(abs(y - self._target_y[slot]) < abs(y - self._origin_y[slot]))
 
     def _committed(self, slots: np.ndarray) -> np.ndarray:
         """Lane changes that can no longer be aborted: the car's centre has crossed the lane border (SUMO has
@@ -431,10 +481,10 @@ class MergeEnv(ParallelEnv):
         alive_before = slots
         self._speed_sum += float(self._speed[alive_before].mean()) if len(alive_before) else 0.0
         self._min_th = min(self._min_th, float(step_min_th.min()) if len(step_min_th) else math.inf)
-        self._interventions += int(stats["intervened"].sum())
-        self._infeasible += int(stats["infeasible"].sum())
-        self._aborts += int(stats["aborted"].sum())
-        self._refusals += int(stats["refused"].sum())
+        self._interventions += sum(stats["intervened"])
+        self._infeasible += sum(stats["infeasible"])
+        self._aborts += sum(stats["aborted"])
+        self._refusals += sum(stats["refused"])
         self._crashes = sum(self._crash_counter.values())
 
 

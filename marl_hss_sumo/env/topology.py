@@ -10,6 +10,7 @@ x is the front bumper (SUMO's position); gaps are bumper to bumper.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,6 +38,7 @@ class Topology:
     origin_leader_gap: np.ndarray
     goal_leader: np.ndarray
     goal_leader_gap: np.ndarray
+    any_moving: bool
 
 
 def _overlaps(lo_a: np.ndarray, hi_a: np.ndarray, lo_b: np.ndarray, hi_b: np.ndarray) -> np.ndarray:
@@ -123,4 +125,113 @@ def compute_topology(
     return Topology(
         leader, leader_gap, wall_gap, target_lead, target_lead_gap, target_rear, target_rear_gap, follower,
         physical_leader, physical_gap, origin_leader, origin_leader_gap, goal_leader, goal_leader_gap,
+        bool(moving.any()),
+    )  # fmt: skip
+
+
+def compute_topology_small(
+    x: np.ndarray,
+    y: np.ndarray,
+    length: np.ndarray,
+    half_width: float,
+    moving: np.ndarray,
+    lane_a_y: np.ndarray,
+    lane_b_y: np.ndarray,
+    changing: np.ndarray,
+    target_y: np.ndarray,
+    sees_wall: np.ndarray,
+    wall_x: float,
+    followers: bool = True,
+) -> Topology:
+    """:func:`compute_topology` as plain Python loops over the pairs: the same result, bit for bit (the same
+    float operations, ties to the lowest index as ``argmin``), several times faster for the few cars of this
+    road (numpy's fixed cost per call dominates 8×8 matrices). ``followers=False`` skips ``follower`` (None).
+
+    The lane arrays must be finite where ``moving`` (``target_y`` where ``changing``), as the env keeps them.
+    """
+    xs, ys, neg = x.tolist(), y.tolist(), (-length).tolist()
+    rear = (x - length).tolist()
+    mv, ch = moving.tolist(), changing.tolist()
+    n, hw, m, inf = len(xs), half_width, LATERAL_MARGIN, math.inf
+    blo = [v - hw for v in ys]
+    bhi = [v + hw for v in ys]
+    any_moving, any_changing = True in mv, True in ch
+    olo, ohi = blo, bhi
+    if any_moving:
+        la, lb = lane_a_y.tolist(), lane_b_y.tolist()
+        olo, ohi = list(blo), list(bhi)
+        for i in range(n):
+            if mv[i]:
+                olo[i] = min(blo[i], min(la[i], lb[i]) - hw)
+                ohi[i] = max(bhi[i], max(la[i], lb[i]) + hw)
+    ohm = [v + m for v in ohi]  # occupancy top + margin
+    bhm = [v + m for v in bhi]  # body top + margin
+    others = range(n)
+    leader, leader_gap = [NONE] * n, [inf] * n
+    follower, follower_gap = [NONE] * n, [inf] * n
+    physical, physical_gap = leader, leader_gap
+    if any_moving:
+        physical, physical_gap = [NONE] * n, [inf] * n
+    for i in range(n):
+        xi, ri, bloi, bhmi, ohmi, oloi = xs[i], rear[i], blo[i], bhm[i], ohm[i], olo[i]
+        lg = fg = pg = inf
+        li = fi = pi = NONE
+        for j in others:
+            if j == i:
+                continue
+            g = rear[j] - xi
+            if g > neg[j]:  # j ahead of i
+                if g < lg and bloi < ohm[j] and olo[j] < bhmi:  # j occupies a lane i's body is in
+                    lg, li = g, j
+                if any_moving and g < pg and bloi < bhm[j] and blo[j] < bhmi:  # bodies overlap
+                    pg, pi = g, j
+            elif followers:
+                b = ri - xs[j]
+                if b < fg and blo[j] < ohmi and oloi < bhm[j]:  # i occupies a lane j's body is in
+                    fg, fi = b, j
+        leader[i], leader_gap[i] = li, lg
+        follower[i], follower_gap[i] = fi, fg
+        if any_moving:
+            physical[i], physical_gap[i] = pi, pg
+
+    def nearest_ahead(i: int, lo: float, hi_m: float) -> tuple[int, float]:
+        xi, best, arg = xs[i], inf, NONE
+        for j in others:
+            if j != i:
+                g = rear[j] - xi
+                if g > neg[j] and g < best and lo < ohm[j] and olo[j] < hi_m:
+                    best, arg = g, j
+        return arg, best
+
+    origin, origin_gap, goal, goal_gap = [NONE] * n, [inf] * n, [NONE] * n, [inf] * n
+    if any_moving:
+        for i in range(n):
+            if mv[i]:
+                origin[i], origin_gap[i] = nearest_ahead(i, la[i] - hw, (la[i] + hw) + m)
+                goal[i], goal_gap[i] = nearest_ahead(i, lb[i] - hw, (lb[i] + hw) + m)
+    target_lead, target_lead_gap, target_rear, target_rear_gap = [NONE] * n, [inf] * n, [NONE] * n, [inf] * n
+    if any_changing:
+        ty = target_y.tolist()
+        for i in range(n):
+            if ch[i]:
+                lo, hi_m = ty[i] - hw, (ty[i] + hw) + m
+                target_lead[i], target_lead_gap[i] = nearest_ahead(i, lo, hi_m)
+                xi, ri, best, arg = xs[i], rear[i], inf, NONE
+                for j in others:
+                    if j != i and not rear[j] - xi > neg[j]:  # j behind i
+                        b = ri - xs[j]
+                        if b < best and lo < ohm[j] and olo[j] < hi_m:
+                            best, arg = b, j
+                target_rear[i], target_rear_gap[i] = arg, best
+    walls = sees_wall.tolist()
+    wall_gap = [wall_x - xs[i] if walls[i] and xs[i] <= wall_x else inf for i in range(n)]
+    index = np.array(
+        [leader, target_lead, target_rear, physical, origin, goal, follower if followers else leader]
+    )
+    gap = np.array(
+        [leader_gap, wall_gap, target_lead_gap, target_rear_gap, physical_gap, origin_gap, goal_gap]
+    )
+    return Topology(
+        index[0], gap[0], gap[1], index[1], gap[2], index[2], gap[3], index[6] if followers else None,
+        index[3], gap[4], index[4], gap[5], index[5], gap[6], any_moving,
     )  # fmt: skip

@@ -42,8 +42,7 @@ class HybridSafetyShield:
         neighbours), so the order of the arrays is kept and nothing couples the entries.
         """
         params = self.params
-        if not (isinstance(dt, int | float) and math.isfinite(dt) and 0.0 < dt <= 1.0):
-            raise ValueError(f"certify: dt must be a step length in (0, 1] s, got {dt!r}")
+        _check_dt(dt)
         v = state.v
         v_request = np.asarray(v_ll, dtype=float)
         if v_request.shape != v.shape:
@@ -51,25 +50,9 @@ class HybridSafetyShield:
         if not np.isfinite(v_request).all():
             raise ValueError("certify: v_ll must be finite")
         tolerance = params.tolerance
-
-        # Control limits; speeds never go negative (no reversing), so braking stops at a standstill.
-        v_min = np.maximum(v + params.a_min * dt, 0.0)
-        v_max = v + params.a_max * dt
-        v_ref = np.minimum(np.maximum(v_request, v_min), v_max)
-
-        lead = leader_constraint(params, dt, state.lead_gap, v, state.lead_v, state.cos_heading)
-        v_barrier = lead.max_speed()
-        solver_fallback = False
-        if params.solver == "cvxpy" and v.shape[0] > 0:
-            solved = self._solve_cvxpy(lead, v_ref, v_min, v_max, dt)
-            if solved is None:
-                solver_fallback = True  # Clarabel gave no answer: the exact closed form answers instead
-                v_safe = _clip_to_barrier(v_ref, v_barrier, v_min, v_max)
-            else:  # clip the solver's round-off outside the limits
-                v_safe = np.minimum(np.maximum(solved, v_min), v_max)
-        else:
-            v_safe = _clip_to_barrier(v_ref, v_barrier, v_min, v_max)
-
+        v_min, v_max, v_ref, lead, v_barrier, v_safe, solver_fallback = self._longitudinal(
+            state, v_request, dt
+        )
         infeasible = v_barrier < v_min - tolerance
         lhs = lead.lhs(v_safe)
         slack = np.maximum(lhs - lead.bound, 0.0)  # barrier shortfall (1 - eta)·h(t) - h(t+1) [m]
@@ -105,7 +88,49 @@ class HybridSafetyShield:
             solver_fallback=solver_fallback,
         )
 
+    def certify_speeds(
+        self, state: NeighbourState, v_ll: np.ndarray, dt: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``(v_safe, intervened, infeasible, lc_allowed)`` of :meth:`certify`, the same values, without the
+        rest of the telemetry: for a simulator's hot loop (≈ half the cost for a few vehicles).
+
+        Like :meth:`NeighbourState.trusted`, the caller guarantees ``v_ll`` is finite and shaped like
+        ``state.v``. ``lc_allowed`` may be a shared read-only array.
+        """
+        _check_dt(dt)
+        v_request = np.asarray(v_ll, dtype=float)
+        v_min, _, v_ref, _, v_barrier, v_safe, _ = self._longitudinal(state, v_request, dt)
+        tolerance = self.params.tolerance
+        if state.lane_change.any():
+            lc_allowed = self._lateral(state, v_safe, dt)[0]
+        else:
+            lc_allowed = _constants(v_safe.shape[0])[0]
+        return v_safe, (v_ref - v_safe) > tolerance, v_barrier < v_min - tolerance, lc_allowed
+
     # -- parts -----------------------------------------------------------------------------------------------
+    def _longitudinal(self, state: NeighbourState, v_request: np.ndarray, dt: float):
+        """Control limits, the leader's constraint and the certified speed (shared by both faces)."""
+        params = self.params
+        v = state.v
+        # Control limits; speeds never go negative (no reversing), so braking stops at a standstill.
+        v_min = np.maximum(v + params.a_min * dt, 0.0)
+        v_max = v + params.a_max * dt
+        v_ref = np.minimum(np.maximum(v_request, v_min), v_max)
+
+        lead = leader_constraint(params, dt, state.lead_gap, v, state.lead_v, state.cos_heading)
+        v_barrier = lead.max_speed()
+        solver_fallback = False
+        if params.solver == "cvxpy" and v.shape[0] > 0:
+            solved = self._solve_cvxpy(lead, v_ref, v_min, v_max, dt)
+            if solved is None:
+                solver_fallback = True  # Clarabel gave no answer: the exact closed form answers instead
+                v_safe = _clip_to_barrier(v_ref, v_barrier, v_min, v_max)
+            else:  # clip the solver's round-off outside the limits
+                v_safe = np.minimum(np.maximum(solved, v_min), v_max)
+        else:
+            v_safe = _clip_to_barrier(v_ref, v_barrier, v_min, v_max)
+        return v_min, v_max, v_ref, lead, v_barrier, v_safe, solver_fallback
+
     def _lateral(
         self, state: NeighbourState, v_safe: np.ndarray, dt: float
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -152,6 +177,11 @@ def _constants(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     for array in arrays:
         array.flags.writeable = False
     return arrays
+
+
+def _check_dt(dt: float) -> None:
+    if not (isinstance(dt, int | float) and math.isfinite(dt) and 0.0 < dt <= 1.0):
+        raise ValueError(f"certify: dt must be a step length in (0, 1] s, got {dt!r}")
 
 
 def _clip_to_barrier(

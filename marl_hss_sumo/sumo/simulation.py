@@ -74,6 +74,27 @@ class Snapshot:
         )  # fmt: skip
 
 
+@dataclass(slots=True)
+class Kinematics:
+    """The part of a :class:`Snapshot` a controller's loop needs, from 4 libsumo getters per car instead of 8
+    (the same values as the snapshot's fields of the same names). ``Simulation.kinematics()``."""
+
+    time: float
+    names: list[str]
+    x: np.ndarray
+    y: np.ndarray
+    lane: np.ndarray
+    speed: np.ndarray
+    heading: np.ndarray
+    length: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def index(self) -> dict[str, int]:
+        return {name: i for i, name in enumerate(self.names)}
+
+
 @dataclass(frozen=True)
 class Crash:
     names: tuple[str, ...]
@@ -166,6 +187,11 @@ class Simulation:
         self._episode = 0
         self._sumo_id: dict[str, str] = {}  # caller's name -> SUMO vehicle id of this episode
         self._name: dict[str, str] = {}
+        self._roster: tuple[list[str], list[str]] | None = (
+            None  # (names, SUMO ids) while the cars do not change
+        )
+        self._generation = 0  # counts every change made through this object (see kinematics())
+        self._kinematics: tuple[int, float, Kinematics] | None = None
         self.dt = float("nan")
 
     # ----------------------------------------------------------------------------------------------------------
@@ -208,6 +234,21 @@ class Simulation:
         self.dt = float(self.api.simulation.getDeltaT())
         self._sumo_id.clear()
         self._name.clear()
+        self._changed()
+
+    def _changed(self, roster: bool = True) -> None:
+        """Something changed through this object: no cached kinematics; ``roster``: the set of cars too."""
+        self._generation += 1
+        self._kinematics = None
+        if roster:
+            self._roster = None
+
+    def _ids(self) -> tuple[list[str], list[str]]:
+        """(names, SUMO ids) of the present cars, rebuilt only when cars are added or removed."""
+        roster = self._roster
+        if roster is None:
+            roster = self._roster = (list(self._sumo_id), list(self._sumo_id.values()))
+        return roster
 
     def close(self) -> None:
         if self._running:
@@ -235,6 +276,7 @@ class Simulation:
                     self.api.vehicle.remove(sumo_id)
             self._sumo_id.clear()
             self._name.clear()
+            self._changed()
         self._episode += 1
         for name, spawn in cars:
             self._add(name, spawn)
@@ -246,6 +288,7 @@ class Simulation:
             raise SumoError(f"SUMO could not insert {pending}: cars overlap at their spawn positions")
         for name, spawn in cars:
             self.api.vehicle.setPreviousSpeed(self._sumo_id[name], spawn.speed)
+        self._changed()
         return self.snapshot()
 
     def _add(self, name: str, spawn: Spawn) -> None:
@@ -263,6 +306,7 @@ class Simulation:
         api.vehicle.setSpeed(sumo_id, spawn.speed)
         self._sumo_id[name] = sumo_id
         self._name[sumo_id] = name
+        self._changed()
 
     def _place(self, on_ramp: bool, front_x: float) -> tuple[str, int, float]:
         """(route, lane index, lane position) of a car whose front bumper is at ``front_x``."""
@@ -292,13 +336,13 @@ class Simulation:
 
     def snapshot(self) -> Snapshot:
         vehicle = self.api.vehicle
-        names = list(self._sumo_id)
+        names, ids = self._ids()
+        names = list(names)
         n = len(names)
         cols = np.empty((8, n))
         lane = np.empty(n, dtype=np.int8)
         lane_ids = []
-        for i, name in enumerate(names):
-            vid = self._sumo_id[name]
+        for i, vid in enumerate(ids):
             x, y = vehicle.getPosition(vid)
             lane_id = vehicle.getLaneID(vid)
             lane_ids.append(lane_id)
@@ -309,7 +353,7 @@ class Simulation:
             )  # fmt: skip
         heading = np.radians(90.0 - cols[6])  # SUMO angles are compass degrees: 90 = east = +x
         length = np.full(n, self.scenario.vehicle.length)
-        return Snapshot(
+        snap = Snapshot(
             self.time,
             names,
             cols[0],
@@ -323,19 +367,66 @@ class Simulation:
             length,
             lane_ids,
         )
+        self._kinematics = (self._generation, snap.time, snap)
+        return snap
+
+    def kinematics(self) -> Kinematics:
+        """Position, lane, speed and heading of every car: a controller's per-step read (4 getters per car).
+
+        The object is cached until anything changes through this Simulation or SUMO's clock moves, so asking
+        twice between two steps costs nothing; it is shared: do not modify its arrays. It may be the
+        :class:`Snapshot` last taken (a superset with the same values).
+        """
+        time = float(self.api.simulation.getTime())
+        cached = self._kinematics
+        if cached is not None and cached[0] == self._generation and cached[1] == time:
+            return cached[2]
+        names, ids = self._ids()
+        n = len(ids)
+        vehicle = self.api.vehicle
+        position, lane_of, speed_of, angle_of = (
+            vehicle.getPosition, vehicle.getLaneID, vehicle.getSpeed, vehicle.getAngle
+        )  # fmt: skip
+        code = self._lane_code.get
+        if n:
+            # (x, y, speed, angle) rows -> 4 contiguous columns
+            cols = np.array(list(zip(*[(*position(v), speed_of(v), angle_of(v)) for v in ids], strict=True)))
+        else:
+            cols = np.empty((4, 0))
+        lane = np.array([code(lane_of(v), MAIN) for v in ids], dtype=np.int8)
+        heading = np.radians(90.0 - cols[3])  # SUMO angles are compass degrees: 90 = east = +x
+        kin = Kinematics(
+            time,
+            list(names),
+            cols[0],
+            cols[1],
+            lane,
+            cols[2],
+            heading,
+            np.full(n, self.scenario.vehicle.length),
+        )
+        self._kinematics = (self._generation, time, kin)
+        return kin
 
     def set_speeds(self, names: list[str], speeds: np.ndarray) -> None:
         set_speed = self.api.vehicle.setSpeed
-        for name, speed in zip(names, speeds, strict=True):
-            set_speed(self._sumo_id[name], float(speed))
+        present, ids = self._ids()
+        if names != present:
+            ids = [self._sumo_id[name] for name in names]
+        values = speeds.tolist() if isinstance(speeds, np.ndarray) else [float(v) for v in speeds]
+        self._changed(roster=False)
+        for sumo_id, speed in zip(ids, values, strict=True):
+            set_speed(sumo_id, speed)
 
     def move_lateral(self, name: str, lateral_distance: float) -> None:
         """Ask SUMO to shift the car sideways by ``lateral_distance`` (m, + = left), at its lateral limits.
         Calling it again with the distance back to the origin lane aborts a manoeuvre midway."""
+        self._changed(roster=False)
         self.api.vehicle.changeSublane(self._sumo_id[name], float(lateral_distance))
 
     def remove(self, names: list[str]) -> None:
         present = set(self.api.vehicle.getIDList())
+        self._changed()
         for name in names:
             sumo_id = self._sumo_id.pop(name, None)
             if sumo_id is not None:
@@ -343,11 +434,12 @@ class Simulation:
                 if sumo_id in present:
                     self.api.vehicle.remove(sumo_id)
 
-    def step(self, before: Snapshot | None = None) -> StepEvents:
+    def step(self, before: Snapshot | Kinematics | None = None) -> StepEvents:
         """Advance SUMO one step and report crashes (contact, lane end) and cars that left the road.
         Crashed cars are removed from the simulation and from ``names``. ``before``, the snapshot taken
         before this step, tells a rear-end from a side collision (SUMO 1.15 does not)."""
         self.api.simulationStep()
+        self._changed(roster=False)
         events = StepEvents()
         time = self.time
         seen: set[str] = set()
@@ -367,10 +459,8 @@ class Simulation:
         near_wall = None
         if before is not None:  # only cars that were on the acceleration lane within a step of its end
             reach = self.scenario.vehicle.max_speed * self.dt + 1.0
-            near_wall = {
-                name for name, lane, x in zip(before.names, before.lane, before.x, strict=True)
-                if lane == ACCEL and x > road.MERGE_END_X - reach
-            }  # fmt: skip
+            close = np.flatnonzero((before.lane == ACCEL) & (before.x > road.MERGE_END_X - reach))
+            near_wall = {before.names[i] for i in close.tolist()}
         for sumo_id, name in list(self._name.items()):
             if name in seen:
                 continue
@@ -379,7 +469,8 @@ class Simulation:
             elif (near_wall is None or name in near_wall) and self._at_lane_end(sumo_id):
                 seen.add(name)
                 events.crashes.append(Crash((name,), "lane-end", time))
-        self.remove([n for n in seen] + events.left)
+        if seen or events.left:
+            self.remove([n for n in seen] + events.left)
         return events
 
     def _at_lane_end(self, sumo_id: str) -> bool:
