@@ -13,7 +13,8 @@ In one process (one libsumo simulation at a time, each closed before the next op
 
 Steps/s count SUMO steps and time only ``env.step`` (the reset is reported separately, as is the cost of a whole
 episode: reset + 100 policy steps + the random policy). Reported: the median over the rounds, and the ratio of
-time per SUMO step to (a) measured in the same run. Then one instrumented run of (c) says where the time of one
+time per SUMO step to (a) measured in the same run; "best": the fastest round of each (on a shared machine the
+least disturbed one). Then one instrumented run of (c) says where the time of one
 SUMO step goes (each part's exclusive time; the instrumentation itself adds ≈ 0.3 µs per wrapped call).
 """
 
@@ -213,6 +214,7 @@ PARTS = [
     ("compute_topology_small", "_topology_of"),
     ("_motion_and_shield", None),
     ("HybridSafetyShield.certify", "_motion_and_shield"),
+    ("HybridSafetyShield.certify_speeds", "_motion_and_shield"),
     ("_lateral", None),
     ("_remember_neighbours", None),
     ("_observations", None),
@@ -231,7 +233,8 @@ def breakdown(seeds: list[int]) -> None:
     env.sim.api = _ApiProxy(env.sim.api, timers)
     for name in ("compute_topology", "compute_topology_small"):
         timers.wrap(merge_env_module, name, name)
-    timers.wrap(env.shield, "certify", "HybridSafetyShield.certify")
+    for attr in ("certify", "certify_speeds"):
+        timers.wrap(env.shield, attr, f"HybridSafetyShield.{attr}")
     for attr in ("step", "snapshot", "kinematics", "set_speeds", "move_lateral"):
         timers.wrap(env.sim, attr, f"Simulation.{attr}")
     for label, _ in PARTS:
@@ -295,7 +298,11 @@ def main() -> None:
     steps = {v: statistics.median(r["sim_steps"] for r in results[v]) / args.episodes for v in variants}
     print(f"moderate, {CAVS} CAVs, random policy, seeds {seeds}, median of {args.repeats} rounds × "
           f"{args.episodes} episodes")  # fmt: skip
-    header = f"{'variant':<50}{'SUMO steps/s':>13}{'µs/step':>9}{'× (a)':>7}{'steps/ep':>9}{'ms/episode':>11}"
+    best = {v: min(r["step_s"] / r["sim_steps"] for r in results[v]) * 1e6 for v in variants}
+    header = (
+        f"{'variant':<50}{'SUMO steps/s':>13}{'µs/step':>9}{'× (a)':>7}{'best µs':>9}{'best ×':>8}"
+        f"{'steps/ep':>9}{'ms/episode':>11}"
+    )
     print(header)
     print("-" * len(header))
     for v in variants:
@@ -304,7 +311,8 @@ def main() -> None:
         else:
             episode = f"{statistics.median(r['episode_s'] for r in results[v]) / args.episodes * 1e3:11.1f}"
         print(
-            f"{LABELS[v]:<50}{1e6 / us[v]:13,.0f}{us[v]:9.1f}{us[v] / us['a']:7.2f}{steps[v]:9.0f}{episode}"
+            f"{LABELS[v]:<50}{1e6 / us[v]:13,.0f}{us[v]:9.1f}{us[v] / us['a']:7.2f}{best[v]:9.1f}"
+            f"{best[v] / best['a']:8.2f}{steps[v]:9.0f}{episode}"
         )
     resets = statistics.median(r["reset_s"] for r in results["c"]) / args.episodes * 1e3
     print(f"reset (c): {resets:.2f} ms per episode; ms/episode = reset + env.step + the random policy")

@@ -152,10 +152,11 @@ class MergeEnv(ParallelEnv):
         crashed_mask = np.zeros(n_possible, dtype=bool)
         crashed_mask[[slot_of[n] for n in crashed_now]] = True
 
-        terms = self._local_terms(slots, crashed_mask[slots])
+        centre = self._x_centre()  # of every slot, as before (the same cosines)
+        terms = self._local_terms(slots, crashed_mask[slots], centre)
         local = sum(terms.values())
         regional = reward_mod.regional_average(local, self._regional_neighbours(slots))
-        observations = self._observations(slots)
+        observations = self._observations(slots, centre)
         episode_over = self._policy_steps >= cfg.simulation.episode_policy_steps or (
             bool(crashed_now) and cfg.simulation.end_on_crash
         )
@@ -239,8 +240,9 @@ class MergeEnv(ParallelEnv):
             n, np.nan
         )  # lane centre SUMO steers to once started (target, or origin on abort)
         self._origin_y = np.full(n, np.nan)
-        self._x, self._y, self._speed = np.zeros(n), np.zeros(n), np.zeros(n)
-        self._heading, self._lane, self._length = np.zeros(n), np.zeros(n, dtype=int), np.zeros(n)
+        self._motion = np.zeros((4, n))  # x, y, speed, heading of every slot, one row each
+        self._x, self._y, self._speed, self._heading = self._motion
+        self._lane, self._length = np.zeros(n, dtype=int), np.zeros(n)
         self._headway_gap = np.full(n, np.inf)
         self._neighbours = np.full((n, 4), NONE)
         self._crash_kind: list[str | None] = [None] * n
@@ -261,8 +263,17 @@ class MergeEnv(ParallelEnv):
         return cached
 
     def _remember(self, idx: np.ndarray, snap) -> None:
-        self._x[idx], self._y[idx], self._speed[idx] = snap.x, snap.y, snap.speed
-        self._heading[idx], self._lane[idx], self._length[idx] = snap.heading, snap.lane, snap.length
+        columns = getattr(snap, "columns", None)
+        if columns is not None:  # x, y, speed, heading at once
+            self._motion[:, idx] = columns
+        else:
+            self._x[idx], self._y[idx], self._speed[idx], self._heading[idx] = (
+                snap.x,
+                snap.y,
+                snap.speed,
+                snap.heading,
+            )
+        self._lane[idx], self._length[idx] = snap.lane, snap.length
         self._merged[idx] |= snap.lane == MAIN
         goal = self._goal_y[idx]
         if not (goal == goal).any():  # nobody moving sideways (all nan): nothing can settle
@@ -458,8 +469,10 @@ class MergeEnv(ParallelEnv):
         y = self._y[slots]
         return np.abs(y - self._target_y[slots]) < np.abs(y - self._origin_y[slots])
 
-    def _local_terms(self, slots: np.ndarray, crashed: np.ndarray) -> dict[str, np.ndarray]:
-        centre = self._x_centre()[slots]
+    def _local_terms(
+        self, slots: np.ndarray, crashed: np.ndarray, centre_all: np.ndarray
+    ) -> dict[str, np.ndarray]:
+        centre = centre_all[slots]
         return reward_mod.local_rewards(
             self.scenario.reward, self._speed[slots], centre, self._lane[slots] == ACCEL,
             self._headway_gap[slots], crashed, road.MERGE_END_X,
@@ -471,15 +484,18 @@ class MergeEnv(ParallelEnv):
         position[slots] = np.arange(len(slots))
         return position[self._neighbours[slots]]
 
-    def _observations(self, slots: np.ndarray) -> np.ndarray:
+    def _observations(self, slots: np.ndarray, centre_all: np.ndarray | None = None) -> np.ndarray:
         cfg = self.scenario.observation
-        centre = self._x_centre()[slots]
+        centre = (self._x_centre() if centre_all is None else centre_all)[slots]
         kin = obs_mod.kinematics(centre, self._y[slots], self._speed[slots], self._heading[slots], cfg)
         return obs_mod.build_observations(kin, centre, self._y[slots], cfg)
 
     def _accumulate(self, slots, stats, step_min_th, crashed_now) -> None:
         alive_before = slots
-        self._speed_sum += float(self._speed[alive_before].mean()) if len(alive_before) else 0.0
+        # np.mean's own sum and division, without its overhead: the same float
+        self._speed_sum += (
+            float(np.add.reduce(self._speed[alive_before]) / len(alive_before)) if len(alive_before) else 0.0
+        )
         self._min_th = min(self._min_th, float(step_min_th.min()) if len(step_min_th) else math.inf)
         self._interventions += sum(stats["intervened"])
         self._infeasible += sum(stats["infeasible"])

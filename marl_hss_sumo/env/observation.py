@@ -29,7 +29,7 @@ def kinematics(
 ):
     """(N, 5) normalised [x, y, vx, vy, heading] of each vehicle, absolute."""
     scale = np.array([config.x_scale, config.y_scale, config.v_scale, config.v_scale, config.heading_scale])
-    raw = np.column_stack([x, y, speed * np.cos(heading), speed * np.sin(heading), heading])
+    raw = np.array([x, y, speed * np.cos(heading), speed * np.sin(heading), heading]).T
     return raw / scale
 
 
@@ -44,11 +44,14 @@ def build_observations(
     if n > 1 and k > 0:
         dx = x[None, :] - x[:, None]
         distance = np.hypot(dx, y[None, :] - y[:, None])
-        visible = (distance <= config.perception_range) & ~np.eye(n, dtype=bool)
+        visible = distance <= config.perception_range
+        rows = np.arange(n)
+        visible[rows, rows] = False  # not oneself
         order = np.argsort(np.where(visible, np.abs(dx), np.inf), axis=1, kind="stable")[:, :k]
-        seen = np.take_along_axis(visible, order, axis=1)  # (n, min(k, n))
-        relative = kin[order] - kin[:, None, :]  # (n, m, 5)
-        relative[..., 4] = kin[order][..., 4]  # heading stays road-relative, not ego-relative
+        seen = visible[rows[:, None], order]  # (n, min(k, n))
+        neighbours = kin[order]  # (n, m, 5)
+        relative = neighbours - kin[:, None, :]
+        relative[..., 4] = neighbours[..., 4]  # heading stays road-relative, not ego-relative
         m = order.shape[1]
         obs[:, 1 : m + 1, 0] = seen
         obs[:, 1 : m + 1, 1:] = np.where(seen[..., None], relative, 0.0)

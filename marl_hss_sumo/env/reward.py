@@ -27,13 +27,13 @@ def local_rewards(
 ) -> dict[str, np.ndarray]:
     """Weighted terms per vehicle; their sum is the local reward."""
     lo, hi = config.reward_speed_range
-    speed_term = np.clip((speed - lo) / (hi - lo), 0.0, 1.0)
+    speed_term = np.minimum(np.maximum((speed - lo) / (hi - lo), 0.0), 1.0)  # np.clip, without its overhead
     merging = np.where(
         on_accel_lane, -np.exp(-((centre_x - merge_end_x) ** 2) / config.merging_lane_scale), 0.0
     )
-    gap = np.clip(np.minimum(headway_gap, config.headway_cap), MIN_GAP_FOR_LOG, None)
-    with np.errstate(divide="ignore"):
-        log_headway = np.where(speed > 0, np.log(gap / (config.headway_time * np.maximum(speed, 1e-9))), 0.0)
+    gap = np.maximum(np.minimum(headway_gap, config.headway_cap), MIN_GAP_FOR_LOG)
+    # gap >= MIN_GAP_FOR_LOG > 0 and the divisor > 0: the log's argument is finite and positive
+    log_headway = np.where(speed > 0, np.log(gap / (config.headway_time * np.maximum(speed, 1e-9))), 0.0)
     return {
         "collision": -config.collision * crashed.astype(float),
         "high_speed": config.high_speed * speed_term,

@@ -87,6 +87,8 @@ class Kinematics:
     speed: np.ndarray
     heading: np.ndarray
     length: np.ndarray
+    columns: np.ndarray | None = None
+    """(4, N) [x, y, speed, heading] stacked: the rows are the arrays above (one copy writes them all)."""
 
     def __len__(self) -> int:
         return len(self.names)
@@ -394,17 +396,9 @@ class Simulation:
         else:
             cols = np.empty((4, 0))
         lane = np.array([code(lane_of(v), MAIN) for v in ids], dtype=np.int8)
-        heading = np.radians(90.0 - cols[3])  # SUMO angles are compass degrees: 90 = east = +x
-        kin = Kinematics(
-            time,
-            list(names),
-            cols[0],
-            cols[1],
-            lane,
-            cols[2],
-            heading,
-            np.full(n, self.scenario.vehicle.length),
-        )
+        np.radians(90.0 - cols[3], out=cols[3])  # heading; SUMO angles are compass degrees: 90 = east = +x
+        length = np.full(n, self.scenario.vehicle.length)
+        kin = Kinematics(time, list(names), cols[0], cols[1], lane, cols[2], cols[3], length, cols)
         self._kinematics = (self._generation, time, kin)
         return kin
 
@@ -458,9 +452,14 @@ class Simulation:
         alive = set(self.api.vehicle.getIDList())
         near_wall = None
         if before is not None:  # only cars that were on the acceleration lane within a step of its end
-            reach = self.scenario.vehicle.max_speed * self.dt + 1.0
-            close = np.flatnonzero((before.lane == ACCEL) & (before.x > road.MERGE_END_X - reach))
-            near_wall = {before.names[i] for i in close.tolist()}
+            near_wall = set()
+            lanes = before.lane.tolist()
+            if ACCEL in lanes:
+                limit = road.MERGE_END_X - (self.scenario.vehicle.max_speed * self.dt + 1.0)
+                xs = before.x.tolist()
+                near_wall = {
+                    before.names[i] for i, lane in enumerate(lanes) if lane == ACCEL and xs[i] > limit
+                }
         for sumo_id, name in list(self._name.items()):
             if name in seen:
                 continue
