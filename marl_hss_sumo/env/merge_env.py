@@ -71,6 +71,12 @@ class MergeEnv(ParallelEnv):
         self._speed_grid = (float(speeds[0]), float((speeds[-1] - speeds[0]) / (len(speeds) - 1)))
         self._n_actions = int(self._act_space.n)
         self._idx_cache: tuple[list[str], np.ndarray] = ([], np.zeros(0, dtype=int))
+        # the compiled fast path of one SUMO step (env/fast.py; numba optional, MARL_HSS_SUMO_NO_NUMBA=1: off)
+        from marl_hss_sumo.env import fast
+
+        self._fast = fast.load() and (self.shield is None or self.shield.params.solver == "closed_form")
+        self._fast_params: np.ndarray | None = None
+        self._topology_fn = fast.topology if self._fast else compute_topology_small
         self._allocate()
 
     # -- PettingZoo API --------------------------------------------------------------------------------------
@@ -96,6 +102,8 @@ class MergeEnv(ParallelEnv):
         fcd = options.get("fcd_file")
         snap = self.sim.reset(list(zip(self.agents, spawns, strict=True)), seed, Path(fcd) if fcd else None)
         self.dt = self.sim.dt
+        if self._fast:
+            self._fast_params = self._fast_parameters()
         slots = np.arange(len(spawns))
         self._alive[slots] = True
         self._from_ramp[slots] = [s.on_ramp for s in spawns]
@@ -125,13 +133,18 @@ class MergeEnv(ParallelEnv):
                 break
             idx = self._index(snap.names)
             self._remember(idx, snap)
-            topo = self._topology_of(idx, snap, followers=False)  # followers: only for the reward, below
-            v_cmd, allowed = self._motion_and_shield(idx, snap, topo, step_stats)
-            self._lateral(snap.names, idx, allowed, step_stats)
-            sim.set_speeds(snap.names, v_cmd)
-            # +inf (no leader) / a positive speed stays +inf
-            th = topo.physical_gap / np.maximum(snap.speed, MIN_SPEED_FOR_HEADWAY)
-            step_min_th[idx] = np.minimum(step_min_th[idx], th)
+            if self._fast:  # the same topology, commands, shield and headways, compiled
+                v_cmd, allowed = self._fast_motion(idx, snap, step_stats, step_min_th)
+                self._lateral(snap.names, idx, allowed, step_stats)
+                sim.set_speeds(snap.names, v_cmd)
+            else:
+                topo = self._topology_of(idx, snap, followers=False)  # followers: only for the reward, below
+                v_cmd, allowed = self._motion_and_shield(idx, snap, topo, step_stats)
+                self._lateral(snap.names, idx, allowed, step_stats)
+                sim.set_speeds(snap.names, v_cmd)
+                # +inf (no leader) / a positive speed stays +inf
+                th = topo.physical_gap / np.maximum(snap.speed, MIN_SPEED_FOR_HEADWAY)
+                step_min_th[idx] = np.minimum(step_min_th[idx], th)
             events = sim.step(snap)
             for crash in events.crashes:
                 for name in crash.names:
@@ -300,7 +313,7 @@ class MergeEnv(ParallelEnv):
             if committed.any():
                 committed[committed] = self._committed(idx[committed])
             sees_wall |= changing & ~committed
-        topo = compute_topology_small(
+        topo = self._topology_fn(
             snap.x, y, snap.length, self._half_width, moving, self._origin_y[idx], goal, changing, target,
             sees_wall, road.MERGE_END_X, followers,
         )  # fmt: skip
@@ -366,6 +379,40 @@ class MergeEnv(ParallelEnv):
             and math.isnan(self._target_y[slot])
             and self._x[slot] < road.MERGE_END_X
         )
+
+    def _fast_parameters(self) -> np.ndarray:
+        from marl_hss_sumo.env import fast
+
+        sh = self.scenario.shield
+        return fast.parameters(
+            half_width=self._half_width, wall_x=road.MERGE_END_X, band_hi=ACCEL_BAND[1],
+            accel_y=road.ACCEL_LANE_Y, ramp=RAMP, speed_gain=self.scenario.motion.speed_gain,
+            ll_a_min=sh.a_min, ll_a_max=sh.a_max, dt=self.dt,
+            shield=None if self.shield is None else self.shield.params, min_speed=MIN_SPEED_FOR_HEADWAY,
+        )  # fmt: skip
+
+    def _fast_motion(
+        self, idx: np.ndarray, snap, stats, step_min_th: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`_topology_of` + :meth:`_motion_and_shield` + the headway update of :meth:`step`, in one
+        compiled call (:func:`marl_hss_sumo.env.fast.step_kernel`: the same float operations)."""
+        from marl_hss_sumo.env.fast import step_kernel
+
+        self._vehicle_steps += len(idx)
+        shielded = self.shield is not None
+        v_cmd, allowed, intervened, infeasible = step_kernel(
+            self._fast_params, idx, snap.x, snap.y, snap.length, snap.speed,
+            np.cos(snap.heading) if shielded else snap.heading, snap.lane, self._goal_y, self._target_y,
+            self._origin_y, self._target_speed, self._headway_gap, step_min_th,
+        )  # fmt: skip
+        if shielded:
+            slots = idx.tolist()
+            for name, flags in (("intervened", intervened), ("infeasible", infeasible)):
+                if flags.any():
+                    counts = stats[name]
+                    for i in np.flatnonzero(flags).tolist():
+                        counts[slots[i]] += 1
+        return v_cmd, allowed
 
     def _motion_and_shield(self, idx: np.ndarray, snap, topo, stats) -> tuple[np.ndarray, np.ndarray]:
         sh = self.scenario.shield

@@ -1,0 +1,313 @@
+"""Optional numba fast path of one SUMO step's Python side: topology, motion layer and closed-form shield.
+
+:func:`step_kernel` does, in one compiled call, what :meth:`MergeEnv._topology_of` (with
+:func:`~marl_hss_sumo.env.topology.compute_topology_small`), :meth:`MergeEnv._motion_and_shield` (with
+:meth:`HybridSafetyShield.certify_speeds`, closed form, both barriers) and the time-headway bookkeeping of
+``MergeEnv.step`` do: the same float operations in the same order, so the trajectories are bit-identical
+(``tests/test_fast_path.py``). No ``fastmath``; cosines come in from numpy (``np.cos`` may round differently
+from libm's ``cos``).
+
+Why here and not in ``shield/``: the kernel fuses the env's topology and motion layer with the shield, and the
+shield library stays pure numpy (DESIGN.md §2), importable and the reference without numba. numba is optional:
+:func:`load` returns None when it is missing or ``MARL_HSS_SUMO_NO_NUMBA=1``, and the env then runs the
+Python/numpy path. Kernels are compiled on first use and cached on disk (``cache=True``), so a new process or
+worker only loads them.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+
+import numpy as np
+
+from marl_hss_sumo.env.topology import LATERAL_MARGIN, NONE, Topology
+
+try:  # the compiled kernels need numba; without it this module only offers load() -> None
+    if os.environ.get("MARL_HSS_SUMO_NO_NUMBA", "") not in ("", "0"):
+        raise ImportError("disabled by MARL_HSS_SUMO_NO_NUMBA")
+    from numba import njit
+
+    AVAILABLE = True
+except ImportError:  # pragma: no cover - exercised without numba
+    AVAILABLE = False
+
+    def njit(*args, **kwargs):  # the plain Python functions (slow, but importable and testable)
+        return (lambda f: f) if not args or not callable(args[0]) else args[0]
+
+
+# layout of the scalar parameter vector (one float64 array instead of many arguments: cheaper dispatch)
+(
+    P_HALF_WIDTH, P_WALL_X, P_BAND_HI, P_ACCEL_Y, P_RAMP, P_GAIN, P_LL_A_MIN, P_LL_A_MAX, P_DT, P_SHIELD,
+    P_BRAKING, P_ETA, P_TAU, P_X_BUFF, P_A_MIN, P_A_MAX, P_BRAKE, P_TOL, P_MIN_SPEED, N_PARAMS,
+) = range(20)  # fmt: skip
+
+
+def load() -> bool:
+    """Whether the compiled fast path is available: numba importable and ``MARL_HSS_SUMO_NO_NUMBA`` not set
+    (read at import and at every call, so an env built after setting it runs the Python path)."""
+    return AVAILABLE and os.environ.get("MARL_HSS_SUMO_NO_NUMBA", "") in ("", "0")
+
+
+def parameters(
+    *, half_width, wall_x, band_hi, accel_y, ramp, speed_gain, ll_a_min, ll_a_max, dt, shield, min_speed
+) -> np.ndarray:
+    """The kernel's scalars; ``shield`` is a ShieldParams or None (unshielded)."""
+    p = np.zeros(N_PARAMS)
+    p[P_HALF_WIDTH], p[P_WALL_X], p[P_BAND_HI], p[P_ACCEL_Y] = half_width, wall_x, band_hi, accel_y
+    p[P_RAMP], p[P_GAIN], p[P_LL_A_MIN], p[P_LL_A_MAX], p[P_DT] = ramp, speed_gain, ll_a_min, ll_a_max, dt
+    p[P_MIN_SPEED] = min_speed
+    if shield is not None:
+        if shield.solver != "closed_form":
+            raise ValueError("the fast path implements the closed form only")
+        p[P_SHIELD], p[P_BRAKING] = 1.0, 1.0 if shield.barrier == "braking" else 0.0
+        p[P_ETA], p[P_TAU], p[P_X_BUFF] = shield.eta, shield.tau, shield.x_buff(dt)
+        p[P_A_MIN], p[P_A_MAX], p[P_BRAKE], p[P_TOL] = (
+            shield.a_min,
+            shield.a_max,
+            shield.brake,
+            shield.tolerance,
+        )
+    return p
+
+
+@njit(cache=True)
+def _pymin(a, b):  # Python's min(a, b)
+    return b if b < a else a
+
+
+@njit(cache=True)
+def _pymax(a, b):  # Python's max(a, b)
+    return b if b > a else a
+
+
+@njit(cache=True)
+def _npmax(a, b):  # np.maximum(a, b) (no NaN here)
+    return a if a >= b else b
+
+
+@njit(cache=True)
+def _npmin(a, b):  # np.minimum(a, b) (no NaN here)
+    return a if a <= b else b
+
+
+@njit(cache=True)
+def _nearest_ahead(i, lo, hi_m, xs, rear, neg, ohm, olo):
+    xi, best, arg = xs[i], math.inf, NONE
+    for j in range(xs.shape[0]):
+        if j != i:
+            g = rear[j] - xi
+            if g > neg[j] and g < best and lo < ohm[j] and olo[j] < hi_m:
+                best, arg = g, j
+    return arg, best
+
+
+@njit(cache=True)
+def topology_kernel(xs, ys, length, hw, mv, la, lb, ch, ty, walls, wall_x, followers):
+    """:func:`compute_topology_small` compiled: (index (7, N), gap (7, N)) with the rows
+    index = [leader, target_lead, target_rear, physical, origin, goal, follower],
+    gap = [leader, wall, target_lead, target_rear, physical, origin, goal]."""
+    n = xs.shape[0]
+    m, inf = LATERAL_MARGIN, math.inf
+    index = np.full((7, n), NONE, dtype=np.int64)
+    gap = np.full((7, n), inf)
+    rear = xs - length
+    neg = -length
+    blo, bhi = ys - hw, ys + hw
+    any_moving, any_changing = False, False
+    for i in range(n):
+        any_moving |= mv[i]
+        any_changing |= ch[i]
+    olo, ohi = blo.copy(), bhi.copy()
+    if any_moving:
+        for i in range(n):
+            if mv[i]:
+                olo[i] = _pymin(blo[i], _pymin(la[i], lb[i]) - hw)
+                ohi[i] = _pymax(bhi[i], _pymax(la[i], lb[i]) + hw)
+    ohm = ohi + m
+    bhm = bhi + m
+    for i in range(n):
+        xi, ri, bloi, bhmi, ohmi, oloi = xs[i], rear[i], blo[i], bhm[i], ohm[i], olo[i]
+        lg = fg = pg = inf
+        li = fi = pi = NONE
+        for j in range(n):
+            if j == i:
+                continue
+            g = rear[j] - xi
+            if g > neg[j]:  # j ahead of i
+                if g < lg and bloi < ohm[j] and olo[j] < bhmi:
+                    lg, li = g, j
+                if any_moving and g < pg and bloi < bhm[j] and blo[j] < bhmi:
+                    pg, pi = g, j
+            elif followers:
+                b = ri - xs[j]
+                if b < fg and blo[j] < ohmi and oloi < bhm[j]:
+                    fg, fi = b, j
+        index[0, i], gap[0, i] = li, lg
+        index[6, i] = fi
+        if any_moving:
+            index[3, i], gap[4, i] = pi, pg
+        else:
+            index[3, i], gap[4, i] = li, lg
+        if any_moving and mv[i]:
+            index[4, i], gap[5, i] = _nearest_ahead(i, la[i] - hw, (la[i] + hw) + m, xs, rear, neg, ohm, olo)
+            index[5, i], gap[6, i] = _nearest_ahead(i, lb[i] - hw, (lb[i] + hw) + m, xs, rear, neg, ohm, olo)
+        if any_changing and ch[i]:
+            lo, hi_m = ty[i] - hw, (ty[i] + hw) + m
+            index[1, i], gap[2, i] = _nearest_ahead(i, lo, hi_m, xs, rear, neg, ohm, olo)
+            best, arg = inf, NONE
+            for j in range(n):
+                if j != i and not rear[j] - xi > neg[j]:  # j behind i
+                    b = ri - xs[j]
+                    if b < best and lo < ohm[j] and olo[j] < hi_m:
+                        best, arg = b, j
+            index[2, i], gap[3, i] = arg, best
+        if walls[i] and xs[i] <= wall_x:
+            gap[1, i] = wall_x - xs[i]
+    return index, gap
+
+
+def topology(x, y, length, half_width, moving, lane_a_y, lane_b_y, changing, target_y, sees_wall, wall_x,
+             followers=True) -> Topology:  # fmt: skip
+    """:func:`compute_topology_small` through the compiled kernel (the same :class:`Topology`)."""
+    index, gap = topology_kernel(
+        x, y, length, float(half_width), moving, lane_a_y, lane_b_y, changing, target_y, sees_wall,
+        float(wall_x), followers,
+    )  # fmt: skip
+    return Topology(
+        index[0], gap[0], gap[1], index[1], gap[2], index[2], gap[3], index[6] if followers else None,
+        index[3], gap[4], index[4], gap[5], index[5], gap[6], bool(moving.any()),
+    )  # fmt: skip
+
+
+@njit(cache=True)
+def _leader_row(p, v, c, gap, lead_v, v_ll):
+    """One row of certify_speeds (closed form): (v_safe, intervened, infeasible); leader_constraint +
+    max_speed + _clip_to_barrier with numpy's operation order."""
+    dt, eta, tau, x_buff, a_min, a_max = p[P_DT], p[P_ETA], p[P_TAU], p[P_X_BUFF], p[P_A_MIN], p[P_A_MAX]
+    v_min = _npmax(v + a_min * dt, 0.0)
+    v_max = v + a_max * dt
+    v_ref = _npmin(_npmax(v_ll, v_min), v_max)
+    w = _npmax(lead_v + a_min * dt, 0.0)
+    if p[P_BRAKING] == 0.0:
+        h_now = gap - tau * v - x_buff
+        v_barrier = (eta * h_now + dt * w) / (c * dt)
+    else:
+        brake = p[P_BRAKE]
+        excess_now = _npmax(v * v - lead_v * lead_v, 0.0) / (2.0 * brake)
+        reserve = tau * v + excess_now
+        bound = eta * (gap - x_buff) + dt * w + (1.0 - eta) * reserve
+        k = c * dt + tau
+        beta = 1.0 / (2.0 * brake)
+        if math.isinf(bound):
+            v_barrier = math.inf
+        else:
+            v_linear = bound / k
+            constant = 2.0 * (beta * w * w + _npmin(bound, 1e30))
+            discriminant = _npmax(k * k + 2.0 * beta * constant, 0.0)
+            v_barrier = _npmin(v_linear, constant / (k + math.sqrt(discriminant)))
+    v_safe = _npmin(_npmax(_npmin(v_ref, v_barrier), v_min), v_max)
+    tol = p[P_TOL]
+    return v_safe, (v_ref - v_safe) > tol, v_barrier < v_min - tol
+
+
+@njit(cache=True)
+def _lane_change_allowed(p, v, c, v_safe, tl_gap, tl_v, tr_gap, tr_v):
+    """The lateral rule of one changing car (HybridSafetyShield._lateral), at its own row's v_safe."""
+    dt, eta, tau, x_buff, a_min, a_max = p[P_DT], p[P_ETA], p[P_TAU], p[P_X_BUFF], p[P_A_MIN], p[P_A_MAX]
+    w = _npmax(tl_v + a_min * dt, 0.0)
+    v_rear_next = tr_v + a_max * dt
+    closing = dt * (c * v_safe - v_rear_next)
+    if p[P_BRAKING] == 0.0:
+        h_tl = tl_gap - tau * v - x_buff
+        tl_decay = (eta * h_tl + dt * w) - (c * dt) * v_safe
+        h_tr = tr_gap - tau * v_rear_next - x_buff
+        tr_decay = eta * h_tr + closing
+    else:
+        brake = p[P_BRAKE]
+        beta = 1.0 / (2.0 * brake)
+        excess = _npmax(v * v - tl_v * tl_v, 0.0) / (2.0 * brake)
+        reserve = tau * v + excess
+        h_tl = tl_gap - x_buff - reserve
+        bound = eta * (tl_gap - x_buff) + dt * w + (1.0 - eta) * reserve
+        k = c * dt + tau
+        tl_decay = bound - (k * v_safe + beta * _npmax(0.0, v_safe * v_safe - w * w))
+        excess_now = _npmax(tr_v * tr_v - v * v, 0.0) / (2.0 * brake)
+        excess_next = _npmax(v_rear_next * v_rear_next - v_safe * v_safe, 0.0) / (2.0 * brake)
+        h_tr = tr_gap - tau * tr_v - x_buff - excess_now
+        tr_decay = (
+            eta * (tr_gap - x_buff)
+            + closing
+            - tau * v_rear_next
+            - excess_next
+            + (1.0 - eta) * (tau * tr_v + excess_now)
+        )
+    worst = _npmin(_npmin(h_tl, tl_decay), _npmin(h_tr, tr_decay))
+    return worst >= -p[P_TOL]
+
+
+@njit(cache=True)
+def step_kernel(p, idx, x, y, length, v, cos_all, lane, goal_y, target_y, origin_y, target_speed,
+                headway_gap, step_min_th):  # fmt: skip
+    """One SUMO step of the env's Python side. Per-slot arrays (``goal_y`` ... ``step_min_th``) are indexed
+    through ``idx``; ``headway_gap`` and ``step_min_th`` are updated in place. Returns
+    (v_cmd, lc_allowed, intervened, infeasible) in snapshot order."""
+    n = x.shape[0]
+    hw = p[P_HALF_WIDTH]
+    goal, target, origin = np.empty(n), np.empty(n), np.empty(n)
+    moving, changing, sees_wall = np.empty(n, np.bool_), np.empty(n, np.bool_), np.empty(n, np.bool_)
+    for i in range(n):
+        s = idx[i]
+        goal[i], target[i], origin[i] = goal_y[s], target_y[s], origin_y[s]
+        moving[i] = goal[i] == goal[i]
+        changing[i] = target[i] == target[i]
+        sees_wall[i] = (y[i] < p[P_BAND_HI]) or (goal[i] == p[P_ACCEL_Y])
+        if changing[i]:
+            committed = moving[i] and abs(y[i] - target[i]) < abs(y[i] - origin[i])
+            sees_wall[i] = sees_wall[i] or not committed
+    index, gap = topology_kernel(
+        x, y, length, hw, moving, origin, goal, changing, target, sees_wall, p[P_WALL_X], False
+    )
+    min_speed = p[P_MIN_SPEED]
+    for i in range(n):
+        s = idx[i]
+        headway_gap[s] = gap[4, i]
+        th = gap[4, i] / _npmax(v[i], min_speed)
+        step_min_th[s] = _npmin(step_min_th[s], th)
+    dt = p[P_DT]
+    v_cmd = np.empty(n)
+    allowed = np.ones(n, np.bool_)
+    intervened = np.zeros(n, np.bool_)
+    infeasible = np.zeros(n, np.bool_)
+    for i in range(n):
+        a_ll = _npmin(_npmax(p[P_GAIN] * (target_speed[idx[i]] - v[i]), p[P_LL_A_MIN]), p[P_LL_A_MAX])
+        v_cmd[i] = _npmax(0.0, v[i] + a_ll * dt)
+    if p[P_SHIELD] == 0.0:
+        return v_cmd, allowed, intervened, infeasible
+    ramp = p[P_RAMP]
+    for i in range(n):
+        c = cos_all[i] if lane[i] == ramp else 1.0
+        v_ll = v_cmd[i]
+        j = index[0, i]
+        v_safe, hit, bad = _leader_row(p, v[i], c, gap[0, i], v[j] if j >= 0 else 0.0, v_ll)
+        if changing[i]:
+            tl, tr = index[1, i], index[2, i]
+            allowed[i] = _lane_change_allowed(
+                p, v[i], c, v_safe, gap[2, i], v[tl] if tl >= 0 else 0.0, gap[3, i], v[tr] if tr >= 0 else 0.0
+            )
+        # extra obstacles (the leaders of the lanes a sideways-moving car is between, the dead end): the
+        # row-wise minimum of their safe speeds, flags or-ed
+        for row in (4, 5):
+            k = index[row, i]
+            if k >= 0 and k != j:
+                vs, h2, b2 = _leader_row(p, v[i], c, gap[row + 1, i], v[k], v_ll)
+                if vs < v_safe:
+                    v_safe = vs
+                hit, bad = hit or h2, bad or b2
+        if gap[1, i] < math.inf:
+            vs, h2, b2 = _leader_row(p, v[i], c, gap[1, i], 0.0, v_ll)
+            if vs < v_safe:
+                v_safe = vs
+            hit, bad = hit or h2, bad or b2
+        v_cmd[i], intervened[i], infeasible[i] = v_safe, hit, bad
+    return v_cmd, allowed, intervened, infeasible
