@@ -79,30 +79,21 @@ def test_episode_is_100_policy_steps_of_3_sumo_steps_and_ends_in_truncation(make
     assert env.state().shape == env.state_space.shape
 
 
+@pytest.mark.parametrize("barrier", ["paper", "braking"])
 @pytest.mark.parametrize("scenario", ["light", "moderate"])
 @pytest.mark.parametrize("policy", ["random", "aggressive"])
-def test_shield_keeps_every_episode_collision_free_with_the_braking_barrier(
-    make, scenario, policy, record_property
-):
-    env = make(scenario, "hss", ("shield.barrier=braking",))
+def test_shield_keeps_every_episode_collision_free(make, scenario, policy, barrier, record_property):
+    env = make(scenario, "hss", (f"shield.barrier={barrier}",))
     result = run_audit(env, policy, episodes=50, seed=100)
     assert result.collisions == 0, result
-    assert result.min_time_headway >= TAU - 0.01, result
-    record_property("infeasible_qps", result.infeasible_qps)  # rare: a lane-change abort next to a neighbour
-
-
-@pytest.mark.parametrize("scenario", ["light", "moderate"])
-@pytest.mark.parametrize("policy", ["random", "aggressive"])
-def test_shield_keeps_every_episode_collision_free_with_the_paper_barrier(
-    make, scenario, policy, record_property
-):
-    env = make(scenario, "hss", ("shield.barrier=paper",))
-    result = run_audit(env, policy, episodes=50, seed=100)
-    assert result.collisions == 0, result
-    # not forward invariant under the acceleration limits (docs/shield.md): measured and reported, not asserted
     record_property("min_time_headway", result.min_time_headway)
-    record_property("infeasible_qps", result.infeasible_qps)
-    assert result.min_time_headway > 0.0
+    record_property(
+        "infeasible_qps", result.infeasible_qps
+    )  # rare with braking: an abort next to a neighbour
+    if barrier == "braking":
+        assert result.min_time_headway >= TAU - 0.01, result
+    else:  # not forward invariant under the acceleration limits (docs/shield.md §3.3): measured, not asserted
+        assert result.min_time_headway > 0.0, result
 
 
 @pytest.mark.slow
