@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -14,6 +15,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from marl_hss_sumo.marl.workers import WorkerError
 from marl_hss_sumo.scenario import ScenarioError, load_scenario
 from marl_hss_sumo.sumo.locate import SumoError, backend_available, find_sumo
 
@@ -54,7 +56,8 @@ SetOpt = Annotated[
 
 
 def fail(message: str, code: int = 2) -> typer.Exit:
-    err_console.print(f"[bold red]error:[/] {message}", highlight=False)
+    err_console.print("[bold red]error:[/] ", end="", highlight=False)
+    err_console.print(message, markup=False, highlight=False, soft_wrap=True)
     return typer.Exit(code)
 
 
@@ -96,8 +99,11 @@ def doctor(
         ok, where = backend_available(name) if name != "sumolib" else _sumolib_available()
         backends[name] = {"importable": ok, "where": where}
     report["backends"] = backends
-    if not backends["libsumo"]["importable"] and not backends["traci"]["importable"]:
-        problems.append(backends["libsumo"]["where"])
+    if not backends["libsumo"]["importable"]:  # the default backend; traci alone needs --set
+        fallback = (
+            " (traci works: add --set simulation.backend=traci)" if backends["traci"]["importable"] else ""
+        )
+        problems.append(backends["libsumo"]["where"] + fallback)
     if not backends["sumolib"]["importable"]:
         problems.append(backends["sumolib"]["where"])
     report["native_fcd_replay"] = install.native_fcd_replay if report["version"] else None
@@ -122,7 +128,8 @@ def doctor(
         console.print(table)
     if problems:
         for problem in problems:
-            err_console.print(f"[bold red]problem:[/] {problem}", highlight=False)
+            err_console.print("[bold red]problem:[/] ", end="", highlight=False)
+            err_console.print(problem, markup=False, highlight=False, soft_wrap=True)
         raise typer.Exit(1)
 
 
@@ -248,6 +255,15 @@ def _env_factory(scenario_dict: dict, shield: str):
     return functools.partial(env_from_config, scenario_dict, shield)
 
 
+def _short(err: Exception) -> str:
+    """A worker's error carries its whole traceback: show its last line, which names the problem."""
+    text = str(err).strip()
+    if isinstance(err, WorkerError):
+        last = [line for line in text.splitlines() if line.strip()][-1]
+        return f"a rollout worker failed: {last}"
+    return text
+
+
 def _default_workers() -> int:
     return max(1, os.cpu_count() or 1)
 
@@ -287,16 +303,15 @@ def train(
     ] = None,
     overrides: SetOpt = None,
 ) -> None:
-    """Train MARL-HSS (MAPPO + Hybrid Safety Shield) on the on-ramp; Ctrl-C saves a checkpoint and stops."""
+    """Train MARL-HSS (MAPPO + Hybrid Safety Shield) on the on-ramp.
+
+    Ctrl-C stops cleanly: the checkpoint of the last update is kept (checkpoints are written after every update)
+    and `--resume RUN` replays the unfinished batch, so the result is the same as an uninterrupted run."""
     from marl_hss_sumo.marl import trainer as tr
 
     try:
         if resume is not None:
-            if not (resume / "config.json").is_file():
-                raise fail(
-                    f"{resume} is not a run directory (no config.json); give the folder `train` created"
-                )
-            run = tr.read_run_config(resume).get("run", {})
+            run = _read_run(resume)
             factory = _env_factory(run["scenario"], run["shield"])
             total = episodes or int(tr.read_run_config(resume)["train"]["episodes"])
             bar, update = _progress_printer(total)
@@ -328,8 +343,8 @@ def train(
                     _env_factory(config.to_dict(), shield), None, tcfg, run_config=run_config,
                     manifest_extra=_sumo_extra(), progress=update,
                 )  # fmt: skip
-    except (SumoError, ScenarioError, FileNotFoundError, FileExistsError, ValueError) as err:
-        raise fail(str(err)) from None
+    except (SumoError, ScenarioError, FileNotFoundError, FileExistsError, ValueError, WorkerError) as err:
+        raise fail(_short(err)) from None
     console.print(
         f"{result.status}: {result.episodes_done} episodes in {result.run_dir}"
         + (
@@ -341,6 +356,26 @@ def train(
     )
     if result.best_eval:
         console.print(f"best evaluation: {_eval_line(result.best_eval)}", highlight=False)
+    if result.status != "completed":
+        raise typer.Exit(130)  # interrupted: scripts must not mistake it for a finished run
+
+
+def _read_run(run: Path) -> dict:
+    """The ``run`` part of RUN/config.json (scenario, shield), or a clear error."""
+    path = run / "config.json"
+    if not path.is_file():
+        raise fail(f"{run} is not a run directory (no config.json); give the folder `train` created")
+    try:
+        run_config = json.loads(path.read_text()).get("run", {})
+        return {"scenario": run_config["scenario"], "shield": run_config["shield"], **run_config}
+    except (json.JSONDecodeError, KeyError, AttributeError, UnicodeDecodeError) as err:
+        raise fail(f"{path} is not a marl-hss-sumo run config ({type(err).__name__}: {err})") from None
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
 
 
 def _eval_line(summary: dict) -> str:
@@ -379,11 +414,14 @@ def evaluate(
     """The paper's policy evaluation: average speed, crashes, min time headway, shield interventions, merges."""
     from marl_hss_sumo.marl import trainer as tr
 
-    if not (run / "config.json").is_file():
-        raise fail(f"{run} is not a run directory (no config.json)")
+    cfg = _read_run(run)
     path = _checkpoint_path(run, checkpoint)
-    cfg = tr.read_run_config(run)["run"]
-    out_dir = run / "evaluation" / (checkpoint if checkpoint in ("best", "last") else path.stem)
+    if checkpoint in ("best", "last"):
+        label = checkpoint
+    else:  # a checkpoint from elsewhere must not overwrite this run's own evaluations
+        digest = hashlib.sha256(str(path.resolve()).encode()).hexdigest()[:8]
+        label = f"ext-{path.parent.parent.name}-{path.stem}-{digest}"
+    out_dir = run / "evaluation" / label
     fcd_dir = out_dir / "fcd"
     if fcd:
         fcd_dir.mkdir(parents=True, exist_ok=True)
@@ -396,12 +434,12 @@ def evaluate(
             path, _env_factory(cfg["scenario"], cfg["shield"]), tr.heldout_seeds(episodes),
             workers or _default_workers(), deterministic=False if stochastic else None, options=options,
         )  # fmt: skip
-    except (SumoError, ValueError) as err:
-        raise fail(str(err)) from None
+    except (SumoError, ValueError, WorkerError) as err:
+        raise fail(_short(err)) from None
     out_dir.mkdir(parents=True, exist_ok=True)
-    frame.to_csv(out_dir / "episodes.csv", index=False)
-    summary = _json_safe({"checkpoint": str(path), "episodes": episodes, **summary})
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    _atomic_write(out_dir / "episodes.csv", frame.to_csv(index=False))
+    summary = _json_safe({"checkpoint": str(path), **summary, "episodes": episodes})
+    _atomic_write(out_dir / "summary.json", json.dumps(summary, indent=2))
     if as_json:
         print(json.dumps(summary))
         return
@@ -425,18 +463,16 @@ def replay(
     gui: Annotated[bool, typer.Option(help="Open sumo-gui (--no-gui replays headless, as a check).")] = True,
 ) -> None:
     """Replay an episode's FCD output in sumo-gui."""
+    from marl_hss_sumo.scenario import Scenario
     from marl_hss_sumo.sumo import replay as rp
 
-    fcd = (
-        target if target.is_file() else target / "evaluation" / checkpoint / "fcd" / f"episode-{episode}.xml"
-    )
-    scenario = load_scenario("moderate")
-    if (target / "config.json").is_file():
-        from marl_hss_sumo.scenario import Scenario
-
-        scenario = Scenario.model_validate(
-            json.loads((target / "config.json").read_text())["run"]["scenario"]
-        )
+    if target.is_dir():
+        fcd = target / "evaluation" / checkpoint / "fcd" / f"episode-{episode}.xml"
+        scenario = Scenario.model_validate(_read_run(target)["scenario"])
+    else:
+        fcd, scenario = target, load_scenario("moderate")  # the vehicle type is the same in every scenario
+    if not fcd.is_file():
+        raise fail(f"FCD file {fcd} does not exist; write one with `marl-hss-sumo evaluate RUN --fcd K`")
     try:
         install = find_sumo()
         if exact or not install.native_fcd_replay:

@@ -10,9 +10,16 @@ import numpy as np
 import pandas as pd
 
 
+def _run_config(run: Path) -> dict:
+    return json.loads((run / "config.json").read_text())["run"]
+
+
 def _label(run: Path) -> str:
-    config = json.loads((run / "config.json").read_text())["run"]
-    return f"{config['scenario']['name']} / {'MARL-HSS' if config['shield'] == 'hss' else 'unsafe MARL'}"
+    """Runs are averaged when they differ only in the seed: scenario, method and barrier name the group."""
+    config = _run_config(run)
+    if config["shield"] != "hss":
+        return f"{config['scenario']['name']} / unsafe MARL"
+    return f"{config['scenario']['name']} / MARL-HSS ({config['scenario']['shield']['barrier']} barrier)"
 
 
 def load_evaluations(runs: list[Path]) -> dict[str, list[pd.DataFrame]]:
@@ -27,13 +34,14 @@ def load_evaluations(runs: list[Path]) -> dict[str, list[pd.DataFrame]]:
     return groups
 
 
-def plot_training(runs: list[Path], out: Path, tau: float = 0.5) -> None:
+def plot_training(runs: list[Path], out: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     groups = load_evaluations(runs)
+    tau = _run_config(runs[0])["scenario"]["shield"]["tau"]
     fig, (ax_reward, ax_headway) = plt.subplots(1, 2, figsize=(11, 4), constrained_layout=True)
     for label, frames in sorted(groups.items()):
         for ax, column in ((ax_reward, "reward_mean"), (ax_headway, "min_time_headway_min")):

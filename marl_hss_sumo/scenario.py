@@ -19,6 +19,9 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from marl_hss_sumo.paths import data_dir
 
+# Road extents for validating spawn points (networks/onramp.*.xml; x is the main road's coordinate).
+ROAD_LENGTH, RAMP_END = 1420.0, 415.0  # a ramp car must start before the acceleration lane's dead end
+
 
 class ScenarioError(ValueError):
     """A scenario file or override is invalid; the message names the key and the allowed values."""
@@ -45,6 +48,16 @@ class TrafficConfig(_Section):
         lo, hi = self.initial_speed
         if not 0.0 <= lo <= hi <= 40.0:
             raise ValueError(f"initial_speed: need 0 <= low <= high <= 40 m/s, got [{lo}, {hi}]")
+        if self.min_cavs < 1:
+            raise ValueError(
+                "cav_count_draws allow an episode without CAVs; the smallest count must be at least 1"
+            )
+        if not all(0.0 <= x < ROAD_LENGTH for x in self.main_spawn_x):
+            raise ValueError(f"main_spawn_x: every point must be in [0, {ROAD_LENGTH:g}) m (the main road)")
+        if not all(0.0 <= x < RAMP_END for x in self.ramp_spawn_x):
+            raise ValueError(
+                f"ramp_spawn_x: every point must be in [0, {RAMP_END:g}) m (ramp and acceleration lane)"
+            )
         if self.max_cavs > len(self.main_spawn_x) + len(self.ramp_spawn_x):
             raise ValueError(
                 f"cav_count_draws allow {self.max_cavs} CAVs but there are only "
@@ -149,6 +162,8 @@ class Scenario(_Section):
 def scenario_path(name_or_path: str | Path) -> Path:
     candidate = Path(name_or_path)
     if candidate.suffix == ".toml" or candidate.exists():
+        if candidate.is_dir():
+            raise ScenarioError(f"scenario {candidate} is a folder; give a .toml file or a scenario name")
         if not candidate.is_file():
             raise ScenarioError(f"scenario file {candidate} does not exist")
         return candidate
@@ -189,6 +204,8 @@ def apply_overrides(
                 raise ScenarioError(f"--set {key}: unknown key {part!r}; known keys here: {known}")
             annotation = fields[part].annotation
             model = annotation if isinstance(annotation, type) and issubclass(annotation, BaseModel) else None
+            if depth < len(parts) - 1 and model is None:
+                raise ScenarioError(f"--set {key}: {'.'.join(parts[: depth + 1])} is a value, not a section")
             if depth == len(parts) - 1:
                 if model is not None:
                     raise ScenarioError(f"--set {key}: {key} is a section; set one of its keys")
@@ -214,14 +231,15 @@ def _format_errors(err: ValidationError, source: str) -> str:
 def load_scenario(name_or_path: str | Path = "moderate", overrides: list[str] | None = None) -> Scenario:
     path = scenario_path(name_or_path)
     try:
-        raw = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as err:
+        raw = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
         raise ScenarioError(f"{path}: not valid TOML: {err}") from None
     raw = apply_overrides(raw, overrides or [])
     try:
         return Scenario.model_validate(raw)
     except ValidationError as err:
-        raise ScenarioError(_format_errors(err, str(path))) from None
+        source = f"{path} with --set {' '.join(overrides)}" if overrides else str(path)
+        raise ScenarioError(_format_errors(err, source)) from None
 
 
 # ---------------------------------------------------------------------------------------------------------------

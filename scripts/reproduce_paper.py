@@ -43,13 +43,19 @@ def main() -> None:
                                     "--episodes", str(args.episodes), "--workers", str(args.workers),
                                     "--out", str(args.out), "--name", name], check=True)  # fmt: skip
                 else:
-                    subprocess.run(
-                        [*CLI, "train", "--resume", str(run_dir), "--workers", str(args.workers)], check=True
-                    )
+                    subprocess.run([*CLI, "train", "--resume", str(run_dir), "--workers", str(args.workers),
+                                    "--episodes", str(args.episodes)], check=True)  # fmt: skip
                 summary_file = run_dir / "evaluation" / "best" / "summary.json"
-                if not summary_file.exists():
+                trained = len(pd.read_csv(run_dir / "metrics" / "episodes.csv"))
+                stale = (
+                    not summary_file.exists()
+                    or json.loads(summary_file.read_text()).get("trained") != trained
+                )
+                if stale:  # evaluate the final best checkpoint, not one of an earlier, shorter schedule
                     subprocess.run([*CLI, "evaluate", str(run_dir), "--workers", str(args.workers), "--fcd", "3"],
                                    check=True)  # fmt: skip
+                    summary = json.loads(summary_file.read_text())
+                    summary_file.write_text(json.dumps({**summary, "trained": trained}, indent=2))
                 summary = json.loads(summary_file.read_text())
                 rows.append({"scenario": scenario, "method": "MARL-HSS" if shield == "hss" else "unsafe MARL",
                              "seed": seed, **summary})  # fmt: skip

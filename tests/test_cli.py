@@ -32,7 +32,12 @@ def test_every_command_explains_its_options():
 
 def test_bad_input_is_a_clear_message_not_a_traceback(tmp_path):
     for args, message in (
-        (["stress", "--scenario", "heavy"], "unknown scenario 'heavy'"),
+        (["stress", "--scenario", "heavy"], "unknown scenario 'heavy'; use one of [light, moderate]"),
+        (
+            ["stress", "--set", "traffic.ramp_spawn_x=[500.0]"],
+            "ramp_spawn_x: every point must be in [0, 415)",
+        ),
+        (["replay", str(tmp_path / "missing.xml")], "does not exist"),
         (["stress", "--set", "shield.barier=braking"], "unknown key 'barier'"),
         (["stress", "--set", "shield.eta=7"], "shield.eta"),
         (["train", "--resume", str(tmp_path)], "is not a run directory"),
@@ -87,4 +92,10 @@ def test_train_evaluate_resume_smoke(tmp_path: Path):
     replay = run("replay", str(run_dir), "--exact", "--no-gui").stdout
     assert "replayed 301 frames" in replay
     run("plot", str(run_dir), "--out", str(tmp_path / "fig.png"))
+
+    broken = tmp_path / "broken.pt"
+    broken.write_bytes((run_dir / "checkpoints/best.pt").read_bytes()[:1000])
+    proc = run("evaluate", str(run_dir), "--checkpoint", str(broken), check=False)
+    assert proc.returncode != 0 and "is not a readable marl-hss-sumo checkpoint" in proc.stderr
+    assert "Traceback" not in proc.stderr
     assert (tmp_path / "fig.png").stat().st_size > 10_000

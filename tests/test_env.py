@@ -45,10 +45,11 @@ def _traci_env(scenario: str, shield: str) -> MergeEnv:
     return MergeEnv(load_scenario(scenario, ["simulation.backend=traci"]), shield=shield)
 
 
+@pytest.mark.parametrize("scenario", ["light", "moderate"])
 @pytest.mark.parametrize("shield", ["hss", "none"])
-def test_pettingzoo_seed_test(shield):
+def test_pettingzoo_seed_test(scenario, shield):
     # parallel_seed_test steps two envs side by side: libsumo allows one simulation per process, traci many
-    parallel_seed_test(functools.partial(_traci_env, "light", shield), num_cycles=30)
+    parallel_seed_test(functools.partial(_traci_env, scenario, shield), num_cycles=30)
 
 
 def test_agents_are_a_pool_never_revived(make):

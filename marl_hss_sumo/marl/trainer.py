@@ -446,7 +446,7 @@ class Trainer:
             with RolloutWorkers(self.env_factory, cfg.workers) as pool:
                 agent = MAPPO(pool.spec, self.mcfg, seed=cfg.seed)
                 if self.resuming:
-                    ckpt = torch.load(self.ckpt_dir / "last.pt", weights_only=True)
+                    ckpt = load_checkpoint(self.ckpt_dir / "last.pt")
                     if (
                         EnvSpec(**{**ckpt["env_spec"], "agents": tuple(ckpt["env_spec"]["agents"])})
                         != pool.spec
@@ -655,10 +655,12 @@ def resume(
         raise FileNotFoundError(
             f"{last} does not exist: {run_dir} is not a run directory, or it never reached its first checkpoint"
         )
-    ckpt = torch.load(last, weights_only=True)
-    if ckpt.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{last} has checkpoint format {ckpt.get('format')!r}, expected {CHECKPOINT_FORMAT}")
+    ckpt = load_checkpoint(last)
     tcfg = TrainConfig.from_dict(ckpt["train_config"])
+    if episodes is not None and episodes < int(ckpt["episodes_done"]):
+        raise ValueError(
+            f"--episodes {episodes} is below the {ckpt['episodes_done']} episodes {run_dir} has already done"
+        )
     overrides: dict[str, Any] = {"run_dir": str(run_dir)}
     if workers is not None:
         overrides["workers"] = workers
@@ -679,8 +681,18 @@ def resume(
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
-    """A checkpoint as a dict (see ``Trainer._checkpoint`` for its keys)."""
-    return torch.load(Path(path), weights_only=True)
+    """A checkpoint as a dict (see ``Trainer._checkpoint`` for its keys); ValueError if it is not one."""
+    try:
+        ckpt = torch.load(Path(path), weights_only=True)
+    except Exception as err:  # torch raises RuntimeError, UnpicklingError, EOFError ... for a bad file
+        first_line = (str(err).strip().splitlines() or [""])[0][:160]
+        raise ValueError(
+            f"{path} is not a readable marl-hss-sumo checkpoint ({type(err).__name__}: {first_line})"
+        ) from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        found = ckpt.get("format") if isinstance(ckpt, dict) else type(ckpt).__name__
+        raise ValueError(f"{path} has checkpoint format {found!r}, expected {CHECKPOINT_FORMAT}")
+    return ckpt
 
 
 def evaluate_checkpoint(
