@@ -71,27 +71,24 @@ CHECKPOINT_FORMAT = 1
 class TrainConfig:
     """The training schedule. Paper values by default (20,000 episodes, 20 evaluation episodes every 200)."""
 
-    episodes: int = 20_000  # training episodes in the run (paper: 20,000)
-    episodes_per_update: int = (
-        16  # episodes per batch; one MAPPO update per batch, all its episodes on the same weights
-    )
-    eval_every: int = 200  # evaluate after every this many training episodes (paper: 200), and at the end
-    eval_episodes: int = (
-        20  # episodes per evaluation, env seeds EVAL_SEED_BASE + i (paper: 20); 0 = no evaluation
-    )
-    eval_deterministic: bool = (
-        True  # greedy (argmax) evaluation, the policy one would deploy; False samples like the paper's code
-    )
-    seed: int = (
-        0  # run seed: initial weights, policy sampling, minibatch order, training env seeds (0 ≤ seed < 2000)
-    )
-    workers: int = (
-        1  # rollout worker processes, one env each; 1 = in this process. Results do not depend on it
-    )
-    torch_threads: int = (
-        2  # threads of the learner's update (fixed, not from the machine, for reproducibility)
-    )
-    run_dir: str = "runs/run"  # the run directory; everything this run writes goes here
+    # training episodes in the run (paper: 20,000)
+    episodes: int = 20_000
+    # episodes per batch: one MAPPO update per batch, all its episodes on the same weights (20 divides 200)
+    episodes_per_update: int = 20
+    # evaluate after every this many training episodes (paper: 200), and at the end
+    eval_every: int = 200
+    # episodes per evaluation, env seeds EVAL_SEED_BASE + i (paper: 20); 0 = no evaluation
+    eval_episodes: int = 20
+    # greedy (argmax) evaluation, the policy one would deploy; False samples like the paper's code
+    eval_deterministic: bool = True
+    # run seed: initial weights, policy sampling, minibatch order, training env seeds (0 ≤ seed < 2000)
+    seed: int = 0
+    # rollout worker processes, one env each; 1 = in this process. Results do not depend on it
+    workers: int = 1
+    # threads of the learner's update (fixed, not from the machine, for reproducibility)
+    torch_threads: int = 2
+    # the run directory; everything this run writes goes here
+    run_dir: str = "runs/run"
 
     def __post_init__(self) -> None:
         checks = {
