@@ -3,13 +3,14 @@ references on random states (no SUMO), and whole seeded episodes of both paths (
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 
 import numpy as np
 import pytest
 
 from marl_hss_sumo.env import fast
-from marl_hss_sumo.env.topology import compute_topology
+from marl_hss_sumo.env.topology import Topology, compute_topology
 from marl_hss_sumo.shield.params import ShieldParams
 from marl_hss_sumo.shield.shield import HybridSafetyShield
 from marl_hss_sumo.shield.state import NeighbourState
@@ -19,11 +20,7 @@ pytestmark = pytest.mark.skipif(
 )
 
 LANES = (-2.0, -6.0, -10.0)
-FIELDS = (
-    "leader", "leader_gap", "wall_gap", "target_lead", "target_lead_gap", "target_rear", "target_rear_gap",
-    "follower", "physical_leader", "physical_gap", "origin_leader", "origin_leader_gap", "goal_leader",
-    "goal_leader_gap",
-)  # fmt: skip
+FIELDS = tuple(f.name for f in dataclasses.fields(Topology) if f.name != "any_moving")  # the arrays
 HALF_WIDTH, WALL_X, BAND_HI, ACCEL_Y, RAMP, GAIN, DT = 1.0, 420.0, -4.0, -6.0, 2, 0.6, 0.067
 
 

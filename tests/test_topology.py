@@ -2,17 +2,15 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
-from marl_hss_sumo.env.topology import NONE, compute_topology, compute_topology_small
+from marl_hss_sumo.env.topology import NONE, Topology, compute_topology, compute_topology_small
 
 LANES = (-2.0, -6.0, -10.0)
-FIELDS = (
-    "leader", "leader_gap", "wall_gap", "target_lead", "target_lead_gap", "target_rear", "target_rear_gap",
-    "follower", "physical_leader", "physical_gap", "origin_leader", "origin_leader_gap", "goal_leader",
-    "goal_leader_gap",
-)  # fmt: skip
+FIELDS = tuple(f.name for f in dataclasses.fields(Topology) if f.name != "any_moving")  # the arrays
 
 
 def _random_case(rng: np.random.Generator, n: int):

@@ -111,7 +111,6 @@ class MergeEnv(ParallelEnv):
         self._remember(slots, snap)
         self._n_cars = len(spawns)  # the most cars alive at once: cars only leave during an episode
         self._policy_steps = 0
-        self.seed_used = seed
         observations = self._observations(slots)
         return {a: observations[i] for i, a in enumerate(self.agents)}, {a: {} for a in self.agents}
 
@@ -493,7 +492,7 @@ class MergeEnv(ParallelEnv):
             slot = slots[i]
             target = self._target_y[slot]
             started = not math.isnan(self._goal_y[slot])
-            if allowed[i] or (started and self._committed_one(slot)):
+            if allowed[i] or (started and bool(self._committed(slot))):
                 self._goal_y[slot] = target
                 self.sim.move_lateral(names[i], target - self._y[slot])
             elif started:  # the rule failed midway: back to the origin lane's centre
@@ -505,12 +504,7 @@ class MergeEnv(ParallelEnv):
                 self._target_y[slot] = np.nan
                 stats["refused"][slot] += 1
 
-    def _committed_one(self, slot: int) -> bool:
-        """:meth:`_committed` of one car, on scalars (the same float operations)."""
-        y = self._y[slot]
-        return bool(abs(y - self._target_y[slot]) < abs(y - self._origin_y[slot]))
-
-    def _committed(self, slots: np.ndarray) -> np.ndarray:
+    def _committed(self, slots: np.ndarray | int) -> np.ndarray:
         """Lane changes that can no longer be aborted: the car's centre has crossed the lane border (SUMO has
         moved it to the target lane), as the reference's lane index flip."""
         y = self._y[slots]

@@ -12,7 +12,6 @@ import numpy as np
 
 from marl_hss_sumo.scenario import RewardConfig
 
-TERMS = ("collision", "high_speed", "headway", "merging_lane")
 MIN_GAP_FOR_LOG = 0.1  # [m] the headway log is undefined at contact; clamp so the cost stays finite
 
 

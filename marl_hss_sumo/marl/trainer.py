@@ -296,24 +296,16 @@ class _CsvLog:
         _atomic_write_bytes(self.path, buf.getvalue().encode())
 
 
-def _git_info() -> dict[str, Any]:
+def _git(*args: str) -> str:
     root = Path(__file__).resolve().parents[2]
+    return subprocess.run(
+        ["git", "-C", str(root), *args], capture_output=True, text=True, timeout=10, check=True
+    ).stdout.strip()
+
+
+def _git_info() -> dict[str, Any]:
     try:
-        commit = subprocess.run(
-            ["git", "-C", str(root), "rev-parse", "HEAD"],
-            capture_output=True,
-            text=True,
-            timeout=10,
-            check=True,
-        ).stdout.strip()
-        status = subprocess.run(
-            ["git", "-C", str(root), "status", "--porcelain"],
-            capture_output=True,
-            text=True,
-            timeout=10,
-            check=True,
-        ).stdout
-        return {"commit": commit, "dirty": bool(status.strip())}
+        return {"commit": _git("rev-parse", "HEAD"), "dirty": bool(_git("status", "--porcelain"))}
     except (OSError, subprocess.SubprocessError):
         return {"commit": None, "dirty": None}
 

@@ -113,26 +113,24 @@ class NeighbourState:
         return cls(**{name: np.array([value]) for name, value in values.items()})
 
 
-def _vector(name: str, value: Any, n: int, default: float) -> FloatArray:
+def _per_vehicle(name: str, value: Any, n: int, default: float | bool, dtype: type) -> np.ndarray:
+    """``value`` as an (n,) array of ``dtype``: None gives ``default`` everywhere, one value is broadcast."""
     if value is None:
-        return np.full(n, default)
-    array = np.array(value, dtype=float, ndmin=1)
+        return np.full(n, default, dtype=dtype)
+    array = np.array(value, dtype=dtype, ndmin=1)
     if array.shape == (1,) and n != 1:
         array = np.full(n, array[0])
     if array.shape != (n,):
         raise ValueError(f"NeighbourState.{name} must have shape ({n},) like v, got {array.shape}")
     return array
+
+
+def _vector(name: str, value: Any, n: int, default: float) -> FloatArray:
+    return _per_vehicle(name, value, n, default, float)
 
 
 def _flags(name: str, value: Any, n: int) -> BoolArray:
-    if value is None:
-        return np.zeros(n, dtype=bool)
-    array = np.array(value, dtype=bool, ndmin=1)
-    if array.shape == (1,) and n != 1:
-        array = np.full(n, array[0])
-    if array.shape != (n,):
-        raise ValueError(f"NeighbourState.{name} must have shape ({n},) like v, got {array.shape}")
-    return array
+    return _per_vehicle(name, value, n, False, bool)
 
 
 @dataclass(slots=True)

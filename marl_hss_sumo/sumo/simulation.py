@@ -39,8 +39,21 @@ ROUTES = {  # route id -> edges; a car departs on the first edge
 }
 
 
+class _PerCar:
+    """Arrays in the order of ``names``: the length and the name -> position map."""
+
+    __slots__ = ()
+    names: list[str]
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def index(self) -> dict[str, int]:
+        return {name: i for i, name in enumerate(self.names)}
+
+
 @dataclass
-class Snapshot:
+class Snapshot(_PerCar):
     """All CAVs of one step, as arrays in the order of ``names``.
 
     ``x``/``y`` are SUMO's vehicle position: the centre of the front bumper. ``heading`` is the yaw relative to
@@ -60,12 +73,6 @@ class Snapshot:
     length: np.ndarray
     lane_ids: list[str] = field(default_factory=list)
 
-    def __len__(self) -> int:
-        return len(self.names)
-
-    def index(self) -> dict[str, int]:
-        return {name: i for i, name in enumerate(self.names)}
-
     def as_array(self) -> np.ndarray:
         """Numeric columns stacked (N, 9), for hashing and comparisons."""
         return np.column_stack(
@@ -75,7 +82,7 @@ class Snapshot:
 
 
 @dataclass(slots=True)
-class Kinematics:
+class Kinematics(_PerCar):
     """The part of a :class:`Snapshot` a controller's loop needs, from 4 libsumo getters per car instead of 8
     (the same values as the snapshot's fields of the same names). ``Simulation.kinematics()``."""
 
@@ -89,12 +96,6 @@ class Kinematics:
     length: np.ndarray
     columns: np.ndarray | None = None
     """(4, N) [x, y, speed, heading] stacked: the rows are the arrays above (one copy writes them all)."""
-
-    def __len__(self) -> int:
-        return len(self.names)
-
-    def index(self) -> dict[str, int]:
-        return {name: i for i, name in enumerate(self.names)}
 
 
 @dataclass(frozen=True)
@@ -341,7 +342,7 @@ class Simulation:
         names, ids = self._ids()
         names = list(names)
         n = len(names)
-        cols = np.empty((8, n))
+        cols = np.empty((7, n))
         lane = np.empty(n, dtype=np.int8)
         lane_ids = []
         for i, vid in enumerate(ids):
@@ -351,7 +352,7 @@ class Simulation:
             lane[i] = self._lane_code.get(lane_id, MAIN)
             cols[:, i] = (
                 x, y, vehicle.getLanePosition(vid), vehicle.getLateralLanePosition(vid), vehicle.getSpeed(vid),
-                vehicle.getLateralSpeed(vid), vehicle.getAngle(vid), 0.0,
+                vehicle.getLateralSpeed(vid), vehicle.getAngle(vid),
             )  # fmt: skip
         heading = np.radians(90.0 - cols[6])  # SUMO angles are compass degrees: 90 = east = +x
         length = np.full(n, self.scenario.vehicle.length)
