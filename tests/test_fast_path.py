@@ -141,7 +141,8 @@ def test_step_kernel_is_topology_plus_certify(seed, barrier):
     idx, x, y, length, v, heading, lane, goal, target, origin, target_speed = case
     p = fast.parameters(
         half_width=HALF_WIDTH, wall_x=WALL_X, band_hi=BAND_HI, accel_y=ACCEL_Y, ramp=RAMP, speed_gain=GAIN,
-        ll_a_min=-12.5, ll_a_max=6.0, dt=DT, shield=params, min_speed=0.1,
+        ll_a_min=-12.5, ll_a_max=6.0, dt=DT, shield=params, min_speed=0.1, main=0, main_y=-2.0, settle=0.05,
+        reach=150.0,
     )  # fmt: skip
     slots = len(goal)
     headway_gap, min_th = np.full(slots, -7.0), np.full(slots, np.inf)

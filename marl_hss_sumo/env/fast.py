@@ -39,8 +39,11 @@ except ImportError:  # pragma: no cover - exercised without numba
 # layout of the scalar parameter vector (one float64 array instead of many arguments: cheaper dispatch)
 (
     P_HALF_WIDTH, P_WALL_X, P_BAND_HI, P_ACCEL_Y, P_RAMP, P_GAIN, P_LL_A_MIN, P_LL_A_MAX, P_DT, P_SHIELD,
-    P_BRAKING, P_ETA, P_TAU, P_X_BUFF, P_A_MIN, P_A_MAX, P_BRAKE, P_TOL, P_MIN_SPEED, N_PARAMS,
-) = range(20)  # fmt: skip
+    P_BRAKING, P_ETA, P_TAU, P_X_BUFF, P_A_MIN, P_A_MAX, P_BRAKE, P_TOL, P_MIN_SPEED, P_MAIN, P_MAIN_Y,
+    P_SETTLE, P_REACH, N_PARAMS,
+) = range(24)  # fmt: skip
+# rows of the per-slot step counters (MergeEnv.STEP_STATS order)
+C_INTERVENED, C_INFEASIBLE, C_ABORTED, C_REFUSED = range(4)
 
 
 def load() -> bool:
@@ -50,13 +53,16 @@ def load() -> bool:
 
 
 def parameters(
-    *, half_width, wall_x, band_hi, accel_y, ramp, speed_gain, ll_a_min, ll_a_max, dt, shield, min_speed
-) -> np.ndarray:
-    """The kernel's scalars; ``shield`` is a ShieldParams or None (unshielded)."""
+    *, half_width, wall_x, band_hi, accel_y, ramp, speed_gain, ll_a_min, ll_a_max, dt, shield, min_speed,
+    main, main_y, settle, reach,
+) -> np.ndarray:  # fmt: skip
+    """The kernel's scalars; ``shield`` is a ShieldParams or None (unshielded). ``main`` / ``main_y``: the main
+    lane's code and centre, ``settle``: how close to its goal a lane change is done, ``reach``: perception range
+    (the regional reward's neighbours)."""
     p = np.zeros(N_PARAMS)
     p[P_HALF_WIDTH], p[P_WALL_X], p[P_BAND_HI], p[P_ACCEL_Y] = half_width, wall_x, band_hi, accel_y
     p[P_RAMP], p[P_GAIN], p[P_LL_A_MIN], p[P_LL_A_MAX], p[P_DT] = ramp, speed_gain, ll_a_min, ll_a_max, dt
-    p[P_MIN_SPEED] = min_speed
+    p[P_MIN_SPEED], p[P_MAIN], p[P_MAIN_Y], p[P_SETTLE], p[P_REACH] = min_speed, main, main_y, settle, reach
     if shield is not None:
         if shield.solver != "closed_form":
             raise ValueError("the fast path implements the closed form only")
@@ -247,13 +253,10 @@ def _lane_change_allowed(p, v, c, v_safe, tl_gap, tl_v, tr_gap, tr_v):
 
 
 @njit(cache=True)
-def step_kernel(p, idx, x, y, length, v, cos_all, lane, goal_y, target_y, origin_y, target_speed,
-                headway_gap, step_min_th):  # fmt: skip
-    """One SUMO step of the env's Python side. Per-slot arrays (``goal_y`` ... ``step_min_th``) are indexed
-    through ``idx``; ``headway_gap`` and ``step_min_th`` are updated in place. Returns
-    (v_cmd, lc_allowed, intervened, infeasible) in snapshot order."""
-    n = x.shape[0]
-    hw = p[P_HALF_WIDTH]
+def _topology_inputs(p, idx, y, goal_y, target_y, origin_y):
+    """What MergeEnv._topology_of hands the topology: (goal, target, origin, moving, changing, sees_wall) in
+    snapshot order."""
+    n = idx.shape[0]
     goal, target, origin = np.empty(n), np.empty(n), np.empty(n)
     moving, changing, sees_wall = np.empty(n, np.bool_), np.empty(n, np.bool_), np.empty(n, np.bool_)
     for i in range(n):
@@ -265,6 +268,18 @@ def step_kernel(p, idx, x, y, length, v, cos_all, lane, goal_y, target_y, origin
         if changing[i]:
             committed = moving[i] and abs(y[i] - target[i]) < abs(y[i] - origin[i])
             sees_wall[i] = sees_wall[i] or not committed
+    return goal, target, origin, moving, changing, sees_wall
+
+
+@njit(cache=True)
+def step_kernel(p, idx, x, y, length, v, cos_all, lane, goal_y, target_y, origin_y, target_speed,
+                headway_gap, step_min_th):  # fmt: skip
+    """One SUMO step of the env's Python side. Per-slot arrays (``goal_y`` ... ``step_min_th``) are indexed
+    through ``idx``; ``headway_gap`` and ``step_min_th`` are updated in place. Returns
+    (v_cmd, lc_allowed, intervened, infeasible) in snapshot order."""
+    n = x.shape[0]
+    hw = p[P_HALF_WIDTH]
+    goal, target, origin, moving, changing, sees_wall = _topology_inputs(p, idx, y, goal_y, target_y, origin_y)
     index, gap = topology_kernel(
         x, y, length, hw, moving, origin, goal, changing, target, sees_wall, p[P_WALL_X], False
     )
@@ -311,3 +326,96 @@ def step_kernel(p, idx, x, y, length, v, cos_all, lane, goal_y, target_y, origin
             hit, bad = hit or h2, bad or b2
         v_cmd[i], intervened[i], infeasible[i] = v_safe, hit, bad
     return v_cmd, allowed, intervened, infeasible
+
+
+@njit(cache=True)
+def remember_kernel(p, idx, columns, lane, length, motion, lane_all, length_all, merged, goal_y, target_y):
+    """MergeEnv._remember: the cars' x, y, speed, heading (``columns``, 4 × n), lane and length into their slots,
+    the merged flags, and lane changes that have reached their goal (or lost their way back) settled."""
+    n = idx.shape[0]
+    for i in range(n):
+        s = idx[i]
+        for r in range(4):
+            motion[r, s] = columns[r, i]
+        lane_all[s], length_all[s] = lane[i], length[i]
+        if lane[i] == p[P_MAIN]:
+            merged[s] = True
+        goal = goal_y[s]
+        if goal == goal:  # moving sideways
+            settled = abs(columns[1, i] - goal) < p[P_SETTLE]
+            if columns[0, i] > p[P_WALL_X] and goal == p[P_ACCEL_Y]:  # past the dead end: no way back
+                goal_y[s] = p[P_MAIN_Y]
+            if settled:
+                goal_y[s] = math.nan
+                target_y[s] = math.nan
+
+
+@njit(cache=True)
+def substep_kernel(p, idx, columns, cos_all, lane, length, motion, lane_all, length_all, merged, goal_y,
+                   target_y, origin_y, target_speed, headway_gap, step_min_th, counts):  # fmt: skip
+    """One SUMO step of MergeEnv's fast path: :func:`remember_kernel`, :func:`step_kernel` and the lateral
+    decisions of MergeEnv._lateral, with the per-slot ``counts`` (C_* rows) updated in place. Returns
+    (v_cmd, lateral): the speed commands, and the sideways distance to command (nan: none) of each car."""
+    remember_kernel(p, idx, columns, lane, length, motion, lane_all, length_all, merged, goal_y, target_y)
+    v_cmd, allowed, intervened, infeasible = step_kernel(
+        p, idx, columns[0], columns[1], length, columns[2], cos_all, lane, goal_y, target_y, origin_y,
+        target_speed, headway_gap, step_min_th,
+    )  # fmt: skip
+    n = idx.shape[0]
+    lateral = np.full(n, math.nan)
+    for i in range(n):
+        s = idx[i]
+        if intervened[i]:
+            counts[C_INTERVENED, s] += 1
+        if infeasible[i]:
+            counts[C_INFEASIBLE, s] += 1
+        target = target_y[s]
+        if target != target:  # no lane change requested
+            continue
+        y, origin = motion[1, s], origin_y[s]
+        started = goal_y[s] == goal_y[s]
+        if allowed[i] or (started and abs(y - target) < abs(y - origin)):  # allowed, or past the border
+            goal_y[s] = target
+            lateral[i] = target - y
+        elif started:  # the rule failed midway: back to the origin lane's centre
+            goal_y[s] = origin
+            target_y[s] = math.nan
+            lateral[i] = origin - y
+            counts[C_ABORTED, s] += 1
+        else:  # refused before it started: nothing moved
+            target_y[s] = math.nan
+            counts[C_REFUSED, s] += 1
+    return v_cmd, lateral
+
+
+@njit(cache=True)
+def neighbours_kernel(p, idx, x, y, length, goal_y, target_y, origin_y, headway_gap, neighbours):
+    """After a policy step: MergeEnv._topology_of (with followers) and _remember_neighbours compiled; updates
+    ``headway_gap`` and the ``neighbours`` rows (leader, follower, nearest ahead / behind in the other lane
+    family within reach; slots, NONE when absent) of the cars in ``idx``."""
+    n = idx.shape[0]
+    goal, target, origin, moving, changing, sees_wall = _topology_inputs(p, idx, y, goal_y, target_y, origin_y)
+    index, gap = topology_kernel(
+        x, y, length, p[P_HALF_WIDTH], moving, origin, goal, changing, target, sees_wall, p[P_WALL_X], True
+    )
+    reach = p[P_REACH]
+    for i in range(n):
+        headway_gap[idx[i]] = gap[4, i]
+    for i in range(n):
+        family = y[i] > p[P_BAND_HI]
+        ahead = behind = NONE
+        ahead_dx = behind_dx = math.inf
+        for j in range(n):
+            if (y[j] > p[P_BAND_HI]) != family:
+                dx = x[j] - x[i]
+                if abs(dx) <= reach:
+                    if dx > 0:
+                        if dx < ahead_dx:
+                            ahead_dx, ahead = dx, j
+                    elif -dx < behind_dx:
+                        behind_dx, behind = -dx, j
+        s, leader, follower = idx[i], index[0, i], index[6, i]
+        neighbours[s, 0] = idx[leader] if leader >= 0 else NONE
+        neighbours[s, 1] = idx[follower] if follower >= 0 else NONE
+        neighbours[s, 2] = idx[ahead] if ahead >= 0 else NONE
+        neighbours[s, 3] = idx[behind] if behind >= 0 else NONE

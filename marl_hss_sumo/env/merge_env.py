@@ -32,7 +32,8 @@ ACTION_NAMES = ("lane_left", "idle", "lane_right", "faster", "slower")
 LANE_CHANGE_DONE = 0.05  # [m] within this of the target lane centre a lane change is complete
 ACCEL_BAND = (road.ACCEL_LANE_Y - road.LANE_WIDTH / 2, road.ACCEL_LANE_Y + road.LANE_WIDTH / 2)
 MIN_SPEED_FOR_HEADWAY = 0.1  # [m/s] time headway = gap / max(v, this)
-STEP_STATS = ("intervened", "infeasible", "aborted", "refused")
+STEP_STATS = ("intervened", "infeasible", "aborted", "refused")  # rows of a step's per-slot counts
+INTERVENED, INFEASIBLE, ABORTED, REFUSED = range(len(STEP_STATS))
 
 
 class MergeEnv(ParallelEnv):
@@ -122,7 +123,7 @@ class MergeEnv(ParallelEnv):
         slots = np.array([slot_of[a] for a in acting], dtype=int)
         self._apply_actions(acting, actions)
         n_possible = len(self.possible_agents)
-        step_stats = {name: [0] * n_possible for name in STEP_STATS}  # counts per slot
+        step_stats = np.zeros((len(STEP_STATS), n_possible), dtype=np.int64)  # counts per slot
         step_min_th = np.full(n_possible, np.inf)
         crashed_now: list[str] = []
         left_now: list[str] = []
@@ -131,19 +132,17 @@ class MergeEnv(ParallelEnv):
             if not len(snap):
                 break
             idx = self._index(snap.names)
-            self._remember(idx, snap)
-            if self._fast:  # the same topology, commands, shield and headways, compiled
-                v_cmd, allowed = self._fast_motion(idx, snap, step_stats, step_min_th)
-                self._lateral(snap.names, idx, allowed, step_stats)
-                sim.set_speeds(snap.names, v_cmd)
+            if self._fast:  # the same bookkeeping, topology, commands, shield and headways, compiled
+                v_cmd = self._fast_substep(idx, snap, step_stats, step_min_th)
             else:
+                self._remember(idx, snap)
                 topo = self._topology_of(idx, snap, followers=False)  # followers: only for the reward, below
                 v_cmd, allowed = self._motion_and_shield(idx, snap, topo, step_stats)
                 self._lateral(snap.names, idx, allowed, step_stats)
-                sim.set_speeds(snap.names, v_cmd)
                 # +inf (no leader) / a positive speed stays +inf
                 th = topo.physical_gap / np.maximum(snap.speed, MIN_SPEED_FOR_HEADWAY)
                 step_min_th[idx] = np.minimum(step_min_th[idx], th)
+            sim.set_speeds(snap.names, v_cmd)
             events = sim.step(snap)
             for crash in events.crashes:
                 for name in crash.names:
@@ -157,8 +156,11 @@ class MergeEnv(ParallelEnv):
         final = sim.kinematics()  # cached: the next step's first read costs nothing
         if len(final):
             fidx = self._index(final.names)
-            self._remember(fidx, final)
-            self._remember_neighbours(fidx, final, self._topology_of(fidx, final, followers=True))
+            if self._fast:
+                self._fast_remember_neighbours(fidx, final)
+            else:
+                self._remember(fidx, final)
+                self._remember_neighbours(fidx, final, self._topology_of(fidx, final, followers=True))
         for name in crashed_now + left_now:
             self._alive[slot_of[name]] = False
         crashed_mask = np.zeros(n_possible, dtype=bool)
@@ -178,7 +180,7 @@ class MergeEnv(ParallelEnv):
         done = set(crashed_now) | set(left_now)
         crashed_set = set(crashed_now)
         speed, min_th = self._speed.tolist(), step_min_th.tolist()
-        intervened, infeasible, aborted, refused = (step_stats[k] for k in STEP_STATS)
+        intervened, infeasible, aborted, refused = step_stats.tolist()
         regional_l, local_l = regional.tolist(), local.tolist()
         term_lists = [(f"reward_{k}", v.tolist()) for k, v in terms.items()]
         for i, (agent, slot) in enumerate(zip(acting, slots.tolist(), strict=True)):
@@ -388,30 +390,43 @@ class MergeEnv(ParallelEnv):
             accel_y=road.ACCEL_LANE_Y, ramp=RAMP, speed_gain=self.scenario.motion.speed_gain,
             ll_a_min=sh.a_min, ll_a_max=sh.a_max, dt=self.dt,
             shield=None if self.shield is None else self.shield.params, min_speed=MIN_SPEED_FOR_HEADWAY,
+            main=MAIN, main_y=road.MAIN_LANE_Y, settle=LANE_CHANGE_DONE,
+            reach=self.scenario.observation.perception_range,
         )  # fmt: skip
 
-    def _fast_motion(
-        self, idx: np.ndarray, snap, stats, step_min_th: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`_topology_of` + :meth:`_motion_and_shield` + the headway update of :meth:`step`, in one
-        compiled call (:func:`marl_hss_sumo.env.fast.step_kernel`: the same float operations)."""
-        from marl_hss_sumo.env.fast import step_kernel
+    def _fast_substep(self, idx: np.ndarray, snap, counts: np.ndarray, step_min_th: np.ndarray) -> np.ndarray:
+        """:meth:`_remember`, :meth:`_topology_of`, :meth:`_motion_and_shield`, :meth:`_lateral`'s decisions and
+        the headway update of :meth:`step` in one compiled call (:func:`marl_hss_sumo.env.fast.substep_kernel`:
+        the same float operations); then the lateral commands it decided. Returns the speed commands."""
+        from marl_hss_sumo.env.fast import substep_kernel
 
         self._vehicle_steps += len(idx)
-        shielded = self.shield is not None
-        v_cmd, allowed, intervened, infeasible = step_kernel(
-            self._fast_params, idx, snap.x, snap.y, snap.length, snap.speed,
-            np.cos(snap.heading) if shielded else snap.heading, snap.lane, self._goal_y, self._target_y,
-            self._origin_y, self._target_speed, self._headway_gap, step_min_th,
+        v_cmd, lateral = substep_kernel(
+            self._fast_params, idx, snap.columns,
+            np.cos(snap.heading) if self.shield is not None else snap.heading, snap.lane, snap.length,
+            self._motion, self._lane, self._length, self._merged, self._goal_y, self._target_y, self._origin_y,
+            self._target_speed, self._headway_gap, step_min_th, counts,
         )  # fmt: skip
-        if shielded:
-            slots = idx.tolist()
-            for name, flags in (("intervened", intervened), ("infeasible", infeasible)):
-                if flags.any():
-                    counts = stats[name]
-                    for i in np.flatnonzero(flags).tolist():
-                        counts[slots[i]] += 1
-        return v_cmd, allowed
+        commanded = lateral == lateral  # not nan
+        if commanded.any():
+            names = snap.names
+            for i in np.flatnonzero(commanded).tolist():
+                self.sim.move_lateral(names[i], float(lateral[i]))
+        return v_cmd
+
+    def _fast_remember_neighbours(self, idx: np.ndarray, snap) -> None:
+        """:meth:`_remember`, then :meth:`_topology_of` and :meth:`_remember_neighbours`, compiled."""
+        from marl_hss_sumo.env.fast import neighbours_kernel, remember_kernel
+
+        params = self._fast_params
+        remember_kernel(
+            params, idx, snap.columns, snap.lane, snap.length, self._motion, self._lane, self._length,
+            self._merged, self._goal_y, self._target_y,
+        )  # fmt: skip
+        neighbours_kernel(
+            params, idx, snap.x, snap.y, snap.length, self._goal_y, self._target_y, self._origin_y,
+            self._headway_gap, self._neighbours,
+        )  # fmt: skip
 
     def _motion_and_shield(self, idx: np.ndarray, snap, topo, stats) -> tuple[np.ndarray, np.ndarray]:
         sh = self.scenario.shield
@@ -473,12 +488,11 @@ class MergeEnv(ParallelEnv):
             intervened[i] = intervened[i] or intervened[r]
             infeasible[i] = infeasible[i] or infeasible[r]
         slots = idx.tolist()
-        stats_intervened, stats_infeasible = stats["intervened"], stats["infeasible"]
         for i in range(n):
             if intervened[i]:
-                stats_intervened[slots[i]] += 1
+                stats[INTERVENED, slots[i]] += 1
             if infeasible[i]:
-                stats_infeasible[slots[i]] += 1
+                stats[INFEASIBLE, slots[i]] += 1
         return v_safe[:n], allowed[:n]
 
     def _lateral(self, names: list[str], idx: np.ndarray, allowed: np.ndarray, stats) -> None:
@@ -499,10 +513,10 @@ class MergeEnv(ParallelEnv):
                 self._goal_y[slot] = self._origin_y[slot]
                 self._target_y[slot] = np.nan
                 self.sim.move_lateral(names[i], self._origin_y[slot] - self._y[slot])
-                stats["aborted"][slot] += 1
+                stats[ABORTED, slot] += 1
             else:  # refused before it started: nothing moved
                 self._target_y[slot] = np.nan
-                stats["refused"][slot] += 1
+                stats[REFUSED, slot] += 1
 
     def _committed(self, slots: np.ndarray | int) -> np.ndarray:
         """Lane changes that can no longer be aborted: the car's centre has crossed the lane border (SUMO has
@@ -538,10 +552,11 @@ class MergeEnv(ParallelEnv):
             float(np.add.reduce(self._speed[alive_before]) / len(alive_before)) if len(alive_before) else 0.0
         )
         self._min_th = min(self._min_th, float(step_min_th.min()) if len(step_min_th) else math.inf)
-        self._interventions += sum(stats["intervened"])
-        self._infeasible += sum(stats["infeasible"])
-        self._aborts += sum(stats["aborted"])
-        self._refusals += sum(stats["refused"])
+        totals = stats.sum(axis=1).tolist()
+        self._interventions += totals[INTERVENED]
+        self._infeasible += totals[INFEASIBLE]
+        self._aborts += totals[ABORTED]
+        self._refusals += totals[REFUSED]
         self._crashes = sum(self._crash_counter.values())
 
 

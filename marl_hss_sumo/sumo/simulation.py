@@ -80,6 +80,11 @@ class Snapshot(_PerCar):
              self.heading, self.length]
         )  # fmt: skip
 
+    @property
+    def columns(self) -> np.ndarray:
+        """(4, N) [x, y, speed, heading], as :attr:`Kinematics.columns`."""
+        return np.array([self.x, self.y, self.speed, self.heading])
+
 
 @dataclass(slots=True)
 class Kinematics(_PerCar):
