@@ -279,7 +279,9 @@ def step_kernel(p, idx, x, y, length, v, cos_all, lane, goal_y, target_y, origin
     (v_cmd, lc_allowed, intervened, infeasible) in snapshot order."""
     n = x.shape[0]
     hw = p[P_HALF_WIDTH]
-    goal, target, origin, moving, changing, sees_wall = _topology_inputs(p, idx, y, goal_y, target_y, origin_y)
+    goal, target, origin, moving, changing, sees_wall = _topology_inputs(
+        p, idx, y, goal_y, target_y, origin_y
+    )
     index, gap = topology_kernel(
         x, y, length, hw, moving, origin, goal, changing, target, sees_wall, p[P_WALL_X], False
     )
@@ -394,7 +396,9 @@ def neighbours_kernel(p, idx, x, y, length, goal_y, target_y, origin_y, headway_
     ``headway_gap`` and the ``neighbours`` rows (leader, follower, nearest ahead / behind in the other lane
     family within reach; slots, NONE when absent) of the cars in ``idx``."""
     n = idx.shape[0]
-    goal, target, origin, moving, changing, sees_wall = _topology_inputs(p, idx, y, goal_y, target_y, origin_y)
+    goal, target, origin, moving, changing, sees_wall = _topology_inputs(
+        p, idx, y, goal_y, target_y, origin_y
+    )
     index, gap = topology_kernel(
         x, y, length, p[P_HALF_WIDTH], moving, origin, goal, changing, target, sees_wall, p[P_WALL_X], True
     )
