@@ -247,3 +247,23 @@ def test_fast_and_python_paths_give_identical_trajectories(monkeypatch, scenario
         finally:
             env.close()
     assert results[0] == results[1]
+
+
+@pytest.mark.parametrize("seed", range(200))
+def test_observations_kernel_is_build_observations(seed):
+    from marl_hss_sumo.env.observation import build_observations, kinematics
+    from marl_hss_sumo.scenario import ObservationConfig
+
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(1, 10))
+    config = ObservationConfig(neighbours=int(rng.integers(0, 6)))
+    x = rng.uniform(0.0, 400.0, n)
+    if n > 3:  # exact |Δx| ties, and a car exactly at the perception range
+        x[1], x[2] = x[0] - 7.0, x[0] + 7.0
+        x[3] = x[0] + config.perception_range
+    y = rng.choice(LANES, n) + rng.choice([0.0, 0.0, 0.7], n)
+    if n > 3:
+        y[3] = y[0]
+    kin = kinematics(x, y, rng.uniform(0.0, 33.0, n), rng.choice([0.0, 0.1, -0.2], n), config)
+    got = fast.observations_kernel(kin, x, y, config.neighbours, config.perception_range)
+    _same(got, build_observations(kin, x, y, config), "observations")

@@ -423,3 +423,38 @@ def neighbours_kernel(p, idx, x, y, length, goal_y, target_y, origin_y, headway_
         neighbours[s, 1] = idx[follower] if follower >= 0 else NONE
         neighbours[s, 2] = idx[ahead] if ahead >= 0 else NONE
         neighbours[s, 3] = idx[behind] if behind >= 0 else NONE
+
+
+@njit(cache=True)
+def observations_kernel(kin, x, y, k, reach):
+    """:func:`marl_hss_sumo.env.observation.build_observations` compiled (float32 (n, (k+1)·6)): the ego row,
+    then the visible cars nearest in |Δx| (ties: the lower index first, as a stable argsort)."""
+    n, features = kin.shape[0], kin.shape[1] + 1
+    obs = np.zeros((n, (k + 1) * features), np.float32)
+    keys = np.empty(n)
+    order = np.empty(n, np.int64)
+    for i in range(n):
+        obs[i, 0] = 1.0
+        for f in range(features - 1):
+            obs[i, 1 + f] = kin[i, f]
+        if k == 0:
+            continue
+        m = 0  # visible cars, kept sorted by (|dx|, index): insertion sort of at most n - 1
+        for j in range(n):
+            if j == i:
+                continue
+            dx = x[j] - x[i]
+            if math.hypot(dx, y[j] - y[i]) <= reach:
+                key, pos = abs(dx), m
+                while pos > 0 and keys[pos - 1] > key:
+                    keys[pos], order[pos] = keys[pos - 1], order[pos - 1]
+                    pos -= 1
+                keys[pos], order[pos] = key, j
+                m += 1
+        for c in range(min(m, k)):
+            j, base = order[c], (c + 1) * features
+            obs[i, base] = 1.0
+            for f in range(features - 2):
+                obs[i, base + 1 + f] = kin[j, f] - kin[i, f]
+            obs[i, base + features - 1] = kin[j, features - 2]  # heading stays road-relative
+    return obs

@@ -112,12 +112,13 @@ class MergeEnv(ParallelEnv):
         self._remember(slots, snap)
         self._n_cars = len(spawns)  # the most cars alive at once: cars only leave during an episode
         self._policy_steps = 0
-        observations = self._observations(slots)
+        observations = self._observations(slots, *self._slot_kinematics())
         return {a: observations[i] for i, a in enumerate(self.agents)}, {a: {} for a in self.agents}
 
     def step(self, actions: dict[str, int]):
         cfg = self.scenario
         sim = self.sim
+        self._kin_cache = None  # the cars move
         acting = list(self.agents)
         slot_of = self._slot
         slots = np.array([slot_of[a] for a in acting], dtype=int)
@@ -166,11 +167,11 @@ class MergeEnv(ParallelEnv):
         crashed_mask = np.zeros(n_possible, dtype=bool)
         crashed_mask[[slot_of[n] for n in crashed_now]] = True
 
-        centre = self._x_centre()  # of every slot, as before (the same cosines)
+        centre, kin = self._slot_kinematics()
         terms = self._local_terms(slots, crashed_mask[slots], centre)
         local = sum(terms.values())
         regional = reward_mod.regional_average(local, self._regional_neighbours(slots))
-        observations = self._observations(slots, centre)
+        observations = self._observations(slots, centre, kin)
         episode_over = self._policy_steps >= cfg.simulation.episode_policy_steps or (
             bool(crashed_now) and cfg.simulation.end_on_crash
         )
@@ -205,9 +206,7 @@ class MergeEnv(ParallelEnv):
         return obs, rewards, terminations, truncations, infos
 
     def state(self) -> np.ndarray:
-        kin = obs_mod.kinematics(
-            self._x_centre(), self._y, self._speed, self._heading, self.scenario.observation
-        )
+        _, kin = self._kin_cache or self._slot_kinematics()
         present = self._alive.astype(np.float32)[:, None]
         rows = np.concatenate([present, kin * present], axis=1).astype(np.float32)
         progress = self._policy_steps / self.scenario.simulation.episode_policy_steps
@@ -260,6 +259,7 @@ class MergeEnv(ParallelEnv):
         self._headway_gap = np.full(n, np.inf)
         self._neighbours = np.full((n, 4), NONE)
         self._crash_kind: list[str | None] = [None] * n
+        self._kin_cache: tuple[np.ndarray, np.ndarray] | None = None
         self._crash_counter: Counter[str] = Counter()
         self._policy_steps = 0
         self._speed_sum = 0.0
@@ -539,11 +539,22 @@ class MergeEnv(ParallelEnv):
         position[slots] = np.arange(len(slots))
         return position[self._neighbours[slots]]
 
-    def _observations(self, slots: np.ndarray, centre_all: np.ndarray | None = None) -> np.ndarray:
+    def _slot_kinematics(self) -> tuple[np.ndarray, np.ndarray]:
+        """(x of the centre, normalised kinematics (N, 5)) of every slot, kept for :meth:`state` until the
+        cars move again."""
+        centre = self._x_centre()
+        kin = obs_mod.kinematics(centre, self._y, self._speed, self._heading, self.scenario.observation)
+        self._kin_cache = (centre, kin)
+        return centre, kin
+
+    def _observations(self, slots: np.ndarray, centre_all: np.ndarray, kin_all: np.ndarray) -> np.ndarray:
         cfg = self.scenario.observation
-        centre = (self._x_centre() if centre_all is None else centre_all)[slots]
-        kin = obs_mod.kinematics(centre, self._y[slots], self._speed[slots], self._heading[slots], cfg)
-        return obs_mod.build_observations(kin, centre, self._y[slots], cfg)
+        centre, y, kin = centre_all[slots], self._y[slots], kin_all[slots]
+        if self._fast:
+            from marl_hss_sumo.env.fast import observations_kernel
+
+            return observations_kernel(kin, centre, y, cfg.neighbours, cfg.perception_range)
+        return obs_mod.build_observations(kin, centre, y, cfg)
 
     def _accumulate(self, slots, stats, step_min_th, crashed_now) -> None:
         alive_before = slots
