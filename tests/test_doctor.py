@@ -60,3 +60,19 @@ def test_missing_backend_is_a_clear_error_not_an_import_error(monkeypatch):
     monkeypatch.setattr(locate.importlib, "import_module", refuse)
     with pytest.raises(locate.SumoNotFound, match=r"`libsumo` cannot be imported .*pip install libsumo"):
         locate.import_backend("libsumo")
+
+
+def test_sumo_home_set_by_importing_libsumo_is_looked_past(monkeypatch, tmp_path):
+    """`import libsumo` sets SUMO_HOME to the data-only `sumo_data` wheel when it was unset: not an error."""
+    data_only = tmp_path / "sumo_data"
+    (data_only / "data").mkdir(parents=True)
+    monkeypatch.setenv("SUMO_HOME", str(data_only))
+    locate.find_sumo.cache_clear()
+    try:
+        install = locate.find_sumo()
+    except locate.SumoNotFound as err:  # no other SUMO on this machine: the search went on past SUMO_HOME
+        assert "does not look like a SUMO installation" not in str(err)
+    else:
+        assert install.source != "SUMO_HOME"
+    finally:
+        locate.find_sumo.cache_clear()

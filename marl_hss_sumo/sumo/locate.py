@@ -90,10 +90,18 @@ def _wheel_home() -> Path | None:
     return Path(home) if home else None
 
 
+def _is_sumo_data_wheel(home: Path) -> bool:
+    """The ``sumo-data`` wheel's folder (``data/`` only, no ``bin/`` or ``tools/``): ``import libsumo`` puts it
+    into SUMO_HOME when SUMO_HOME is unset, so a process that imported libsumo first would otherwise reject it."""
+    return home.name == "sumo_data" and (home / "data").is_dir() and not (home / "bin").is_dir()
+
+
 @functools.cache
 def find_sumo() -> SumoInstall:
     """Locate SUMO; raises :class:`SumoNotFound` with the fix when none is installed."""
     env_home = os.environ.get("SUMO_HOME")
+    if env_home and _is_sumo_data_wheel(Path(env_home)):
+        env_home = None  # set by `import libsumo` when SUMO_HOME was unset: not the user's choice, look on
     if env_home:
         home = Path(env_home)
         if not (home / "bin").is_dir() and not (home / "tools").is_dir():
