@@ -60,11 +60,13 @@ class NumpyActor:
     def log_probs(self, obs: np.ndarray) -> np.ndarray:
         h = obs
         for k, (w, b) in enumerate(self.layers):
-            h = h @ w + b
+            h = h @ w  # a new array: the in-place operations below never touch ``obs``
+            h += b
             if k < len(self.layers) - 1:
                 np.maximum(h, 0.0, out=h)
-        h = h - h.max(axis=1, keepdims=True)
-        return h - np.log(np.exp(h).sum(axis=1, keepdims=True))
+        h -= h.max(axis=1, keepdims=True)
+        h -= np.log(np.exp(h).sum(axis=1, keepdims=True))
+        return h
 
     def act(
         self, obs: np.ndarray, rng: np.random.Generator, deterministic: bool
@@ -109,8 +111,8 @@ def run_episode(
 
     def obs_row(d: dict[str, Any]) -> np.ndarray:
         row = np.zeros((n_pool, spec.obs_dim), np.float32)
-        for a, o in d.items():
-            row[index[a]] = np.asarray(o, np.float32).reshape(-1)
+        if d:  # one conversion for all agents
+            row[[index[a] for a in d]] = np.asarray(list(d.values()), np.float32).reshape(len(d), -1)
         return row
 
     obs_rows = [obs_row(obs_dict)]

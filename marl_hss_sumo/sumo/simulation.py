@@ -200,6 +200,7 @@ class Simulation:
         )
         self._generation = 0  # counts every change made through this object (see kinematics())
         self._kinematics: tuple[int, float, Kinematics] | None = None
+        self._length_cache: dict[int, np.ndarray] = {}
         self.dt = float("nan")
 
     # ----------------------------------------------------------------------------------------------------------
@@ -403,10 +404,17 @@ class Simulation:
             cols = np.empty((4, 0))
         lane = np.array([code(lane_of(v), MAIN) for v in ids], dtype=np.int8)
         np.radians(90.0 - cols[3], out=cols[3])  # heading; SUMO angles are compass degrees: 90 = east = +x
-        length = np.full(n, self.scenario.vehicle.length)
-        kin = Kinematics(time, list(names), cols[0], cols[1], lane, cols[2], cols[3], length, cols)
+        kin = Kinematics(time, list(names), cols[0], cols[1], lane, cols[2], cols[3], self._lengths(n), cols)
         self._kinematics = (self._generation, time, kin)
         return kin
+
+    def _lengths(self, n: int) -> np.ndarray:
+        """The cars' lengths (all of the scenario's one type), shared read-only between reads of ``n`` cars."""
+        cached = self._length_cache.get(n)
+        if cached is None:
+            cached = self._length_cache[n] = np.full(n, self.scenario.vehicle.length)
+            cached.flags.writeable = False
+        return cached
 
     def set_speeds(self, names: list[str], speeds: np.ndarray) -> None:
         set_speed = self.api.vehicle.setSpeed
@@ -455,7 +463,8 @@ class Simulation:
                     lateral = abs(before.y[where[pair[0]]] - before.y[where[pair[1]]])
                     kind = "rear-end" if lateral < 0.5 * self.scenario.vehicle.width else "side"
             events.crashes.append(Crash(pair, kind, time))
-        alive = set(self.api.vehicle.getIDList())
+        # only our cars are in the simulation: when SUMO still holds as many, none has left (the set is skipped)
+        alive = None if self.api.vehicle.getIDCount() == len(self._name) else set(self.api.vehicle.getIDList())
         near_wall = None
         if before is not None:  # only cars that were on the acceleration lane within a step of its end
             near_wall = set()
@@ -469,7 +478,7 @@ class Simulation:
         for sumo_id, name in list(self._name.items()):
             if name in seen:
                 continue
-            if sumo_id not in alive:
+            if alive is not None and sumo_id not in alive:
                 events.left.append(name)
             elif (near_wall is None or name in near_wall) and self._at_lane_end(sumo_id):
                 seen.add(name)
