@@ -464,7 +464,9 @@ class Simulation:
                     kind = "rear-end" if lateral < 0.5 * self.scenario.vehicle.width else "side"
             events.crashes.append(Crash(pair, kind, time))
         # only our cars are in the simulation: when SUMO still holds as many, none has left (the set is skipped)
-        alive = None if self.api.vehicle.getIDCount() == len(self._name) else set(self.api.vehicle.getIDList())
+        alive = (
+            None if self.api.vehicle.getIDCount() == len(self._name) else set(self.api.vehicle.getIDList())
+        )
         near_wall = None
         if before is not None:  # only cars that were on the acceleration lane within a step of its end
             near_wall = set()
