@@ -1,11 +1,18 @@
-"""Optional numba fast path of one SUMO step's Python side: topology, motion layer and closed-form shield.
+"""Optional numba fast path of the env's Python side: per SUMO step and after each policy step.
 
-:func:`step_kernel` does, in one compiled call, what :meth:`MergeEnv._topology_of` (with
-:func:`~marl_hss_sumo.env.topology.compute_topology_small`), :meth:`MergeEnv._motion_and_shield` (with
-:meth:`HybridSafetyShield.certify_speeds`, closed form, both barriers) and the time-headway bookkeeping of
-``MergeEnv.step`` do: the same float operations in the same order, so the trajectories are bit-identical
-(``tests/test_fast_path.py``). No ``fastmath``; cosines come in from numpy (``np.cos`` may round differently
-from libm's ``cos``).
+- :func:`substep_kernel` (one call per SUMO step) = :meth:`MergeEnv._remember` (:func:`remember_kernel`) +
+  :func:`step_kernel` + the decisions of :meth:`MergeEnv._lateral`. :func:`step_kernel` is
+  :meth:`MergeEnv._topology_of` (with :func:`~marl_hss_sumo.env.topology.compute_topology_small`),
+  :meth:`MergeEnv._motion_and_shield` (with :meth:`HybridSafetyShield.certify_speeds`, closed form, both barriers)
+  and the time-headway bookkeeping of ``MergeEnv.step``.
+- :func:`neighbours_kernel` (after each policy step) = :meth:`MergeEnv._topology_of` with followers +
+  :meth:`MergeEnv._remember_neighbours`; :func:`observations_kernel` =
+  :func:`~marl_hss_sumo.env.observation.build_observations`.
+
+They do the same float operations in the same order, so the trajectories are bit-identical
+(``tests/test_fast_path.py``). No ``fastmath``, and no transcendental function inside a kernel: cosines, sines,
+exponentials and logarithms stay in numpy (whose SIMD versions may round differently from libm's, and differently
+on another CPU). The SUMO calls (``changeSublane``, ``setSpeed``) stay in Python.
 
 Why here and not in ``shield/``: the kernel fuses the env's topology and motion layer with the shield, and the
 shield library stays pure numpy (DESIGN.md §2), importable and the reference without numba. numba is optional:
