@@ -277,16 +277,7 @@ class MergeEnv(ParallelEnv):
         return cached
 
     def _remember(self, idx: np.ndarray, snap) -> None:
-        columns = getattr(snap, "columns", None)
-        if columns is not None:  # x, y, speed, heading at once
-            self._motion[:, idx] = columns
-        else:
-            self._x[idx], self._y[idx], self._speed[idx], self._heading[idx] = (
-                snap.x,
-                snap.y,
-                snap.speed,
-                snap.heading,
-            )
+        self._motion[:, idx] = snap.columns  # x, y, speed, heading at once
         self._lane[idx], self._length[idx] = snap.lane, snap.length
         self._merged[idx] |= snap.lane == MAIN
         goal = self._goal_y[idx]

@@ -99,7 +99,7 @@ class Kinematics(_PerCar):
     speed: np.ndarray
     heading: np.ndarray
     length: np.ndarray
-    columns: np.ndarray | None = None
+    columns: np.ndarray
     """(4, N) [x, y, speed, heading] stacked: the rows are the arrays above (one copy writes them all)."""
 
 
