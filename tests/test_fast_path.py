@@ -267,3 +267,50 @@ def test_observations_kernel_is_build_observations(seed):
     kin = kinematics(x, y, rng.uniform(0.0, 33.0, n), rng.choice([0.0, 0.1, -0.2], n), config)
     got = fast.observations_kernel(kin, x, y, config.neighbours, config.perception_range)
     _same(got, build_observations(kin, x, y, config), "observations")
+
+
+@pytest.mark.parametrize("seed", range(200))
+def test_reward_kernels_are_local_rewards_and_regional_average(seed):
+    from marl_hss_sumo.env import reward
+    from marl_hss_sumo.scenario import RewardConfig
+
+    rng = np.random.default_rng(seed)
+    n_possible = int(rng.integers(1, 9))
+    n = int(rng.integers(1, n_possible + 1))
+    slots = np.sort(rng.choice(n_possible, n, replace=False))
+    config = RewardConfig(collision=float(rng.choice([0.0, 200.0])), headway=float(rng.uniform(0.0, 5.0)))
+    speed = rng.choice([0.0, 5.0, 10.0, 22.0, 30.0, 35.0], n_possible) + rng.choice([0.0, 0.3], n_possible)
+    centre = rng.uniform(0.0, 700.0, n_possible)
+    lane = rng.integers(0, 3, n_possible)
+    accel = 1
+    gap = rng.choice([np.inf, 0.0, 0.05, 12.0, 80.0], n_possible) + rng.choice([0.0, 1.3], n_possible)
+    crashed = rng.random(n) < 0.3
+    neighbours = rng.integers(-1, n_possible, (n_possible, 4))  # -1: none; a slot not in ``slots``: none too
+
+    terms = reward.local_rewards(
+        config, speed[slots], centre[slots], lane[slots] == accel, gap[slots], crashed, 420.0
+    )
+    assert tuple(terms) == reward.TERMS  # the order of the sum
+    local = sum(terms.values())
+    position = np.full(n_possible + 1, -1)
+    position[slots] = np.arange(n)
+    regional = reward.regional_average(local, position[neighbours[slots]])
+
+    r = fast.reward_parameters(config, 420.0, reward.MIN_GAP_FOR_LOG)
+    arguments = fast.reward_arguments_kernel(r, slots, speed, centre, gap)
+    got_terms, got_local, got_regional = fast.rewards_kernel(
+        r,
+        slots,
+        speed,
+        lane,
+        accel,
+        crashed,
+        np.exp(arguments[0]),
+        np.log(arguments[1]),
+        neighbours,
+        n_possible,
+    )
+    for k, name in enumerate(reward.TERMS):
+        _same(got_terms[k], terms[name], name)
+    _same(got_local, local, "local")
+    _same(got_regional, regional, "regional")

@@ -7,7 +7,9 @@
   and the time-headway bookkeeping of ``MergeEnv.step``.
 - :func:`neighbours_kernel` (after each policy step) = :meth:`MergeEnv._topology_of` with followers +
   :meth:`MergeEnv._remember_neighbours`; :func:`observations_kernel` =
-  :func:`~marl_hss_sumo.env.observation.build_observations`.
+  :func:`~marl_hss_sumo.env.observation.build_observations`; :func:`reward_arguments_kernel` and
+  :func:`rewards_kernel`, around numpy's exp and log, = :func:`~marl_hss_sumo.env.reward.local_rewards`, their
+  sum and :func:`~marl_hss_sumo.env.reward.regional_average`.
 
 They do the same float operations in the same order, so the trajectories are bit-identical
 (``tests/test_fast_path.py``). No ``fastmath``, and no transcendental function inside a kernel: cosines, sines,
@@ -49,6 +51,10 @@ except ImportError:  # pragma: no cover - exercised without numba
     P_BRAKING, P_ETA, P_TAU, P_X_BUFF, P_A_MIN, P_A_MAX, P_BRAKE, P_TOL, P_MIN_SPEED, P_MAIN, P_MAIN_Y,
     P_SETTLE, P_REACH, N_PARAMS,
 ) = range(24)  # fmt: skip
+# layout of the reward's scalar vector (reward_parameters)
+R_LO, R_SPAN, R_COLLISION, R_HIGH_SPEED, R_HEADWAY, R_MERGING, R_TAU_H, R_SCALE, R_CAP, R_MIN_GAP, R_END_X, N_R = (
+    range(12)
+)  # fmt: skip
 # rows of the per-slot step counters (MergeEnv.STEP_STATS order)
 C_INTERVENED, C_INFEASIBLE, C_ABORTED, C_REFUSED = range(4)
 
@@ -82,6 +88,19 @@ def parameters(
             shield.tolerance,
         )
     return p
+
+
+def reward_parameters(config, merge_end_x: float, min_gap: float) -> np.ndarray:
+    """The reward kernels' scalars from a ``RewardConfig`` (as :func:`~marl_hss_sumo.env.reward.local_rewards`
+    reads them)."""
+    r = np.zeros(N_R)
+    lo, hi = config.reward_speed_range
+    r[R_LO], r[R_SPAN], r[R_COLLISION], r[R_HIGH_SPEED] = lo, hi - lo, config.collision, config.high_speed
+    r[R_HEADWAY], r[R_MERGING], r[R_TAU_H], r[R_SCALE] = (
+        config.headway, config.merging_lane, config.headway_time, config.merging_lane_scale
+    )  # fmt: skip
+    r[R_CAP], r[R_MIN_GAP], r[R_END_X] = config.headway_cap, min_gap, merge_end_x
+    return r
 
 
 @njit(cache=True)
@@ -465,3 +484,52 @@ def observations_kernel(kin, x, y, k, reach):
                 obs[i, base + 1 + f] = kin[j, f] - kin[i, f]
             obs[i, base + features - 1] = kin[j, features - 2]  # heading stays road-relative
     return obs
+
+
+@njit(cache=True)
+def reward_arguments_kernel(r, slots, speed_all, centre_all, gap_all):
+    """The arguments of :func:`~marl_hss_sumo.env.reward.local_rewards`' exponential (row 0) and logarithm
+    (row 1) for the cars in ``slots``; numpy takes exp and log, then :func:`rewards_kernel` finishes."""
+    n = slots.shape[0]
+    out = np.empty((2, n))
+    for i in range(n):
+        s = slots[i]
+        d = centre_all[s] - r[R_END_X]
+        out[0, i] = -(d * d) / r[R_SCALE]
+        gap = _npmax(_npmin(gap_all[s], r[R_CAP]), r[R_MIN_GAP])
+        out[1, i] = gap / (r[R_TAU_H] * _npmax(speed_all[s], 1e-9))
+    return out
+
+
+@njit(cache=True)
+def rewards_kernel(r, slots, speed_all, lane_all, accel, crashed, exps, logs, neighbours_all, n_possible):
+    """:func:`~marl_hss_sumo.env.reward.local_rewards` (terms (4, n), rows in ``reward.TERMS`` order), their sum
+    as ``sum(terms.values())`` and :func:`~marl_hss_sumo.env.reward.regional_average` over the neighbours of
+    :meth:`MergeEnv._regional_neighbours`; ``exps`` / ``logs``: numpy's exp and log of
+    :func:`reward_arguments_kernel`'s rows. Returns (terms, local, regional)."""
+    n = slots.shape[0]
+    terms = np.empty((4, n))
+    local = np.empty(n)
+    for i in range(n):
+        s = slots[i]
+        v = speed_all[s]
+        speed_term = _npmin(_npmax((v - r[R_LO]) / r[R_SPAN], 0.0), 1.0)
+        log_headway = logs[i] if v > 0 else 0.0
+        terms[0, i] = -r[R_COLLISION] * (1.0 if crashed[i] else 0.0)
+        terms[1, i] = r[R_HIGH_SPEED] * speed_term
+        terms[2, i] = r[R_HEADWAY] * _npmin(0.0, log_headway)
+        terms[3, i] = r[R_MERGING] * (-exps[i] if lane_all[s] == accel else 0.0)
+        local[i] = (((0.0 + terms[0, i]) + terms[1, i]) + terms[2, i]) + terms[3, i]
+    position = np.full(n_possible + 1, NONE, np.int64)  # slot -> index in ``slots``; the extra entry: none
+    for i in range(n):
+        position[slots[i]] = i
+    regional = np.empty(n)
+    for i in range(n):
+        acc, count = 0.0, 0
+        for k in range(neighbours_all.shape[1]):
+            j = position[neighbours_all[slots[i], k]]
+            value = local[j] if j >= 0 else 0.0
+            acc = value if k == 0 else acc + value  # numpy's row sum: the first item, then the rest in order
+            count += j >= 0
+        regional[i] = (local[i] + acc) / (1 + count)
+    return terms, local, regional

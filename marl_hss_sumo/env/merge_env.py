@@ -77,6 +77,9 @@ class MergeEnv(ParallelEnv):
 
         self._fast = fast.load() and (self.shield is None or self.shield.params.solver == "closed_form")
         self._fast_params: np.ndarray | None = None
+        self._fast_reward_params = fast.reward_parameters(
+            cfg.reward, road.MERGE_END_X, reward_mod.MIN_GAP_FOR_LOG
+        )
         self._topology_fn = fast.topology if self._fast else compute_topology_small
         self._allocate()
 
@@ -168,9 +171,12 @@ class MergeEnv(ParallelEnv):
         crashed_mask[[slot_of[n] for n in crashed_now]] = True
 
         centre, kin = self._slot_kinematics()
-        terms = self._local_terms(slots, crashed_mask[slots], centre)
-        local = sum(terms.values())
-        regional = reward_mod.regional_average(local, self._regional_neighbours(slots))
+        if self._fast:
+            terms, local, regional = self._fast_rewards(slots, crashed_mask[slots], centre)
+        else:
+            terms = self._local_terms(slots, crashed_mask[slots], centre)
+            local = sum(terms.values())
+            regional = reward_mod.regional_average(local, self._regional_neighbours(slots))
         observations = self._observations(slots, centre, kin)
         episode_over = self._policy_steps >= cfg.simulation.episode_policy_steps or (
             bool(crashed_now) and cfg.simulation.end_on_crash
@@ -418,6 +424,18 @@ class MergeEnv(ParallelEnv):
             params, idx, snap.x, snap.y, snap.length, self._goal_y, self._target_y, self._origin_y,
             self._headway_gap, self._neighbours,
         )  # fmt: skip
+
+    def _fast_rewards(self, slots: np.ndarray, crashed: np.ndarray, centre_all: np.ndarray):
+        """:meth:`_local_terms`, their sum and the regional average, compiled around numpy's exp and log."""
+        from marl_hss_sumo.env.fast import reward_arguments_kernel, rewards_kernel
+
+        r = self._fast_reward_params
+        arguments = reward_arguments_kernel(r, slots, self._speed, centre_all, self._headway_gap)
+        terms, local, regional = rewards_kernel(
+            r, slots, self._speed, self._lane, ACCEL, crashed, np.exp(arguments[0]), np.log(arguments[1]),
+            self._neighbours, len(self.possible_agents),
+        )  # fmt: skip
+        return dict(zip(reward_mod.TERMS, terms, strict=True)), local, regional
 
     def _motion_and_shield(self, idx: np.ndarray, snap, topo, stats) -> tuple[np.ndarray, np.ndarray]:
         sh = self.scenario.shield

@@ -13,6 +13,7 @@ import numpy as np
 from marl_hss_sumo.scenario import RewardConfig
 
 MIN_GAP_FOR_LOG = 0.1  # [m] the headway log is undefined at contact; clamp so the cost stays finite
+TERMS = ("collision", "high_speed", "headway", "merging_lane")  # local_rewards' keys, in order
 
 
 def local_rewards(
