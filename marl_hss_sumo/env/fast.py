@@ -383,7 +383,8 @@ def substep_kernel(p, idx, columns, cos_all, lane, length, motion, lane_all, len
                    target_y, origin_y, target_speed, headway_gap, step_min_th, counts):  # fmt: skip
     """One SUMO step of MergeEnv's fast path: :func:`remember_kernel`, :func:`step_kernel` and the lateral
     decisions of MergeEnv._lateral, with the per-slot ``counts`` (C_* rows) updated in place. Returns
-    (v_cmd, lateral): the speed commands, and the sideways distance to command (nan: none) of each car."""
+    (v_cmd, lateral, commands): the speed commands, the sideways distance to command (nan: none) of each car, and
+    how many cars have one."""
     remember_kernel(p, idx, columns, lane, length, motion, lane_all, length_all, merged, goal_y, target_y)
     v_cmd, allowed, intervened, infeasible = step_kernel(
         p, idx, columns[0], columns[1], length, columns[2], cos_all, lane, goal_y, target_y, origin_y,
@@ -391,6 +392,7 @@ def substep_kernel(p, idx, columns, cos_all, lane, length, motion, lane_all, len
     )  # fmt: skip
     n = idx.shape[0]
     lateral = np.full(n, math.nan)
+    commands = 0
     for i in range(n):
         s = idx[i]
         if intervened[i]:
@@ -405,15 +407,17 @@ def substep_kernel(p, idx, columns, cos_all, lane, length, motion, lane_all, len
         if allowed[i] or (started and abs(y - target) < abs(y - origin)):  # allowed, or past the border
             goal_y[s] = target
             lateral[i] = target - y
+            commands += 1
         elif started:  # the rule failed midway: back to the origin lane's centre
             goal_y[s] = origin
             target_y[s] = math.nan
             lateral[i] = origin - y
+            commands += 1
             counts[C_ABORTED, s] += 1
         else:  # refused before it started: nothing moved
             target_y[s] = math.nan
             counts[C_REFUSED, s] += 1
-    return v_cmd, lateral
+    return v_cmd, lateral, commands
 
 
 @njit(cache=True)

@@ -212,11 +212,15 @@ class MergeEnv(ParallelEnv):
         return obs, rewards, terminations, truncations, infos
 
     def state(self) -> np.ndarray:
+        """Per slot (present, its kinematics or zeros), then the episode's progress; float32."""
         _, kin = self._kin_cache or self._slot_kinematics()
-        present = self._alive.astype(np.float32)[:, None]
-        rows = np.concatenate([present, kin * present], axis=1).astype(np.float32)
-        progress = self._policy_steps / self.scenario.simulation.episode_policy_steps
-        return np.concatenate([rows.ravel(), [progress]]).astype(np.float32)
+        n = len(self.possible_agents)
+        state = np.empty(n * (1 + kin.shape[1]) + 1, np.float32)
+        rows = state[:-1].reshape(n, -1)
+        rows[:, 0] = self._alive
+        np.multiply(kin, self._alive[:, None], out=rows[:, 1:], casting="same_kind")  # in float64, then cast
+        state[-1] = self._policy_steps / self.scenario.simulation.episode_policy_steps
+        return state
 
     def close(self) -> None:
         self.sim.close()
@@ -398,16 +402,15 @@ class MergeEnv(ParallelEnv):
         from marl_hss_sumo.env.fast import substep_kernel
 
         self._vehicle_steps += len(idx)
-        v_cmd, lateral = substep_kernel(
+        v_cmd, lateral, commands = substep_kernel(
             self._fast_params, idx, snap.columns,
             np.cos(snap.heading) if self.shield is not None else snap.heading, snap.lane, snap.length,
             self._motion, self._lane, self._length, self._merged, self._goal_y, self._target_y, self._origin_y,
             self._target_speed, self._headway_gap, step_min_th, counts,
         )  # fmt: skip
-        commanded = lateral == lateral  # not nan
-        if commanded.any():
+        if commands:
             names = snap.names
-            for i in np.flatnonzero(commanded).tolist():
+            for i in np.flatnonzero(lateral == lateral).tolist():  # not nan
                 self.sim.move_lateral(names[i], float(lateral[i]))
         return v_cmd
 
@@ -571,8 +574,10 @@ class MergeEnv(ParallelEnv):
         self._speed_sum += (
             float(np.add.reduce(self._speed[alive_before]) / len(alive_before)) if len(alive_before) else 0.0
         )
-        self._min_th = min(self._min_th, float(step_min_th.min()) if len(step_min_th) else math.inf)
-        totals = stats.sum(axis=1).tolist()
+        self._min_th = min(
+            self._min_th, float(np.minimum.reduce(step_min_th)) if len(step_min_th) else math.inf
+        )
+        totals = np.add.reduce(stats, axis=1).tolist()
         self._interventions += totals[INTERVENED]
         self._infeasible += totals[INFEASIBLE]
         self._aborts += totals[ABORTED]

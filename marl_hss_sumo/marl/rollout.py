@@ -64,8 +64,9 @@ class NumpyActor:
             h += b
             if k < len(self.layers) - 1:
                 np.maximum(h, 0.0, out=h)
-        h -= h.max(axis=1, keepdims=True)
-        h -= np.log(np.exp(h).sum(axis=1, keepdims=True))
+        # the ufuncs' reductions directly: what .max / .sum / np.cumsum call, without their Python wrappers
+        h -= np.maximum.reduce(h, axis=1, keepdims=True)
+        h -= np.log(np.add.reduce(np.exp(h), axis=1, keepdims=True))
         return h
 
     def act(
@@ -76,9 +77,9 @@ class NumpyActor:
         if deterministic:
             actions = logp.argmax(axis=1)
         else:  # inverse-CDF sampling: one uniform per agent, so the stream is fixed by the rng alone
-            cdf = np.cumsum(np.exp(logp), axis=1)
+            cdf = np.add.accumulate(np.exp(logp), axis=1)
             u = rng.random((obs.shape[0], 1)) * cdf[:, -1:]
-            actions = np.minimum((cdf < u).sum(axis=1), logp.shape[1] - 1)
+            actions = np.minimum(np.add.reduce(cdf < u, axis=1), logp.shape[1] - 1)
         return actions, logp[np.arange(obs.shape[0]), actions]
 
 
@@ -144,7 +145,8 @@ def run_episode(
                 term_row[i] = (
                     True  # gone without a flag: treat as terminal (no bootstrap from an unknown future)
                 )
-        total_reward += float(r_row[ids].mean())
+        acted = np.add.reduce(r_row[ids])  # np.mean's float32 sum and division, without its overhead
+        total_reward += float(np.float32(float(acted) / len(ids)))
 
         actions.append(a_row)
         logps.append(lp_row)
