@@ -177,8 +177,7 @@ class MAPPO:
             cfg.gae_lambda,
         )
         m = batch.alive
-        return {
-            "obs": torch.from_numpy(batch.obs[:, :-1][m]),
+        return {  # the actor's input, obs_i, is the tail of the critic's: see ``actor_inputs``
             "critic_in": torch.from_numpy(np.ascontiguousarray(critic_in[:, :-1][m])),
             "actions": torch.from_numpy(batch.actions[m]),
             "logp": torch.from_numpy(batch.logp[m]),
@@ -187,10 +186,14 @@ class MAPPO:
             "returns": torch.from_numpy(returns[m]),
         }
 
+    def actor_inputs(self, critic_in: torch.Tensor) -> torch.Tensor:
+        """obs_i, as the last ``obs_dim`` columns of concat(state, obs_i): a view, so a minibatch gathers once."""
+        return critic_in[:, self.spec.state_dim :]
+
     # --- 2. the losses of one minibatch ------------------------------------------------------------------------
     def losses(self, mb: dict[str, torch.Tensor], advantages: torch.Tensor) -> dict[str, torch.Tensor]:
         cfg = self.config
-        logits = self.actor(mb["obs"])
+        logits = self.actor(self.actor_inputs(mb["critic_in"]))
         logp_all = torch.log_softmax(logits, dim=-1)
         logp = logp_all.gather(1, mb["actions"][:, None]).squeeze(1)
         entropy = -(logp_all.exp() * logp_all).sum(dim=-1)
@@ -226,7 +229,7 @@ class MAPPO:
         """One PPO update on a batch of episodes (all played with the current actor). Returns mean statistics."""
         cfg = self.config
         data = self.prepare(trajectories)
-        n = data["obs"].shape[0]
+        n = data["critic_in"].shape[0]
         if n == 0:
             return {"samples": 0.0}
         adv = data["advantages"]
@@ -237,8 +240,9 @@ class MAPPO:
         for _ in range(cfg.epochs):
             perm = torch.randperm(n, generator=self.generator)
             for idx in perm.chunk(cfg.minibatches):
-                mb = {k: v[idx] for k, v in data.items()}
-                out = self.losses(mb, adv[idx])
+                # index_select: the rows of ``v[idx]``, without advanced indexing's overhead
+                mb = {k: v.index_select(0, idx) for k, v in data.items()}
+                out = self.losses(mb, adv.index_select(0, idx))
                 self.actor_opt.zero_grad(set_to_none=True)
                 self.critic_opt.zero_grad(set_to_none=True)
                 # One backward pass for both: the networks share no parameters, so the gradients are the same
