@@ -240,6 +240,9 @@ class Simulation:
             _LIBSUMO_OWNER = weakref.ref(self)
         self._running = True
         self._fcd_file = fcd_file
+        # libsumo's simulationStep wraps its raw step with step listeners and, up to SUMO 1.15, a collection of every
+        # domain's subscription results: none are used here, so step it raw (read after start: tracing rebinds it)
+        self._advance = getattr(self._module, "_libsumo_step", None) or self.api.simulationStep
         self.dt = float(self.api.simulation.getDeltaT())
         self._sumo_id.clear()
         self._name.clear()
@@ -446,7 +449,7 @@ class Simulation:
         """Advance SUMO one step and report crashes (contact, lane end) and cars that left the road.
         Crashed cars are removed from the simulation and from ``names``. ``before``, the snapshot taken
         before this step, tells a rear-end from a side collision (SUMO 1.15 does not)."""
-        self.api.simulationStep()
+        self._advance()
         self._changed(roster=False)
         events = StepEvents()
         time = self.time
