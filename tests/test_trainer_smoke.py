@@ -127,8 +127,6 @@ def test_run_directory_resume_and_worker_independence(tmp_path):
     assert (
         manifest["extra"] == {"sumo": "none"} and manifest["workers"] == 2 and manifest["packages"]["torch"]
     )
-    # the learner's GEMMs run in MKL's reproducible mode (set by marl_hss_sumo.marl before torch computes)
-    assert manifest["mkl_cbwr"] == ("AUTO" if torch.backends.mkl.is_available() else None)
     assert [int(r["episode"]) for r in _rows(run / "metrics/episodes.csv")] == list(range(24))
     assert [int(r["episode"]) for r in _rows(run / "metrics/evaluations.csv")] == [
         16,

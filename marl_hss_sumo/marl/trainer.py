@@ -320,21 +320,6 @@ def _package_versions() -> dict[str, str | None]:
     return out
 
 
-def blas_reproducibility() -> str | None:
-    """The MKL code-path mode (``MKL_CBWR``) torch's GEMMs run with: "AUTO" when reproducible run to run (the
-    default set by ``marl_hss_sumo.marl``), "off" when MKL was already in use before that could take effect, None
-    when torch has no MKL (other BLAS builds)."""
-    import ctypes
-
-    try:
-        lib = ctypes.CDLL(str(Path(torch.__file__).parent / "lib" / "libtorch_cpu.so"))
-        branch = int(lib.mkl_serv_cbwr_get(1))  # MKL_CBWR_BRANCH
-    except (OSError, AttributeError):
-        return None
-    names = {1: "off", 2: "AUTO", 3: "COMPATIBLE", 4: "SSE2"}
-    return names.get(branch, str(branch))
-
-
 def _now() -> str:
     return datetime.now(UTC).isoformat(timespec="seconds")
 
@@ -397,7 +382,6 @@ class Trainer:
             },
             "workers": self.cfg.workers,
             "torch_threads": self.cfg.torch_threads,
-            "mkl_cbwr": blas_reproducibility(),
             "env_spec": asdict(spec),
             "extra": self.manifest_extra,
             "resumes": [],
