@@ -127,7 +127,7 @@ def run_episode(
         ids = np.array([index[a] for a in agents])
         # One batched forward for all agents; the observations are already in the row built from the last step.
         act, lp = policy.act(obs_rows[-1][ids], rng, deterministic)
-        obs_dict, rew, term, trunc, _ = env.step({a: int(act[j]) for j, a in enumerate(agents)})
+        obs_dict, rew, term, trunc, _ = env.step(dict(zip(agents, act.tolist(), strict=True)))
 
         a_row = np.zeros(n_pool, np.int64)
         lp_row = np.zeros(n_pool, np.float32)
@@ -136,15 +136,11 @@ def run_episode(
         term_row = np.zeros(n_pool, bool)
         trunc_row = np.zeros(n_pool, bool)
         a_row[ids], lp_row[ids], alive_row[ids] = act, lp, True
+        r_row[ids] = [rew[a] for a in agents]
+        trunc_row[ids] = [bool(trunc[a]) for a in agents]
         still_there = set(env.agents)
-        for a, i in zip(agents, ids, strict=True):
-            r_row[i] = rew[a]
-            term_row[i] = bool(term[a])
-            trunc_row[i] = bool(trunc[a])
-            if a not in still_there and not (term_row[i] or trunc_row[i]):
-                term_row[i] = (
-                    True  # gone without a flag: treat as terminal (no bootstrap from an unknown future)
-                )
+        # gone without a flag: treat as terminal (no bootstrap from an unknown future)
+        term_row[ids] = [bool(term[a]) or (a not in still_there and not trunc[a]) for a in agents]
         acted = np.add.reduce(r_row[ids])  # np.mean's float32 sum and division, without its overhead
         total_reward += float(np.float32(float(acted) / len(ids)))
 
