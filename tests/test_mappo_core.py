@@ -135,6 +135,27 @@ def test_run_episode_metrics_and_shapes():
     assert ((tr.terminated | tr.truncated) & tr.alive).sum() == m["n_agents"]
 
 
+class _SilentLeaverEnv(CueMatchEnv):
+    """Drops agent_0 from ``agents`` after its first step without a termination or truncation flag."""
+
+    def step(self, actions):
+        obs, rewards, terms, truncs, infos = super().step(actions)
+        if "agent_0" in self.agents:
+            self.agents.remove("agent_0")
+        return obs, rewards, terms, truncs, infos
+
+
+def test_an_agent_gone_without_a_flag_is_terminal():
+    env = _SilentLeaverEnv()
+    spec = EnvSpec.from_env(env)
+    policy = NumpyActor(MAPPO(spec, MAPPOConfig(), seed=0).actor_params())
+    seed = next(s for s in range(100) if "agent_0" in env.reset(seed=s)[0])
+    tr, _ = run_episode(env, policy, seed, spec=spec)
+    assert tr.alive[0, 0] and not tr.alive[1:, 0].any()  # acted once, then gone
+    assert tr.terminated[0, 0] and not tr.truncated[0, 0]  # no bootstrap from an unknown future
+    assert ((tr.terminated | tr.truncated) & tr.alive).sum() == tr.alive[0].sum()  # one flag per life
+
+
 def test_episode_depends_only_on_weights_and_seeds():
     env1, env2 = CueMatchEnv(), CueMatchEnv()
     spec = EnvSpec.from_env(env1)
