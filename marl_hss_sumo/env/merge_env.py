@@ -77,8 +77,10 @@ class MergeEnv(ParallelEnv):
 
         self._fast = fast.load() and (self.shield is None or self.shield.params.solver == "closed_form")
         self._fast_params: np.ndarray | None = None
-        self._fast_reward_params = fast.reward_parameters(
-            cfg.reward, road.MERGE_END_X, reward_mod.MIN_GAP_FOR_LOG
+        self._fast_reward_params = (
+            fast.reward_parameters(cfg.reward, road.MERGE_END_X, reward_mod.MIN_GAP_FOR_LOG)
+            if self._fast
+            else None
         )
         self._topology_fn = fast.topology if self._fast else compute_topology_small
         self._allocate()

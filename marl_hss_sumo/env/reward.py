@@ -13,7 +13,7 @@ import numpy as np
 from marl_hss_sumo.scenario import RewardConfig
 
 MIN_GAP_FOR_LOG = 0.1  # [m] the headway log is undefined at contact; clamp so the cost stays finite
-TERMS = ("collision", "high_speed", "headway", "merging_lane")  # local_rewards' keys, in order
+TERMS = ("collision", "high_speed", "headway", "merging_lane")  # local_rewards' terms, in summation order
 
 
 def local_rewards(
@@ -34,12 +34,13 @@ def local_rewards(
     gap = np.maximum(np.minimum(headway_gap, config.headway_cap), MIN_GAP_FOR_LOG)
     # gap >= MIN_GAP_FOR_LOG > 0 and the divisor > 0: the log's argument is finite and positive
     log_headway = np.where(speed > 0, np.log(gap / (config.headway_time * np.maximum(speed, 1e-9))), 0.0)
-    return {
-        "collision": -config.collision * crashed.astype(float),
-        "high_speed": config.high_speed * speed_term,
-        "headway": config.headway * np.minimum(0.0, log_headway),
-        "merging_lane": config.merging_lane * merging,
-    }
+    weighted = (
+        -config.collision * crashed.astype(float),
+        config.high_speed * speed_term,
+        config.headway * np.minimum(0.0, log_headway),
+        config.merging_lane * merging,
+    )
+    return dict(zip(TERMS, weighted, strict=True))
 
 
 def regional_average(local: np.ndarray, neighbours: np.ndarray) -> np.ndarray:

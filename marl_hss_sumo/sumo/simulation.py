@@ -294,7 +294,7 @@ class Simulation:
             self._add(name, spawn)
         # Insert standing (SUMO's insertion check would refuse a fast car close behind a slow one), then give
         # every car its speed at once; SUMO inserts at the end of a step.
-        self.api.simulationStep()
+        self._advance()
         pending = [self._name[v] for v in self.api.simulation.getPendingVehicles() if v in self._name]
         if pending:
             raise SumoError(f"SUMO could not insert {pending}: cars overlap at their spawn positions")
