@@ -20,7 +20,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from marl_hss_sumo.paths import data_dir
 
 # Road extents for validating spawn points (networks/onramp.*.xml; x is the main road's coordinate).
-ROAD_LENGTH, RAMP_END = 1420.0, 415.0  # a ramp car must start before the acceleration lane's dead end
+ROAD_LENGTH, RAMP_END = 1420.0, 420.0  # the road's end; the acceleration lane's dead end
 
 
 class ScenarioError(ValueError):
@@ -63,12 +63,6 @@ class TrafficConfig(_Section):
                 f"cav_count_draws allow {self.max_cavs} CAVs but there are only "
                 f"{len(self.main_spawn_x) + len(self.ramp_spawn_x)} spawn points"
             )
-        for label, points in (("main_spawn_x", self.main_spawn_x), ("ramp_spawn_x", self.ramp_spawn_x)):
-            spacing = np.diff(sorted(points))
-            if len(spacing) and spacing.min() - 2 * self.spawn_noise < 10.0:
-                raise ValueError(
-                    f"{label}: points closer than 10 m + 2·spawn_noise would spawn cars on each other"
-                )
         return self
 
     @property
@@ -118,7 +112,8 @@ class ShieldConfig(_Section):
     barrier: Literal["paper", "braking"] = "paper"
     solver: Literal["closed_form", "cvxpy"] = "closed_form"
     tau: float = Field(0.5, gt=0.0, le=10.0)
-    eta: float = Field(0.0325, gt=0.0, le=1.0)
+    eta: float = Field(0.0325, gt=0.0, le=1.0, description="decay rate of the paper barrier")
+    braking_eta: float = Field(1.0, gt=0.0, le=1.0, description="decay rate of the braking barrier")
     a_min: float = Field(-12.5, lt=0.0, ge=-50.0)
     a_max: float = Field(6.0, gt=0.0, le=50.0)
     slack_weight: float = Field(100.0, ge=10.0, le=1e12)
@@ -155,8 +150,105 @@ class Scenario(_Section):
     observation: ObservationConfig = ObservationConfig()
     reward: RewardConfig = RewardConfig()
 
+    @model_validator(mode="after")
+    def _spawns_are_what_they_say(self) -> Scenario:
+        limit = spawn_noise_limit(self)
+        if self.traffic.spawn_noise > limit.noise + 1e-9:
+            raise ValueError(
+                f"traffic.spawn_noise = {self.traffic.spawn_noise:g} m is too large for {limit.key}: {limit.reason} "
+                f"at noise > {limit.noise:.2f} m; lower traffic.spawn_noise to <= {max(limit.noise, 0.0):.2f} m "
+                f"or move the spawn points (docs/shield.md, 'Valid spawns')"
+            )
+        return self
+
     def to_dict(self) -> dict[str, Any]:
         return self.model_dump(mode="json")
+
+    @property
+    def step_length(self) -> float:
+        """The step SUMO will run: the requested one in whole milliseconds."""
+        return max(1, round(self.simulation.step_length * 1000)) / 1000
+
+
+@dataclass(frozen=True)
+class NoiseLimit:
+    """The largest spawn noise with which every reachable spawn is valid, and the constraint that sets it."""
+
+    noise: float
+    key: str
+    reason: str
+
+
+def spawn_noise_limit(scenario: Scenario) -> NoiseLimit:
+    """The largest ``traffic.spawn_noise`` for which every reachable spawn (grid point ± noise, front and rear
+    bumper, any initial speed) is valid:
+
+    - the front bumper is on the road (SUMO reads a negative position as measured from the lane's end); the
+      rear bumper may hang over the road's upstream start, where nothing can be behind it (the reference's
+      ramp point 5 m ± 4 m puts it at -1.5 m);
+    - a ramp car starts with h >= 0 towards the acceleration lane's dead end, a stationary obstacle;
+    - consecutive points of one grid (one lane) cannot overlap and start with h >= 0 at the initial speeds,
+      the rear car at the fastest and the front car at the slowest, under the scenario's barrier.
+
+    Every constraint is linear in the noise (h grows one for one with the gap), so the limit is their minimum.
+    """
+    from marl_hss_sumo.shield.barriers import leader_constraint
+    from marl_hss_sumo.shield.params import ShieldParams
+
+    traffic, half = scenario.traffic, scenario.vehicle.length / 2
+    params = ShieldParams(**scenario.shield.model_dump())
+    dt = scenario.step_length
+    v_slow, v_fast = traffic.initial_speed
+
+    def h_at_gap(gap: float, v_rear: float, v_front: float) -> float:
+        constraint = leader_constraint(
+            params, dt, np.array([gap]), np.array([v_rear]), np.array([v_front]), 1.0
+        )
+        return float(constraint.h_now[0])
+
+    limits = []
+    for key, points in (
+        ("traffic.main_spawn_x", traffic.main_spawn_x),
+        ("traffic.ramp_spawn_x", traffic.ramp_spawn_x),
+    ):
+        first = min(points)
+        limits.append(
+            NoiseLimit(
+                first + half, key, f"the point {first:g} m puts a front bumper before the road's start"
+            )
+        )
+        ordered = sorted(points)
+        for rear, front in zip(ordered, ordered[1:], strict=False):
+            gap = front - rear - 2 * half  # at zero noise; each metre of noise on both sides takes 2 m
+            overlap_free = NoiseLimit(
+                gap / 2, key, f"the points {rear:g} and {front:g} m let two bodies overlap"
+            )
+            h = h_at_gap(gap, v_fast, v_slow)
+            barrier = NoiseLimit(
+                h / 2, key,
+                f"the points {rear:g} and {front:g} m start a car at {v_fast:g} m/s with h < 0 behind one at "
+                f"{v_slow:g} m/s ({params.barrier} barrier)",
+            )  # fmt: skip
+            limits += [overlap_free, barrier]
+    furthest = max(traffic.main_spawn_x)
+    limits.append(
+        NoiseLimit(
+            ROAD_LENGTH - half - furthest,
+            "traffic.main_spawn_x",
+            f"the point {furthest:g} m puts a front bumper past the road's end at x = {ROAD_LENGTH:g} m",
+        )  # fmt: skip
+    )
+    last = max(traffic.ramp_spawn_x)
+    wall_gap = RAMP_END - (last + half)
+    limits.append(
+        NoiseLimit(
+            h_at_gap(wall_gap, v_fast, 0.0),
+            "traffic.ramp_spawn_x",
+            f"the point {last:g} m starts a ramp car at {v_fast:g} m/s with h < 0 towards the dead end at "
+            f"x = {RAMP_END:g} m ({params.barrier} barrier)",
+        )  # fmt: skip
+    )
+    return min(limits, key=lambda limit: limit.noise)
 
 
 def scenario_path(name_or_path: str | Path) -> Path:
@@ -221,6 +313,8 @@ def _format_errors(err: ValidationError, source: str) -> str:
         key = ".".join(str(p) for p in item["loc"]) or "(top level)"
         if item["type"] == "extra_forbidden":
             lines.append(f"{source}: unknown key {key!r}")
+        elif item["type"] == "value_error" and not item["loc"]:  # a whole-scenario check names its own keys
+            lines.append(f"{source}: {item['ctx']['error']}")
         else:
             given = item.get("input")
             shown = "" if isinstance(given, dict) else f" (got {given!r})"

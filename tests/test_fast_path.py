@@ -97,14 +97,21 @@ def _reference_step(params: ShieldParams | None, idx, x, y, length, v, heading, 
         tl_gap=topo.target_lead_gap[rows], tl_v=speed_of(topo.target_lead)[rows],
         tr_gap=topo.target_rear_gap[rows], tr_v=speed_of(topo.target_rear)[rows], lane_change=lane_change,
     )  # fmt: skip
-    result = HybridSafetyShield(params).certify(state, v_ll[rows], DT)
+    shield = HybridSafetyShield(params)
+    result = shield.certify(state, v_ll[rows], DT)
     v_safe, intervened, infeasible = result.v_safe.copy(), result.intervened.copy(), result.infeasible.copy()
     for r in range(n, len(rows)):
         i = owner[r]
         v_safe[i] = min(v_safe[i], v_safe[r])
         intervened[i] |= intervened[r]
         infeasible[i] |= infeasible[r]
-    return topo, th, v_safe[:n], result.lc_allowed[:n], intervened[:n], infeasible[:n]
+    primary = NeighbourState(
+        v=v, cos_heading=cos_heading, lead_gap=topo.leader_gap, lead_v=speed_of(topo.leader),
+        tl_gap=topo.target_lead_gap, tl_v=speed_of(topo.target_lead), tr_gap=topo.target_rear_gap,
+        tr_v=speed_of(topo.target_rear), lane_change=changing,
+    )  # fmt: skip
+    allowed = shield.lane_change_allowed(primary, v_safe[:n], DT)  # at the row-wise minimum
+    return topo, th, v_safe[:n], allowed, intervened[:n], infeasible[:n]
 
 
 @pytest.mark.parametrize("seed", range(200))

@@ -15,7 +15,8 @@ from marl_hss_sumo.shield.rollout import equilibrium_gap, follow
 DT = 0.067
 A_MIN, A_MAX = -12.5, 6.0
 PAPER = HybridSafetyShield(ShieldParams(barrier="paper"))
-BRAKING = HybridSafetyShield(ShieldParams(barrier="braking"))
+BRAKING = HybridSafetyShield(ShieldParams(barrier="braking"))  # at its default decay rate
+BRAKING_ETAS = (0.0325, 0.3, 0.6, 1.0)  # the paper's rate and the sweep of docs/results.md
 TAU = 0.5
 TH_TOLERANCE = 0.01  # s, for the discretisation (issue 3)
 
@@ -47,6 +48,7 @@ def random_programmes(rng: np.random.Generator, n: int, steps: int, accel_high: 
 
 
 # -- braking barrier: forward invariant under the acceleration limits ---------------------------------------
+@pytest.mark.parametrize("eta", BRAKING_ETAS)
 @settings(max_examples=120, deadline=None)
 @given(
     v_ego=st.floats(0.0, 40.0),
@@ -56,9 +58,15 @@ def random_programmes(rng: np.random.Generator, n: int, steps: int, accel_high: 
     segments=programmes,
 )
 def test_braking_barrier_is_forward_invariant(
-    v_ego: float, v_leader: float, margin: float, cos_heading: float, segments: list[tuple[int, float]]
+    eta: float,
+    v_ego: float,
+    v_leader: float,
+    margin: float,
+    cos_heading: float,
+    segments: list[tuple[int, float]],
 ) -> None:
-    params = BRAKING.params
+    shield = HybridSafetyShield(ShieldParams(barrier="braking", braking_eta=eta))
+    params = shield.params
     # Start anywhere in the safe set: h_b = margin >= 0.
     gap = (
         TAU * v_ego
@@ -66,31 +74,35 @@ def test_braking_barrier_is_forward_invariant(
         + stopping_excess(np.array(v_ego), np.array(v_leader), params)
         + margin
     )
-    rollout = follow(BRAKING, gap, v_ego, v_leader, leader_profile(segments), DT, cos_heading=cos_heading)
+    rollout = follow(shield, gap, v_ego, v_leader, leader_profile(segments), DT, cos_heading=cos_heading)
     assert rollout.infeasible_steps[0] == 0
     assert not rollout.collided[0]
     assert rollout.min_h[0] >= -1e-6  # h_b(t) >= 0 at every step: the set itself is invariant
     assert rollout.min_headway[0] >= TAU - TH_TOLERANCE
 
 
-def test_braking_barrier_from_30_ms_to_a_stop() -> None:
-    gap = equilibrium_gap(BRAKING, 30.0, DT)
+@pytest.mark.parametrize("eta", BRAKING_ETAS)
+def test_braking_barrier_from_30_ms_to_a_stop(eta: float) -> None:
+    shield = HybridSafetyShield(ShieldParams(barrier="braking", braking_eta=eta))
+    gap = equilibrium_gap(shield, 30.0, DT)
     profile = np.concatenate([np.zeros(20), np.full(60, A_MIN), np.zeros(40)])[None, :]
-    rollout = follow(BRAKING, gap, 30.0, 30.0, profile, DT)
+    rollout = follow(shield, gap, 30.0, 30.0, profile, DT)
     assert rollout.infeasible_steps[0] == 0 and not rollout.collided[0]
     assert rollout.min_h[0] >= -1e-9 and rollout.min_headway[0] >= TAU
-    assert rollout.v_leader[0] == 0.0 and rollout.gap[0] >= BRAKING.params.x_buff(DT)
+    assert rollout.v_leader[0] == 0.0 and rollout.gap[0] >= shield.params.x_buff(DT)
 
 
-def test_braking_barrier_many_adversarial_rollouts() -> None:
+@pytest.mark.parametrize("eta", BRAKING_ETAS)
+def test_braking_barrier_many_adversarial_rollouts(eta: float) -> None:
+    shield = HybridSafetyShield(ShieldParams(barrier="braking", braking_eta=eta))
     rng = np.random.default_rng(20240601)
     n, steps = 2000, 400
     v_ego, v_leader = rng.uniform(0, 35, n), rng.uniform(0, 35, n)
     gap = (
-        TAU * v_ego + BRAKING.params.x_buff(DT) + stopping_excess(v_ego, v_leader, BRAKING.params)
+        TAU * v_ego + shield.params.x_buff(DT) + stopping_excess(v_ego, v_leader, shield.params)
     ) + rng.exponential(5.0, n)
     rollout = follow(
-        BRAKING, gap, v_ego, v_leader, random_programmes(rng, n, steps, A_MAX), DT, v_leader_max=50
+        shield, gap, v_ego, v_leader, random_programmes(rng, n, steps, A_MAX), DT, v_leader_max=50
     )
     assert rollout.infeasible_steps.sum() == 0
     assert not rollout.collided.any()
@@ -98,15 +110,17 @@ def test_braking_barrier_many_adversarial_rollouts() -> None:
 
 
 @pytest.mark.slow
-def test_braking_barrier_millions_of_adversarial_steps() -> None:
+@pytest.mark.parametrize("eta", BRAKING_ETAS)
+def test_braking_barrier_millions_of_adversarial_steps(eta: float) -> None:
+    shield = HybridSafetyShield(ShieldParams(barrier="braking", braking_eta=eta))
     rng = np.random.default_rng(7)
     for _ in range(5):  # 5 × 4000 × 600 = 12 M steps
         n, steps = 4000, 600
         v_ego, v_leader = rng.uniform(0, 40, n), rng.uniform(0, 40, n)
         gap = (
-            TAU * v_ego + BRAKING.params.x_buff(DT) + stopping_excess(v_ego, v_leader, BRAKING.params)
+            TAU * v_ego + shield.params.x_buff(DT) + stopping_excess(v_ego, v_leader, shield.params)
         ) + rng.exponential(3.0, n)
-        rollout = follow(BRAKING, gap, v_ego, v_leader, random_programmes(rng, n, steps, A_MAX), DT)
+        rollout = follow(shield, gap, v_ego, v_leader, random_programmes(rng, n, steps, A_MAX), DT)
         assert rollout.infeasible_steps.sum() == 0
         assert rollout.min_headway.min() >= TAU - TH_TOLERANCE
 
@@ -196,11 +210,12 @@ def test_paper_counterexample_accelerating_leader_erodes_the_headway_without_inf
 
 
 # -- equilibrium of steady following ------------------------------------------------------------------------
-@pytest.mark.parametrize("barrier", ["paper", "braking"])
+@pytest.mark.parametrize("barrier", ["paper", *(f"braking:{eta}" for eta in BRAKING_ETAS)])
 @pytest.mark.parametrize("v", [0.5, 5.0, 15.0, 25.0, 30.0])
 @pytest.mark.parametrize("dt", [0.067, 0.1])
 def test_steady_following_converges_to_the_predicted_gap(barrier: str, v: float, dt: float) -> None:
-    shield = HybridSafetyShield(ShieldParams(barrier=barrier))
+    name, _, eta = barrier.partition(":")
+    shield = HybridSafetyShield(ShieldParams(barrier=name, braking_eta=float(eta or 1.0)))
     gap_eq = equilibrium_gap(shield, v, dt)
     # Start 10 m behind the equilibrium, both at v; the ego asks for full acceleration, the leader cruises.
     rollout = follow(shield, gap_eq + 10.0, v, v, np.zeros((1, 1500)), dt)
@@ -212,8 +227,13 @@ def test_equilibrium_formulas() -> None:
     """Closed forms at dt = 0.067 s, v = 25 m/s (docs/shield.md)."""
     x_buff = 6.1 * DT * 0.5
     h_paper = 12.5 * DT**2 / 0.0325
-    h_braking = DT * (25.0 + 12.5 * DT / 2) / 0.0325
+    h_braking = DT * (25.0 + 12.5 * DT / 2)  # divided by the braking barrier's decay rate
+    slow_braking = HybridSafetyShield(ShieldParams(barrier="braking", braking_eta=0.0325))
     assert equilibrium_gap(PAPER, 25.0, DT) == pytest.approx(12.5 + x_buff + h_paper)
-    assert equilibrium_gap(BRAKING, 25.0, DT) == pytest.approx(12.5 + x_buff + h_braking)
+    assert equilibrium_gap(BRAKING, 25.0, DT) == pytest.approx(12.5 + x_buff + h_braking / 1.0)
+    assert equilibrium_gap(slow_braking, 25.0, DT) == pytest.approx(12.5 + x_buff + h_braking / 0.0325)
     assert equilibrium_gap(PAPER, 25.0, DT) / 25.0 == pytest.approx(0.5772, abs=1e-4)
-    assert equilibrium_gap(BRAKING, 25.0, DT) / 25.0 == pytest.approx(2.6042, abs=1e-4)
+    assert equilibrium_gap(BRAKING, 25.0, DT) / 25.0 == pytest.approx(
+        0.5763, abs=1e-4
+    )  # the paper barrier's efficiency
+    assert equilibrium_gap(slow_braking, 25.0, DT) / 25.0 == pytest.approx(2.6042, abs=1e-4)

@@ -121,8 +121,9 @@ def test_degenerate_request_on_the_barrier_is_still_close() -> None:
     """A request exactly on the barrier's bound is a degenerate optimum (zero multiplier): an interior-point
     solution is then only ~sqrt(tolerance) accurate. Documented; bounded here."""
     exact, solver = SHIELDS[("braking", "compiled")]
-    state = NeighbourState(v=[25.0], lead_gap=[60.0], lead_v=[24.0])
+    state = NeighbourState(v=[25.0], lead_gap=[17.0], lead_v=[24.0])
     bound = exact.certify(state, np.array([30.0]), DT).v_barrier
+    assert 25.0 - 12.5 * DT < bound[0] < 25.0 + 6.0 * DT  # the bound binds, inside the control limits
     for offset in (0.0, 1e-7, 1e-6, 1e-5):
         got = solver.certify(state, bound + offset, DT)
         assert abs(got.v_safe[0] - bound[0]) < 3e-5

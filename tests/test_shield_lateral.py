@@ -107,7 +107,11 @@ def test_paper_lateral_uses_the_rear_vehicles_worst_case_speed() -> None:
 
 
 def test_braking_family_is_stricter_at_equal_speeds() -> None:
-    """Same-speed target gap of 30 m at 25 m/s: fine for the paper barrier, refused by the braking barrier
-    (its invariance condition reserves the worst-case one-step loss ≈ v·dt, divided by eta)."""
+    """Same-speed target gap of 30 m at 25 m/s: fine for the paper barrier, refused by the braking barrier at
+    the paper's decay rate (its invariance condition reserves the worst-case one-step loss ≈ v·dt, divided by
+    eta); at its own default rate 1.0 the braking barrier accepts it too."""
     assert certify("paper", lane_change_state(30.0, 30.0)).lc_allowed[0]
-    assert not certify("braking", lane_change_state(30.0, 30.0)).lc_allowed[0]
+    slow = HybridSafetyShield(ShieldParams(barrier="braking", braking_eta=0.0325))
+    state = lane_change_state(30.0, 30.0)
+    assert not slow.certify(state, state.v.copy(), DT).lc_allowed[0]
+    assert certify("braking", lane_change_state(30.0, 30.0)).lc_allowed[0]

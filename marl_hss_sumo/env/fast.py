@@ -80,7 +80,7 @@ def parameters(
         if shield.solver != "closed_form":
             raise ValueError("the fast path implements the closed form only")
         p[P_SHIELD], p[P_BRAKING] = 1.0, 1.0 if shield.barrier == "braking" else 0.0
-        p[P_ETA], p[P_TAU], p[P_X_BUFF] = shield.eta, shield.tau, shield.x_buff(dt)
+        p[P_ETA], p[P_TAU], p[P_X_BUFF] = shield.decay, shield.tau, shield.x_buff(dt)
         p[P_A_MIN], p[P_A_MAX], p[P_BRAKE], p[P_TOL] = (
             shield.a_min,
             shield.a_max,
@@ -333,11 +333,6 @@ def step_kernel(p, idx, x, y, length, v, cos_all, lane, goal_y, target_y, origin
         v_ll = v_cmd[i]
         j = index[0, i]
         v_safe, hit, bad = _leader_row(p, v[i], c, gap[0, i], v[j] if j >= 0 else 0.0, v_ll)
-        if changing[i]:
-            tl, tr = index[1, i], index[2, i]
-            allowed[i] = _lane_change_allowed(
-                p, v[i], c, v_safe, gap[2, i], v[tl] if tl >= 0 else 0.0, gap[3, i], v[tr] if tr >= 0 else 0.0
-            )
         # extra obstacles (the leaders of the lanes a sideways-moving car is between, the dead end): the
         # row-wise minimum of their safe speeds, flags or-ed
         for row in (4, 5):
@@ -352,6 +347,11 @@ def step_kernel(p, idx, x, y, length, v, cos_all, lane, goal_y, target_y, origin
             if vs < v_safe:
                 v_safe = vs
             hit, bad = hit or h2, bad or b2
+        if changing[i]:  # at the speed the car will drive: the row-wise minimum
+            tl, tr = index[1, i], index[2, i]
+            allowed[i] = _lane_change_allowed(
+                p, v[i], c, v_safe, gap[2, i], v[tl] if tl >= 0 else 0.0, gap[3, i], v[tr] if tr >= 0 else 0.0
+            )
         v_cmd[i], intervened[i], infeasible[i] = v_safe, hit, bad
     return v_cmd, allowed, intervened, infeasible
 

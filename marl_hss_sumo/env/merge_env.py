@@ -459,7 +459,7 @@ class MergeEnv(ParallelEnv):
         # A car can have several obstacles ahead: its leader, the dead end, and (moving sideways) the leaders
         # in the lane it left and the lane it steers to. Each extra one enters as an extra row with the same
         # ego, and the row-wise minimum of the safe speeds satisfies every constraint (exact for this
-        # one-variable QP: each feasible set is an interval below a bound). The lateral rule uses primary rows.
+        # one-variable QP: each feasible set is an interval below a bound). The lateral rule is checked at that minimum.
         speeds, leader = v.tolist(), topo.leader.tolist()
         owner, gaps = list(range(n)), topo.leader_gap.tolist()
         lead_v = [speeds[j] if j >= 0 else 0.0 for j in leader]  # an absent vehicle's speed is 0
@@ -501,6 +501,12 @@ class MergeEnv(ParallelEnv):
                 v_safe[i] = v_safe[r]
             intervened[i] = intervened[i] or intervened[r]
             infeasible[i] = infeasible[i] or infeasible[r]
+        if rows > n and changing.any():  # the lateral rule at the speed the car will drive: the minimum
+            primary = NeighbourState.trusted(
+                per_car[0, :n], per_car[1, :n], lead[0, :n], lead[1, :n], per_car[2, :n], per_car[3, :n],
+                per_car[4, :n], per_car[5, :n], lane_change[:n], np.zeros(n, dtype=bool),
+            )  # fmt: skip
+            allowed = self.shield.lane_change_allowed(primary, np.array(v_safe[:n]), self.dt)
         slots = idx.tolist()
         for i in range(n):
             if intervened[i]:

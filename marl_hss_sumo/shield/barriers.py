@@ -98,7 +98,7 @@ def leader_constraint(
     """The invariance condition (*) w.r.t. a vehicle ahead (own-lane leader or target-lane leader)."""
     x_buff = params.x_buff(dt)
     w = worst_case_leader_speed(v_leader, params, dt)
-    eta, tau = params.eta, params.tau
+    eta, tau = params.decay, params.tau
     if params.barrier == "paper":
         h_now = gap - tau * v_ego - x_buff
         return SpeedConstraint(cos_heading * dt, 0.0, w, eta * h_now + dt * w, h_now, eta)
@@ -126,7 +126,7 @@ def rear_barrier(
     reference reads it), ``braking`` evaluates the barrier at the present and at the worst-case next state.
     """
     x_buff = params.x_buff(dt)
-    eta, tau = params.eta, params.tau
+    eta, tau = params.decay, params.tau
     v_rear_next = worst_case_rear_speed(v_rear, params, dt)
     closing = dt * (cos_heading * v_ego_next - v_rear_next)  # change of the gap over the step
     if params.barrier == "paper":

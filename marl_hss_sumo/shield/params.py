@@ -26,7 +26,12 @@ class ShieldParams:
     tau: float = 0.5
     """Time headway of the barrier x_safe = tau·v [s]."""
     eta: float = 0.0325
-    """CBF decay rate in h(t+1) + (eta - 1)·h(t) >= 0; 1 only asks h(t+1) >= 0, small values are strict."""
+    """CBF decay rate of the ``paper`` barrier in h(t+1) + (eta - 1)·h(t) >= 0 (the paper's 0.0325); 1 only asks
+    h(t+1) >= 0, small values are strict."""
+    braking_eta: float = 1.0
+    """CBF decay rate of the ``braking`` barrier. Its worst-case leader enters every step, so a small rate turns
+    into a large standing margin (TH ≈ tau + dt/eta: 2.6 s at 0.0325); 1.0 keeps it invariant at the paper
+    barrier's steady-following gap (docs/shield.md §4, chosen by the sweep in docs/results.md)."""
     a_min: float = -12.5
     """Braking limit of the ego, and every other vehicle's worst-case braking [m/s²]."""
     a_max: float = 6.0
@@ -52,6 +57,7 @@ class ShieldParams:
     def __post_init__(self) -> None:
         _check_range("tau", self.tau, 0.0, 10.0, low_open=True)
         _check_range("eta", self.eta, 0.0, 1.0, low_open=True)
+        _check_range("braking_eta", self.braking_eta, 0.0, 1.0, low_open=True)
         _check_range("a_min", self.a_min, -50.0, 0.0, high_open=True)
         _check_range("a_max", self.a_max, 0.0, 50.0, low_open=True)
         _check_range("slack_weight", self.slack_weight, 10.0, 1e12)
@@ -60,6 +66,11 @@ class ShieldParams:
         _check_choice("barrier", self.barrier, BARRIERS)
         _check_choice("solver", self.solver, SOLVERS)
         _check_choice("cvxpy_mode", self.cvxpy_mode, CVXPY_MODES)
+
+    @property
+    def decay(self) -> float:
+        """The decay rate of the selected barrier: ``eta`` (paper) or ``braking_eta`` (braking)."""
+        return self.eta if self.barrier == "paper" else self.braking_eta
 
     @property
     def brake(self) -> float:

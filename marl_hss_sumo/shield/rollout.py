@@ -97,4 +97,4 @@ def equilibrium_gap(shield: HybridSafetyShield, v: float, dt: float) -> float:
     shortfall = dt * (v - w)
     if params.barrier == "braking":
         shortfall += (v * v - w * w) / (2.0 * params.brake)
-    return params.tau * v + params.x_buff(dt) + shortfall / params.eta
+    return params.tau * v + params.x_buff(dt) + shortfall / params.decay

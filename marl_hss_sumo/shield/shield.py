@@ -56,7 +56,7 @@ class HybridSafetyShield:
         infeasible = v_barrier < v_min - tolerance
         lhs = lead.lhs(v_safe)
         slack = np.maximum(lhs - lead.bound, 0.0)  # barrier shortfall (1 - eta)·h(t) - h(t+1) [m]
-        h_lead_next = (1.0 - params.eta) * lead.h_now + lead.bound - lhs
+        h_lead_next = (1.0 - params.decay) * lead.h_now + lead.bound - lhs
 
         lane_change = state.lane_change
         if lane_change.any():
@@ -107,6 +107,15 @@ class HybridSafetyShield:
             lc_allowed = _constants(v_safe.shape[0])[0]
         return v_safe, (v_ref - v_safe) > tolerance, v_barrier < v_min - tolerance, lc_allowed
 
+    def lane_change_allowed(self, state: NeighbourState, v_safe: np.ndarray, dt: float) -> np.ndarray:
+        """The lateral rule alone at given certified speeds: for a caller that lowers :meth:`certify_speeds`'
+        ``v_safe`` further (e.g. the minimum over several obstacle rows of one car) and must check the lane change
+        at the speed the car will really drive. True where no lane change is requested."""
+        _check_dt(dt)
+        if not state.lane_change.any():
+            return _constants(state.v.shape[0])[0]
+        return self._lateral(state, np.asarray(v_safe, dtype=float), dt)[0]
+
     # -- parts -----------------------------------------------------------------------------------------------
     def _longitudinal(self, state: NeighbourState, v_request: np.ndarray, dt: float):
         """Control limits, the leader's constraint and the certified speed (shared by both faces)."""
@@ -143,7 +152,7 @@ class HybridSafetyShield:
         target_lead = leader_constraint(params, dt, tl_gap, state.v, state.tl_v, state.cos_heading)
         h_tl = target_lead.h_now
         tl_decay = target_lead.decay(v_safe)  # h(t+1) + (eta - 1)·h(t)
-        h_tl_next = (1.0 - params.eta) * h_tl + tl_decay
+        h_tl_next = (1.0 - params.decay) * h_tl + tl_decay
         h_tr, h_tr_next, tr_decay = rear_barrier(
             params, dt, tr_gap, state.tr_v, state.v, state.cos_heading, v_safe
         )

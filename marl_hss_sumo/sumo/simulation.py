@@ -28,6 +28,7 @@ from marl_hss_sumo.sumo.locate import SumoError, SumoInstall, find_sumo, import_
 # Road lane codes of a snapshot (one code per lane family of the on-ramp).
 MAIN, ACCEL, RAMP = 0, 1, 2
 _LIBSUMO_OWNER: weakref.ref | None = None  # the Simulation holding this process's one libsumo instance
+SPAWN_TOLERANCE = 0.1  # [m] how far from its requested position SUMO may insert a car
 LANE_END_TOLERANCE = 0.05  # [m] SUMO stops a car exactly at the dead end; within this it has hit the wall
 VTYPE_ID = "cav"
 ROUTES = {  # route id -> edges; a car departs on the first edge
@@ -56,8 +57,10 @@ class _PerCar:
 class Snapshot(_PerCar):
     """All CAVs of one step, as arrays in the order of ``names``.
 
-    ``x``/``y`` are SUMO's vehicle position: the centre of the front bumper. ``heading`` is the yaw relative to
-    the road direction (+x), positive to the left, in radians. ``lane`` is MAIN, ACCEL or RAMP.
+    ``x``/``y`` locate the centre of the front bumper in the road's frame: ``x`` is SUMO's world x (the main
+    road's longitudinal coordinate), ``y`` the road-frame lateral coordinate (:meth:`RoadGeometry.road_lateral`:
+    world y except on the ramp, which is mapped onto the acceleration lane's band). ``heading`` is the world yaw
+    (angle to +x), positive to the left, in radians. ``lane`` is MAIN, ACCEL or RAMP.
     """
 
     time: float
@@ -136,10 +139,38 @@ def _routes_file(scenario: Scenario) -> Path:
     return path
 
 
+@dataclass(frozen=True)
+class RoadGeometry:
+    """What the Python side needs of the built network: lane codes and the converging ramp lane's centre line."""
+
+    lane_code: dict[str, int]
+    """Lane id -> MAIN, ACCEL or RAMP (internal lanes take the code of the lane they lead to)."""
+    accel_lane_length: float
+    ramp_x: np.ndarray
+    """The converging ramp lane's centre line (world x, world y) and arc length at its shape points."""
+    ramp_y: np.ndarray
+    ramp_arc: np.ndarray
+
+    def road_lateral(self, x: np.ndarray, y: np.ndarray, lane: np.ndarray) -> np.ndarray:
+        """World y -> the road-frame lateral coordinate, in place, and returned.
+
+        On the main road and the merge section the road is straight along +x, so the road frame is the world
+        frame. The ramp lane (straight at y = -12.5, then converging onto the acceleration lane) is one lane
+        with the acceleration lane: a ramp car's coordinate is its offset from the ramp lane's centre at its x,
+        added to the acceleration lane's centre. So one lane is one band of y along its whole length, and two
+        cars in it see each other at any distance (docs/shield.md, "Topology in the road's frame").
+        """
+        on_ramp = lane == RAMP
+        if on_ramp.any():
+            centre = np.interp(
+                x[on_ramp], self.ramp_x, self.ramp_y
+            )  # clamps: ramp_in's centre before the bend
+            y[on_ramp] -= centre - road.ACCEL_LANE_Y
+        return y
+
+
 @functools.cache
-def _road_geometry(net_file: str) -> tuple[dict[str, int], float, np.ndarray, np.ndarray]:
-    """Lane id -> road lane code (internal lanes take the code of the lane they lead to), the acceleration
-    lane's length, and the converging ramp lane's (x, arc length) table for placing ramp cars by x."""
+def _road_geometry(net_file: str) -> RoadGeometry:
     sumolib = import_sumolib()
     net = sumolib.net.readNet(net_file, withInternal=True)
     family = {road.MAIN_IN: MAIN, road.MAIN_OUT: MAIN, road.RAMP_IN: RAMP, road.RAMP_MERGE: RAMP}
@@ -158,7 +189,7 @@ def _road_geometry(net_file: str) -> tuple[dict[str, int], float, np.ndarray, np
     accel_length = net.getLane(road.ACCEL_LANE).getLength()
     shape = np.asarray(net.getLane(f"{road.RAMP_MERGE}_0").getShape())
     arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(shape, axis=0).T))])
-    return codes, accel_length, shape[:, 0], arc
+    return RoadGeometry(codes, accel_length, shape[:, 0], shape[:, 1], arc)
 
 
 class Simulation:
@@ -187,9 +218,8 @@ class Simulation:
         self.net = road.build_network(install=self.install)
         self.routes = _routes_file(scenario)
         self.extra_args = list(extra_args or [])
-        self._lane_code, self.accel_lane_length, self._ramp_x, self._ramp_arc = _road_geometry(
-            str(self.net.net_file)
-        )
+        self.geometry = _road_geometry(str(self.net.net_file))
+        self._lane_code, self.accel_lane_length = self.geometry.lane_code, self.geometry.accel_lane_length
         self._running = False
         self._fcd_file: Path | None = None
         self._episode = 0
@@ -301,7 +331,16 @@ class Simulation:
         for name, spawn in cars:
             self.api.vehicle.setPreviousSpeed(self._sumo_id[name], spawn.speed)
         self._changed()
-        return self.snapshot()
+        snap = self.snapshot()
+        half = self.scenario.vehicle.length / 2
+        for name, spawn, x in zip(snap.names, (spawn for _, spawn in cars), snap.x.tolist(), strict=True):
+            if abs(x - (spawn.x + half)) > SPAWN_TOLERANCE:
+                raise SumoError(
+                    f"SUMO put {name} with its front bumper at x = {x:.2f} m, not at the requested "
+                    f"{spawn.x + half:.2f} m ({'ramp' if spawn.on_ramp else 'main road'}): a spawn must lie on "
+                    "the road (see the scenario's traffic.*_spawn_x and traffic.spawn_noise)"
+                )
+        return snap
 
     def _add(self, name: str, spawn: Spawn) -> None:
         api, half = self.api, self.scenario.vehicle.length / 2
@@ -335,7 +374,7 @@ class Simulation:
             return "r_main", 0, front_x
         if front_x <= road.RAMP_STRAIGHT_END_X:
             return "r_ramp", 0, front_x
-        return "r_ramp_late", 0, float(np.interp(front_x, self._ramp_x, self._ramp_arc))
+        return "r_ramp_late", 0, float(np.interp(front_x, self.geometry.ramp_x, self.geometry.ramp_arc))
 
     # ----------------------------------------------------------------------------------------------------------
     @property
@@ -364,6 +403,7 @@ class Simulation:
                 vehicle.getLateralSpeed(vid), vehicle.getAngle(vid),
             )  # fmt: skip
         heading = np.radians(90.0 - cols[6])  # SUMO angles are compass degrees: 90 = east = +x
+        self.geometry.road_lateral(cols[0], cols[1], lane)
         length = np.full(n, self.scenario.vehicle.length)
         snap = Snapshot(
             self.time,
@@ -407,6 +447,7 @@ class Simulation:
             cols = np.empty((4, 0))
         lane = np.array([code(lane_of(v), MAIN) for v in ids], dtype=np.int8)
         np.radians(90.0 - cols[3], out=cols[3])  # heading; SUMO angles are compass degrees: 90 = east = +x
+        self.geometry.road_lateral(cols[0], cols[1], lane)
         kin = Kinematics(time, list(names), cols[0], cols[1], lane, cols[2], cols[3], self._lengths(n), cols)
         self._kinematics = (self._generation, time, kin)
         return kin
