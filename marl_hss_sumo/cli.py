@@ -163,7 +163,11 @@ def stress(
     scenario: ScenarioOpt = "moderate",
     overrides: SetOpt = None,
     policy: Annotated[
-        str, typer.Option(help="Built-in policy: random, or aggressive (always faster, merge asap).")
+        str,
+        typer.Option(
+            help="Built-in policy: random; aggressive (always faster, merge asap); adversarial (hard braking at "
+            "random moments, lane changes whenever possible, faster/slower in alternation)."
+        ),
     ] = "aggressive",
     episodes: Annotated[int, typer.Option(min=1, help="Number of seeded episodes.")] = 50,
     shield: Annotated[
@@ -175,7 +179,8 @@ def stress(
     seed: Annotated[int, typer.Option(help="Episode k uses seed SEED + k.")] = 0,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
 ) -> None:
-    """Safety audit: run seeded episodes with a built-in policy and count collisions, headways, interventions."""
+    """Safety audit of one case: seeded episodes with a built-in policy; collisions, headways, interventions,
+    comfort, and the worst moment (seed, step, car, place, leader)."""
     from marl_hss_sumo.env.audit import POLICIES, run_audit
     from marl_hss_sumo.env.merge_env import MergeEnv
 
@@ -190,7 +195,7 @@ def stress(
     config = scenario_or_exit(scenario, overrides)
     try:
         env = MergeEnv(config, shield=shield)
-        result = run_audit(env, policy, episodes, seed)
+        result = run_audit(env, policy, episodes, seed, comfort=True)
         env.close()
     except SumoError as err:
         raise fail(str(err)) from None
@@ -201,8 +206,143 @@ def stress(
     table.add_column("metric")
     table.add_column("value", justify="right")
     for key, value in result.as_dict().items():
+        if key in ("overrides", "case"):
+            continue
         table.add_row(key, f"{value:.4g}" if isinstance(value, float) else str(value))
     console.print(table)
+
+
+def _audit_markdown(results, episodes: int, seed: int, elapsed: float, command: str) -> str:
+    lines = [
+        f"`{command}`: {len(results)} cases × {episodes} episodes (seeds {seed}–{seed + episodes - 1}), "
+        f"{elapsed:.0f} s wall.",
+        "",
+        "| case | collisions (rear-end/side/lane-end) | episodes with a collision | min TH [s] | infeasible QPs "
+        "| unsafe starts | speed [m/s] | merge rate | max decel [m/s²] | RMS jerk [m/s³] | worst moment |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in results:
+        k = r.crash_kinds
+        where = _moment_text(r.worst)
+        lines.append(
+            f"| {r.case} | {r.collisions} ({k['rear-end']}/{k['side']}/{k['lane-end']}) | "
+            f"{r.episodes_with_collision} | {r.min_time_headway:.3f} | {r.infeasible_qps} | {r.unsafe_starts} | "
+            f"{r.avg_speed:.2f} | {r.merge_rate:.3f} | {r.max_decel:.1f} | {r.rms_jerk:.1f} | {where} |"
+        )
+    infeasible = [r for r in results if r.first_infeasible is not None]
+    if infeasible:
+        lines += ["", "First infeasible QP per case (TH at that policy step):", ""]
+        lines += [f"- {r.case}: {_moment_text(r.first_infeasible)}" for r in infeasible]
+    return "\n".join(lines) + "\n"
+
+
+def _moment_text(w) -> str:
+    if w is None:
+        return "-"
+    return (
+        f"seed {w.seed}, step {w.step}, {w.car} at x = {w.x:.1f} m, y = {w.y:.2f} m ({w.lane}), {w.speed:.1f} m/s "
+        f"behind {w.leader} ({w.leader_speed:.1f} m/s, gap {w.gap:.2f} m), TH {w.time_headway:.3f} s"
+    )
+
+
+@app.command()
+def audit(
+    scenario: ScenarioOpt = "moderate",
+    overrides: SetOpt = None,
+    episodes: Annotated[
+        int, typer.Option(min=1, help="Seeded episodes per case (every case runs the same seeds).")
+    ] = 560,
+    densities: Annotated[
+        str, typer.Option(help="Comma-separated: moderate (the scenario's counts), dense (10-12 CAVs).")
+    ] = "moderate,dense",
+    barriers: Annotated[
+        str, typer.Option(help="Comma-separated: paper, braking, none (the unshielded baseline).")
+    ] = "paper,braking,none",
+    policies: Annotated[
+        str, typer.Option(help="Comma-separated: random, aggressive, adversarial.")
+    ] = "random,aggressive,adversarial",
+    workers: Annotated[
+        int | None, typer.Option(min=1, help="Worker processes (default: the CPUs this process may use).")
+    ] = None,
+    seed: Annotated[int, typer.Option(help="Episode k of every case uses seed SEED + k.")] = 0,
+    out: Annotated[
+        Path | None, typer.Option(help="Write audit.md, summary.json and episodes.csv into this folder.")
+    ] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+) -> None:
+    """Safety audit over a grid: density × barrier × policy, with initial speeds of 20-30 m/s and the largest spawn
+    noise the scenario allows. Per case: collisions by kind, min time headway (episodes that start with h >= 0;
+    the others are counted apart), infeasible QPs, comfort, and the worst moment."""
+    from marl_hss_sumo.env.audit import BARRIERS, DENSITIES, POLICIES, default_workers, grid, run_grid
+
+    chosen = {}
+    for option, text, allowed in (
+        ("--densities", densities, tuple(DENSITIES)),
+        ("--barriers", barriers, BARRIERS),
+        ("--policies", policies, POLICIES),
+    ):
+        items = [item.strip() for item in text.split(",") if item.strip()]
+        bad = [item for item in items if item not in allowed]
+        if bad or not items:
+            raise fail(f"{option} {text!r}: use a comma-separated list of {', '.join(allowed)}")
+        chosen[option] = items
+    cases = grid(chosen["--densities"], chosen["--barriers"], chosen["--policies"])
+    scenario_or_exit(scenario, overrides)  # a bad scenario or --set fails here, with its message
+    for case in cases:
+        try:
+            case.overrides(scenario, overrides or [])
+        except ScenarioError as err:
+            raise fail(f"case {case.label}: {err}") from None
+    n_workers = workers or default_workers()
+    start = time.perf_counter()
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    with Progress(
+        TextColumn("[bold]audit"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+        console=err_console, transient=True, disable=as_json,
+    ) as bar:  # fmt: skip
+        task = bar.add_task("audit", total=len(cases) * episodes)
+        try:
+            results, records = run_grid(
+                scenario, cases, episodes, seed=seed, workers=n_workers, extra_overrides=overrides or [],
+                progress=lambda done, total: bar.update(task, completed=done),
+            )  # fmt: skip
+        except SumoError as err:
+            raise fail(str(err)) from None
+    elapsed = time.perf_counter() - start
+    command = "marl-hss-sumo audit " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["audit"] else "audit"
+    markdown = _audit_markdown(results, episodes, seed, elapsed, command.strip())
+    if out is not None:
+        _write_audit(out, results, records, markdown)
+    if as_json:
+        print(json.dumps({"elapsed_s": elapsed, "cases": [r.as_dict() for r in results]}))
+        return
+    console.print(markdown, markup=False, highlight=False, soft_wrap=True)
+
+
+def _write_audit(out: Path, results, records, markdown: str) -> None:
+    import dataclasses
+
+    import pandas as pd
+
+    out.mkdir(parents=True, exist_ok=True)
+    _atomic_write(out / "audit.md", markdown)
+    _atomic_write(out / "summary.json", json.dumps([r.as_dict() for r in results], indent=2) + "\n")
+    rows = []
+    for label, recs in records.items():
+        for r in recs:
+            row = {
+                "case": label,
+                **{k: v for k, v in dataclasses.asdict(r).items() if k not in ("worst", "first_infeasible")},
+            }
+            for name in ("worst", "first_infeasible"):
+                moment = getattr(r, name)
+                for key, value in (dataclasses.asdict(moment) if moment is not None else {}).items():
+                    if key != "seed":
+                        row[f"{name}_{key}"] = value
+            row.update({f"kind_{k}": v for k, v in row.pop("crash_kinds").items()})
+            rows.append(row)
+    _atomic_write(out / "episodes.csv", pd.DataFrame(rows).to_csv(index=False))
 
 
 # ---------------------------------------------------------------------------------------------------------------

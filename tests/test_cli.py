@@ -35,7 +35,7 @@ def test_bad_input_is_a_clear_message_not_a_traceback(tmp_path):
         (["stress", "--scenario", "heavy"], "unknown scenario 'heavy'; use one of [light, moderate]"),
         (
             ["stress", "--set", "traffic.ramp_spawn_x=[500.0]"],
-            "ramp_spawn_x: every point must be in [0, 415)",
+            "ramp_spawn_x: every point must be in [0, 420)",
         ),
         (["replay", str(tmp_path / "missing.xml")], "does not exist"),
         (["stress", "--set", "shield.barier=braking"], "unknown key 'barier'"),

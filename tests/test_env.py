@@ -11,7 +11,7 @@ import pytest
 from pettingzoo.test import parallel_api_test, parallel_seed_test
 
 from marl_hss_sumo.env.audit import run_audit
-from marl_hss_sumo.env.merge_env import IDLE, LANE_LEFT, SLOWER, MergeEnv
+from marl_hss_sumo.env.merge_env import FASTER, IDLE, LANE_LEFT, SLOWER, MergeEnv
 from marl_hss_sumo.scenario import Spawn, load_scenario
 from marl_hss_sumo.sumo.simulation import ACCEL, MAIN
 
@@ -151,14 +151,17 @@ def test_ramp_car_is_held_back_while_a_car_is_alongside(make):
 
 def test_unsafe_lane_change_is_aborted_midway_and_the_car_returns(make):
     env = make("light", "hss")
-    # the target-lane leader brakes hard once the merge has started: the lateral rule fails midway
+    # the merging car brakes once its lane change has started while the target-lane rear car speeds up: the
+    # lateral rule's target-rear check fails midway
     trace = _run(
         env,
-        [Spawn(True, 340.0, 20.0), Spawn(False, 364.0, 20.0)],
-        lambda k, a: (LANE_LEFT if k == 0 else IDLE) if a == "cav_0" else (SLOWER if k >= 2 else IDLE),
+        [Spawn(True, 340.0, 20.0), Spawn(False, 316.0, 20.0)],
+        lambda k, a: (LANE_LEFT if k == 0 else IDLE if k == 1 else SLOWER) if a == "cav_0" else FASTER,
         steps=25,
     )
     aborted_at = next(k for k, step in enumerate(trace) if step["infos"]["cav_0"]["lane_change_aborted"])
+    # while it returns it still occupies the main lane: the rear car keeps braking for it
+    assert trace[aborted_at + 1]["infos"]["cav_1"]["intervened"] > 0
     peak = max(step["cav_0"][0] for step in trace)
     assert peak > -6.0 + 0.5  # it really had moved towards the main lane
     assert peak < -4.0  # and never crossed the lane border

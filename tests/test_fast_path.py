@@ -202,7 +202,7 @@ def test_step_kernel_exercises_lane_changes_walls_and_interventions():
 
 
 def _digest(env, policy, seeds) -> tuple[str, list[dict]]:
-    from marl_hss_sumo.env.audit import POLICIES
+    from marl_hss_sumo.env.audit import make_policy
 
     digest, metrics = hashlib.sha256(), []
 
@@ -220,11 +220,11 @@ def _digest(env, policy, seeds) -> tuple[str, list[dict]]:
             digest.update(obj.hex().encode() if isinstance(obj, float) else repr(obj).encode())
 
     for seed in seeds:
-        rng = np.random.default_rng(seed)
+        rng, act = np.random.default_rng(seed), make_policy(policy)
         feed(env.reset(seed=seed))
         feed(env.state())
         while env.agents:
-            feed(env.step(POLICIES[policy](env, rng)))
+            feed(env.step(act(env, rng)))
             feed(env.state())
         metrics.append(env.episode_metrics())
         feed(metrics[-1])
@@ -234,7 +234,7 @@ def _digest(env, policy, seeds) -> tuple[str, list[dict]]:
 @pytest.mark.sumo
 @pytest.mark.parametrize("scenario", ["light", "moderate"])
 @pytest.mark.parametrize("barrier", ["paper", "braking", "none"])
-@pytest.mark.parametrize("policy", ["random", "aggressive"])
+@pytest.mark.parametrize("policy", ["random", "aggressive", "adversarial"])
 def test_fast_and_python_paths_give_identical_trajectories(monkeypatch, scenario, barrier, policy):
     from marl_hss_sumo.env.merge_env import make_env
 

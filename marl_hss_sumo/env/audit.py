@@ -1,15 +1,25 @@
-"""Built-in policies and the safety audit (`marl-hss-sumo stress`): seeded episodes, collisions, headways."""
+"""Built-in policies and the safety audit: seeded episodes, collisions, headways, and the worst moment.
+
+- :func:`run_audit` runs one env with one policy (``marl-hss-sumo stress``).
+- :func:`run_grid` runs a grid of cases (density × barrier × policy, the unshielded baseline included) in
+  worker processes (``marl-hss-sumo audit``) and locates, per case, the moment of the smallest time headway:
+  seed, step, car, position, lane, speed and leader. Episodes that start with a barrier value h < 0 (possible
+  only when a scenario's spawns allow it) are counted apart from the guarantee.
+"""
 
 from __future__ import annotations
 
 import math
+import os
 import time
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Iterable
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from marl_hss_sumo.env.merge_env import FASTER, LANE_LEFT, MergeEnv
+from marl_hss_sumo.env.merge_env import FASTER, LANE_LEFT, SLOWER, MergeEnv
+from marl_hss_sumo.env.topology import NONE, compute_topology_small
 
 Policy = Callable[[MergeEnv, np.random.Generator], dict[str, int]]
 
@@ -23,11 +33,232 @@ def aggressive_policy(env: MergeEnv, rng: np.random.Generator) -> dict[str, int]
     return {agent: LANE_LEFT if env.merge_possible(agent) else FASTER for agent in env.agents}
 
 
-POLICIES: dict[str, Policy] = {"random": random_policy, "aggressive": aggressive_policy}
+class AdversarialPolicy:
+    """Brakes hard at random moments (bursts of SLOWER, which drive the motion layer to a_min), requests a lane
+    change whenever one may start, and otherwise alternates faster and slower in random-length stretches.
+    One instance per episode (it remembers each car's burst and stretch)."""
+
+    BRAKE_PROBABILITY = 0.08  # per car and policy step
+    BURST_STEPS = (2, 8)  # a hard-braking burst lasts this many policy steps (inclusive)
+    SWITCH_PROBABILITY = 0.3  # per step, a faster stretch becomes a slower one and back
+
+    def __init__(self) -> None:
+        self._burst: dict[str, int] = {}
+        self._faster: dict[str, bool] = {}
+
+    def __call__(self, env: MergeEnv, rng: np.random.Generator) -> dict[str, int]:
+        actions = {}
+        for agent in env.agents:
+            brake, burst, switch = (
+                rng.random(),
+                int(rng.integers(*self.BURST_STEPS, endpoint=True)),
+                rng.random(),
+            )
+            left = self._burst.get(agent, 0)
+            if left == 0 and brake < self.BRAKE_PROBABILITY:
+                left = burst
+            if left > 0:
+                self._burst[agent] = left - 1
+                actions[agent] = SLOWER
+            elif env.merge_possible(agent):
+                actions[agent] = LANE_LEFT
+            else:
+                faster = self._faster.get(agent, True) != (switch < self.SWITCH_PROBABILITY)
+                self._faster[agent] = faster
+                actions[agent] = FASTER if faster else SLOWER
+        return actions
+
+
+POLICY_FACTORIES: dict[str, Callable[[], Policy]] = {
+    "random": lambda: random_policy,
+    "aggressive": lambda: aggressive_policy,
+    "adversarial": AdversarialPolicy,
+}
+POLICIES: tuple[str, ...] = tuple(POLICY_FACTORIES)
+
+
+def make_policy(name: str) -> Policy:
+    """A fresh policy for one episode."""
+    if name not in POLICY_FACTORIES:
+        raise ValueError(f"unknown policy {name!r}; use one of {', '.join(POLICIES)}")
+    return POLICY_FACTORIES[name]()
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# one episode, with its worst moment
+
+
+@dataclass
+class Moment:
+    """Where and when a car had its smallest time headway (at the end of that policy step)."""
+
+    seed: int
+    step: int
+    car: str
+    time_headway: float
+    x: float
+    y: float
+    lane: str
+    speed: float
+    leader: str
+    leader_speed: float
+    gap: float
+
+
+LANE_NAMES = {0: "main", 1: "acceleration", 2: "ramp"}  # Simulation's MAIN, ACCEL, RAMP codes
+
+
+@dataclass
+class EpisodeRecord:
+    seed: int
+    collisions: int
+    crash_kinds: dict[str, int]
+    min_time_headway: float
+    initial_h: float
+    """The smallest barrier value h(0) over the cars at the start (inf: nobody follows anybody)."""
+    infeasible_qps: int
+    shield_interventions: int
+    lane_change_aborts: int
+    merge_rate: float
+    avg_speed: float
+    sim_steps: int
+    max_decel: float
+    """The hardest deceleration commanded to SUMO [m/s², negative]."""
+    jerk_sq_sum: float
+    jerk_count: int
+    worst: Moment | None
+    first_infeasible: Moment | None = None
+    """The first car whose QP was infeasible (its time headway at that step)."""
+
+
+class _CommandProbe:
+    """Records the accelerations commanded to SUMO (after the shield) by wrapping ``Simulation.set_speeds``: the
+    audit's comfort measure, without a cost in the env's own step."""
+
+    def __init__(self, env: MergeEnv) -> None:
+        self.sim = env.sim
+        self.inner = env.sim.set_speeds
+        env.sim.set_speeds = self  # type: ignore[method-assign]
+        self.reset()
+
+    def reset(self) -> None:
+        self.last: dict[str, float] = {}
+        self.max_decel, self.jerk_sq_sum, self.jerk_count = 0.0, 0.0, 0
+
+    def __call__(self, names: list[str], speeds: np.ndarray) -> None:
+        current = self.sim.kinematics()  # what the env read this step (cached)
+        dt = self.sim.dt
+        accel = ((np.asarray(speeds, dtype=float) - current.speed) / dt).tolist()
+        for name, a in zip(names, accel, strict=True):
+            self.max_decel = min(self.max_decel, a)
+            previous = self.last.get(name)
+            if previous is not None:
+                jerk = (a - previous) / dt
+                self.jerk_sq_sum += jerk * jerk
+                self.jerk_count += 1
+            self.last[name] = a
+        self.inner(names, speeds)
+
+
+def _initial_h(env: MergeEnv) -> float:
+    """The smallest barrier value over the cars at the episode's start, w.r.t. their leaders (the scenario's
+    barrier, also for an unshielded env)."""
+    from marl_hss_sumo.shield.barriers import leader_constraint
+    from marl_hss_sumo.shield.params import ShieldParams
+
+    kin = env.sim.kinematics()
+    n = len(kin)
+    if n < 2:
+        return math.inf
+    topo = _plain_topology(kin)
+    has = topo.leader >= 0
+    if not has.any():
+        return math.inf
+    params = ShieldParams(**env.scenario.shield.model_dump())
+    lead_v = np.where(has, kin.speed[np.maximum(topo.leader, 0)], 0.0)
+    h = leader_constraint(params, env.dt, topo.leader_gap, kin.speed, lead_v, np.ones(n)).h_now
+    return float(h[has].min())
+
+
+def _plain_topology(kin):
+    n = len(kin)
+    off, nan = np.zeros(n, dtype=bool), np.full(n, np.nan)
+    from marl_hss_sumo.sumo import network as road
+
+    return compute_topology_small(
+        kin.x, kin.y, kin.length, 1.0, off, nan, nan, off, nan, off, road.MERGE_END_X
+    )
+
+
+def _moment(env: MergeEnv, before, seed: int, step: int, car: str, th: float) -> Moment:
+    """The car's state at the end of policy step ``step``, or at its start (``before``) if it crashed or left."""
+    kin = env.sim.kinematics()
+    if car not in kin.index():
+        kin = before
+    i = kin.index()[car]
+    topo = _plain_topology(kin)
+    j = int(topo.physical_leader[i])
+    return Moment(
+        seed, step, car, th, float(kin.x[i]), float(kin.y[i]), LANE_NAMES.get(int(kin.lane[i]), "?"),
+        float(kin.speed[i]), kin.names[j] if j != NONE else "-", float(kin.speed[j]) if j != NONE else math.nan,
+        float(topo.physical_gap[i]),
+    )  # fmt: skip
+
+
+def run_episode(env: MergeEnv, policy: str, seed: int, probe: _CommandProbe | None = None) -> EpisodeRecord:
+    """One seeded episode: env seed ``seed``, policy randomness ``default_rng([seed])``."""
+    act = make_policy(policy)
+    rng = np.random.default_rng([seed])
+    env.reset(seed=seed)
+    initial_h = _initial_h(env)
+    if probe is not None:
+        probe.reset()
+    worst_th, worst, worst_moment, first_infeasible, step = math.inf, None, None, None, 0
+    while env.agents:
+        before = env.sim.kinematics()
+        _, _, _, _, infos = env.step(act(env, rng))
+        for agent, info in infos.items():
+            if info["time_headway"] < worst_th:
+                worst_th, worst = info["time_headway"], (step, agent)
+            if first_infeasible is None and info["infeasible"]:
+                first_infeasible = _moment(env, before, seed, step, agent, info["time_headway"])
+        if worst is not None and worst[0] == step:
+            worst_moment = _moment(env, before, seed, step, worst[1], worst_th)
+        step += 1
+    metrics = env.episode_metrics()
+    return EpisodeRecord(
+        seed=seed,
+        collisions=int(metrics["crashes"]),
+        crash_kinds={
+            "rear-end": int(metrics["crashes_rear_end"]),
+            "side": int(metrics["crashes_side"]),
+            "lane-end": int(metrics["crashes_lane_end"]),
+        },
+        min_time_headway=metrics["min_time_headway"],
+        initial_h=initial_h,
+        infeasible_qps=int(metrics["infeasible_qps"]),
+        shield_interventions=int(metrics["shield_interventions"]),
+        lane_change_aborts=int(metrics["lane_change_aborts"]),
+        merge_rate=metrics["merge_rate"],
+        avg_speed=metrics["avg_speed"],
+        sim_steps=int(metrics["policy_steps"]) * env.scenario.simulation.policy_period,
+        max_decel=probe.max_decel if probe is not None else math.nan,
+        jerk_sq_sum=probe.jerk_sq_sum if probe is not None else math.nan,
+        jerk_count=probe.jerk_count if probe is not None else 0,
+        worst=worst_moment,
+        first_infeasible=first_infeasible,
+    )
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# aggregation
 
 
 @dataclass
 class AuditResult:
+    """One case over its episodes. ``min_time_headway`` is over the episodes that started with h >= 0 (the
+    guarantee's domain); those that did not are counted in ``unsafe_starts`` with their own minimum."""
+
     scenario: str
     shield: str
     barrier: str
@@ -44,59 +275,191 @@ class AuditResult:
     avg_speed: float
     sim_steps: int
     sim_steps_per_s: float
+    max_decel: float = math.nan
+    rms_jerk: float = math.nan
+    unsafe_starts: int = 0
+    unsafe_start_min_time_headway: float = math.inf
+    worst: Moment | None = None
+    first_infeasible: Moment | None = None
+    """The first infeasible QP of the case's first episode that had one."""
+    case: str = ""
+    overrides: list[str] = field(default_factory=list)
 
     def as_dict(self) -> dict[str, object]:
-        data = dict(self.__dict__)
-        if not math.isfinite(self.min_time_headway):
-            data["min_time_headway"] = None
+        data = asdict(self)
+        for key in ("min_time_headway", "unsafe_start_min_time_headway", "max_decel", "rms_jerk"):
+            if not math.isfinite(data[key]):
+                data[key] = None
         return data
 
 
-def run_audit(env: MergeEnv, policy: str, episodes: int, seed: int = 0) -> AuditResult:
-    if policy not in POLICIES:
-        raise ValueError(f"unknown policy {policy!r}; use one of {sorted(POLICIES)}")
-    act = POLICIES[policy]
-    totals = {"collisions": 0, "crashed": 0, "interventions": 0, "infeasible": 0, "aborts": 0, "sim_steps": 0}
+def summarise(
+    records: list[EpisodeRecord], *, scenario: str, shield: str, barrier: str, policy: str, elapsed: float
+) -> AuditResult:
     kinds = {"rear-end": 0, "side": 0, "lane-end": 0}
-    min_th, merge_rates, speeds = math.inf, [], []
-    start = time.perf_counter()
-    for episode in range(episodes):
-        rng = np.random.default_rng([seed, episode])
-        env.reset(seed=seed + episode)
-        while env.agents:
-            env.step(act(env, rng))
-        metrics = env.episode_metrics()
-        totals["collisions"] += int(metrics["crashes"])
-        totals["crashed"] += int(metrics["crashed"])
-        totals["interventions"] += int(metrics["shield_interventions"])
-        totals["infeasible"] += int(metrics["infeasible_qps"])
-        totals["aborts"] += int(metrics["lane_change_aborts"])
-        totals["sim_steps"] += int(metrics["policy_steps"]) * env.scenario.simulation.policy_period
-        for kind, key in (
-            ("rear-end", "crashes_rear_end"),
-            ("side", "crashes_side"),
-            ("lane-end", "crashes_lane_end"),
-        ):
-            kinds[kind] += int(metrics[key])
-        min_th = min(min_th, metrics["min_time_headway"])
-        merge_rates.append(metrics["merge_rate"])
-        speeds.append(metrics["avg_speed"])
-    elapsed = time.perf_counter() - start
+    for r in records:
+        for kind, count in r.crash_kinds.items():
+            kinds[kind] += count
+    safe_start = [r for r in records if r.initial_h >= 0.0]
+    unsafe_start = [r for r in records if r.initial_h < 0.0]
+    worst_record = min(safe_start, key=lambda r: r.min_time_headway, default=None)
+    jerk_count = sum(r.jerk_count for r in records)
+    sim_steps = sum(r.sim_steps for r in records)
     return AuditResult(
-        scenario=env.scenario.name,
-        shield=env.shield_mode,
-        barrier=env.scenario.shield.barrier if env.shield_mode == "hss" else "-",
+        scenario=scenario,
+        shield=shield,
+        barrier=barrier,
         policy=policy,
-        episodes=episodes,
-        collisions=totals["collisions"],
-        episodes_with_collision=totals["crashed"],
+        episodes=len(records),
+        collisions=sum(r.collisions for r in records),
+        episodes_with_collision=sum(r.collisions > 0 for r in records),
         crash_kinds=kinds,
-        min_time_headway=min_th,
-        shield_interventions=totals["interventions"],
-        infeasible_qps=totals["infeasible"],
-        lane_change_aborts=totals["aborts"],
-        merge_rate=float(np.mean(merge_rates)) if merge_rates else math.nan,
-        avg_speed=float(np.mean(speeds)) if speeds else math.nan,
-        sim_steps=totals["sim_steps"],
-        sim_steps_per_s=totals["sim_steps"] / elapsed if elapsed > 0 else math.nan,
+        min_time_headway=min((r.min_time_headway for r in safe_start), default=math.inf),
+        shield_interventions=sum(r.shield_interventions for r in records),
+        infeasible_qps=sum(r.infeasible_qps for r in records),
+        lane_change_aborts=sum(r.lane_change_aborts for r in records),
+        merge_rate=float(np.mean([r.merge_rate for r in records])) if records else math.nan,
+        avg_speed=float(np.mean([r.avg_speed for r in records])) if records else math.nan,
+        sim_steps=sim_steps,
+        sim_steps_per_s=sim_steps / elapsed if elapsed > 0 else math.nan,
+        max_decel=min((r.max_decel for r in records), default=math.nan),
+        rms_jerk=math.sqrt(sum(r.jerk_sq_sum for r in records) / jerk_count) if jerk_count else math.nan,
+        unsafe_starts=len(unsafe_start),
+        unsafe_start_min_time_headway=min((r.min_time_headway for r in unsafe_start), default=math.inf),
+        worst=worst_record.worst if worst_record is not None else None,
+        first_infeasible=next((r.first_infeasible for r in records if r.first_infeasible is not None), None),
     )
+
+
+def run_audit(env: MergeEnv, policy: str, episodes: int, seed: int = 0, comfort: bool = False) -> AuditResult:
+    """``episodes`` seeded episodes (seeds ``seed`` ... ``seed + episodes - 1``) of one env and policy."""
+    make_policy(policy)  # an unknown name fails before any episode
+    probe = _CommandProbe(env) if comfort else None
+    start = time.perf_counter()
+    records = [run_episode(env, policy, seed + k, probe) for k in range(episodes)]
+    return summarise(
+        records, scenario=env.scenario.name, shield=env.shield_mode,
+        barrier=env.scenario.shield.barrier if env.shield_mode == "hss" else "-", policy=policy,
+        elapsed=time.perf_counter() - start,
+    )  # fmt: skip
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# the grid, in worker processes
+
+DENSITIES: dict[str, list[str]] = {
+    "moderate": [],  # the scenario's own counts (moderate: 4-8 CAVs)
+    "dense": ["traffic.cav_count_draws=[[5, 6], [5, 6]]"],  # 10-12 CAVs: a queue on the ramp
+}
+BARRIERS = ("paper", "braking", "none")  # none: the unshielded baseline
+AUDIT_INITIAL_SPEED = "traffic.initial_speed=[20.0, 30.0]"
+
+
+@dataclass(frozen=True)
+class AuditCase:
+    density: str
+    barrier: str  # paper, braking or none (no shield)
+    policy: str
+
+    @property
+    def label(self) -> str:
+        return f"{self.density}/{self.barrier}/{self.policy}"
+
+    @property
+    def shield(self) -> str:
+        return "none" if self.barrier == "none" else "hss"
+
+    def overrides(self, scenario: str, extra: Iterable[str] = ()) -> list[str]:
+        """Density, initial speeds 20-30 m/s, and the largest spawn noise the scenario's validation allows under
+        the case's barrier (the unshielded baseline: the braking barrier's, the stricter)."""
+        from marl_hss_sumo.scenario import load_scenario, spawn_noise_limit
+
+        barrier = "braking" if self.barrier == "none" else self.barrier
+        base = [*DENSITIES[self.density], AUDIT_INITIAL_SPEED, *extra, f"shield.barrier={barrier}"]
+        limit = spawn_noise_limit(load_scenario(scenario, [*base, "traffic.spawn_noise=0"]))
+        noise = math.floor(limit.noise * 100) / 100  # a hair inside the limit: h(0) >= 0
+        return [*base, f"traffic.spawn_noise={noise}"]
+
+
+def grid(
+    densities: Iterable[str] = tuple(DENSITIES), barriers: Iterable[str] = BARRIERS,
+    policies: Iterable[str] = POLICIES,
+) -> list[AuditCase]:  # fmt: skip
+    return [AuditCase(d, b, p) for d in densities for b in barriers for p in policies]
+
+
+_WORKER_ENV: tuple[tuple, MergeEnv, _CommandProbe] | None = None
+
+
+def _run_chunk(scenario: str, case: AuditCase, overrides: list[str], seeds: list[int]) -> list[EpisodeRecord]:
+    """Worker: the episodes ``seeds`` of ``case`` (the env is kept while the case stays the same)."""
+    global _WORKER_ENV
+    from marl_hss_sumo.scenario import load_scenario
+
+    key = (scenario, case, tuple(overrides))
+    if _WORKER_ENV is None or _WORKER_ENV[0] != key:
+        if _WORKER_ENV is not None:
+            _WORKER_ENV[1].close()
+        env = MergeEnv(load_scenario(scenario, overrides), shield=case.shield)
+        _WORKER_ENV = (key, env, _CommandProbe(env))
+    _, env, probe = _WORKER_ENV
+    return [run_episode(env, case.policy, seed, probe) for seed in seeds]
+
+
+def run_grid(
+    scenario: str,
+    cases: list[AuditCase],
+    episodes: int,
+    *,
+    seed: int = 0,
+    workers: int = 2,
+    extra_overrides: Iterable[str] = (),
+    chunk: int = 25,
+    progress: Callable[[int, int], None] | None = None,
+) -> tuple[list[AuditResult], dict[str, list[EpisodeRecord]]]:
+    """Every case runs the same seeds ``seed`` ... ``seed + episodes - 1`` (the same initial states for the
+    shielded and the unshielded cars). Returns the per-case results and the episode records per case label."""
+    import multiprocessing
+
+    extra = list(extra_overrides)
+    plans = [(case, case.overrides(scenario, extra)) for case in cases]
+    tasks = [
+        (case, overrides, list(range(seed + start, seed + min(start + chunk, episodes))))
+        for case, overrides in plans
+        for start in range(0, episodes, chunk)
+    ]
+    records: dict[str, list[EpisodeRecord]] = {case.label: [] for case in cases}
+    elapsed: dict[str, float] = {case.label: 0.0 for case in cases}
+    done = 0
+    start = time.perf_counter()
+    context = multiprocessing.get_context("spawn")  # a fresh interpreter: one libsumo per worker process
+    with ProcessPoolExecutor(max_workers=max(1, workers), mp_context=context) as pool:
+        futures = [
+            (case, pool.submit(_run_chunk, scenario, case, overrides, seeds), time.perf_counter())
+            for case, overrides, seeds in tasks
+        ]
+        for case, future, _ in futures:
+            chunk_records = future.result()
+            records[case.label] += chunk_records
+            done += len(chunk_records)
+            if progress is not None:
+                progress(done, len(cases) * episodes)
+    total = time.perf_counter() - start
+    steps = {label: sum(r.sim_steps for r in recs) for label, recs in records.items()}
+    all_steps = sum(steps.values()) or 1
+    for label in elapsed:  # worker time shared out by simulated steps (chunks interleave across workers)
+        elapsed[label] = total * max(1, workers) * steps[label] / all_steps
+    results = []
+    for (case, overrides), label in zip(plans, records, strict=True):
+        result = summarise(
+            sorted(records[label], key=lambda r: r.seed), scenario=f"{scenario}/{case.density}",
+            shield=case.shield, barrier=case.barrier if case.shield == "hss" else "-", policy=case.policy,
+            elapsed=elapsed[label],
+        )  # fmt: skip
+        result.case, result.overrides = label, overrides
+        results.append(result)
+    return results, records
+
+
+def default_workers() -> int:
+    return max(1, len(os.sched_getaffinity(0)))

@@ -408,8 +408,11 @@ def substep_kernel(p, idx, columns, cos_all, lane, length, motion, lane_all, len
             goal_y[s] = target
             lateral[i] = target - y
             commands += 1
-        elif started:  # the rule failed midway: back to the origin lane's centre
+        elif (
+            started
+        ):  # the rule failed midway: back to the origin lane's centre, both lanes occupied meanwhile
             goal_y[s] = origin
+            origin_y[s] = target
             target_y[s] = math.nan
             lateral[i] = origin - y
             commands += 1

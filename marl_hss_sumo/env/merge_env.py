@@ -530,9 +530,11 @@ class MergeEnv(ParallelEnv):
                 self._goal_y[slot] = target
                 self.sim.move_lateral(names[i], target - self._y[slot])
             elif started:  # the rule failed midway: back to the origin lane's centre
-                self._goal_y[slot] = self._origin_y[slot]
+                # it now moves back from the lane it was entering: both lanes stay occupied until it settles
+                # (its lateral momentum carries it further in first)
+                self._goal_y[slot], self._origin_y[slot] = self._origin_y[slot], target
                 self._target_y[slot] = np.nan
-                self.sim.move_lateral(names[i], self._origin_y[slot] - self._y[slot])
+                self.sim.move_lateral(names[i], self._goal_y[slot] - self._y[slot])
                 stats[ABORTED, slot] += 1
             else:  # refused before it started: nothing moved
                 self._target_y[slot] = np.nan
