@@ -187,8 +187,8 @@ def spawn_noise_limit(scenario: Scenario) -> NoiseLimit:
       rear bumper may hang over the road's upstream start, where nothing can be behind it (the reference's
       ramp point 5 m ± 4 m puts it at -1.5 m);
     - a ramp car starts with h >= 0 towards the acceleration lane's dead end, a stationary obstacle;
-    - consecutive points of one grid (one lane) cannot overlap and start with h >= 0 at the initial speeds,
-      the rear car at the fastest and the front car at the slowest, under the scenario's barrier.
+    - consecutive points of one grid (one lane) start with h >= 0 at the initial speeds, the rear car at the
+      fastest and the front car at the slowest, under the scenario's barrier (so bodies cannot overlap either).
 
     Every constraint is linear in the noise (h grows one for one with the gap), so the limit is their minimum.
     """
@@ -219,17 +219,13 @@ def spawn_noise_limit(scenario: Scenario) -> NoiseLimit:
         )
         ordered = sorted(points)
         for rear, front in zip(ordered, ordered[1:], strict=False):
-            gap = front - rear - 2 * half  # at zero noise; each metre of noise on both sides takes 2 m
-            overlap_free = NoiseLimit(
-                gap / 2, key, f"the points {rear:g} and {front:g} m let two bodies overlap"
+            # at zero noise; each metre of noise on both sides takes 2 m. h <= gap, so h >= 0 also rules out overlap
+            h = h_at_gap(front - rear - 2 * half, v_fast, v_slow)
+            reason = (
+                f"the points {rear:g} and {front:g} m start a car at {v_fast:g} m/s with h < 0 (or overlapping) "
+                f"behind one at {v_slow:g} m/s ({params.barrier} barrier)"
             )
-            h = h_at_gap(gap, v_fast, v_slow)
-            barrier = NoiseLimit(
-                h / 2, key,
-                f"the points {rear:g} and {front:g} m start a car at {v_fast:g} m/s with h < 0 behind one at "
-                f"{v_slow:g} m/s ({params.barrier} barrier)",
-            )  # fmt: skip
-            limits += [overlap_free, barrier]
+            limits.append(NoiseLimit(h / 2, key, reason))
     furthest = max(traffic.main_spawn_x)
     limits.append(
         NoiseLimit(

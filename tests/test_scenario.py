@@ -5,7 +5,7 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from marl_hss_sumo.scenario import ScenarioError, draw_spawns, load_scenario
+from marl_hss_sumo.scenario import ScenarioError, draw_spawns, load_scenario, spawn_noise_limit
 
 
 @pytest.mark.parametrize(("name", "low", "high"), [("light", 2, 6), ("moderate", 4, 8)])
@@ -82,3 +82,61 @@ def test_malformed_file_and_unknown_key_in_file(tmp_path):
 def test_unknown_scenario_name_lists_known_ones():
     with pytest.raises(ScenarioError, match=r"unknown scenario 'heavy'.*light, moderate"):
         load_scenario("heavy")
+
+
+# -- spawns that are what they say ----------------------------------------------------------------------------
+def test_noise_that_puts_a_front_bumper_before_the_road_is_rejected_naming_the_keys():
+    # ramp point 5 m - 8 m noise + 2.5 m half length = -0.5 m: SUMO would read it from the lane's end
+    with pytest.raises(ScenarioError) as err:
+        load_scenario("moderate", ["traffic.spawn_noise=8.0"])
+    message = str(err.value)
+    assert "traffic.spawn_noise" in message and "traffic.ramp_spawn_x" in message and "<= 7.50 m" in message
+    assert spawn_noise_limit(load_scenario("moderate")).noise == pytest.approx(7.5)
+
+
+def test_spacing_must_keep_h_nonnegative_under_the_barrier_at_the_initial_speeds():
+    fast_start = ["traffic.initial_speed=[20.0, 30.0]", "shield.barrier=braking"]
+    limit = spawn_noise_limit(load_scenario("moderate", [*fast_start, "traffic.spawn_noise=0"]))
+    assert "h < 0" in limit.reason and limit.key == "traffic.main_spawn_x"
+    # gap 50 - 5 - 2·noise must cover x_buff + tau·30 + (30² - 20²)/25 = 0.2 + 15 + 20
+    assert limit.noise == pytest.approx((45.0 - 0.5 * 6.1 * 0.067 - 15.0 - 20.0) / 2)
+    load_scenario("moderate", [*fast_start, f"traffic.spawn_noise={limit.noise - 0.01}"])
+    with pytest.raises(ScenarioError, match="h < 0"):
+        load_scenario("moderate", [*fast_start, f"traffic.spawn_noise={limit.noise + 0.01}"])
+
+
+@pytest.mark.parametrize(
+    ("override", "words"),
+    [
+        ("traffic.ramp_spawn_x=[5.0, 55.0, 58.0]", "overlapping"),
+        ("traffic.ramp_spawn_x=[5.0, 55.0, 395.0]", "dead end"),
+        ("traffic.main_spawn_x=[10.0, 60.0, 1416.0]", "road's end"),
+    ],
+)
+def test_bodies_overlapping_a_ramp_car_too_close_to_the_dead_end_or_past_the_road_are_rejected(
+    override, words
+):
+    with pytest.raises(ScenarioError, match=words):
+        load_scenario("moderate", [override, "shield.barrier=braking"])
+
+
+@pytest.mark.parametrize("barrier", ["paper", "braking"])
+def test_every_spawn_drawn_at_the_noise_limit_is_on_the_road_and_starts_with_h_nonnegative(barrier):
+    from marl_hss_sumo.shield import ShieldParams
+    from marl_hss_sumo.shield.barriers import leader_constraint
+
+    base = ["traffic.initial_speed=[20.0, 30.0]", f"shield.barrier={barrier}"]
+    noise = spawn_noise_limit(load_scenario("moderate", [*base, "traffic.spawn_noise=0"])).noise
+    scenario = load_scenario("moderate", [*base, f"traffic.spawn_noise={noise}"])
+    params = ShieldParams(**scenario.shield.model_dump())
+    for seed in range(300):
+        spawns = draw_spawns(scenario.traffic, seed)
+        for on_ramp in (False, True):
+            lane = sorted((s for s in spawns if s.on_ramp == on_ramp), key=lambda s: s.x)
+            assert all(s.x + 2.5 >= 0.0 for s in lane)
+            for rear, front in zip(lane, lane[1:], strict=False):
+                gap = np.array([front.x - rear.x - 5.0])
+                h = leader_constraint(
+                    params, 0.067, gap, np.array([rear.speed]), np.array([front.speed]), 1.0
+                )
+                assert h.h_now[0] >= -1e-9

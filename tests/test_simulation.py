@@ -133,3 +133,12 @@ def test_fcd_output_holds_one_episode(sim, tmp_path):
     sim.reset([("a", Spawn(False, 50.0, 20.0))], seed=0)  # closes the FCD file
     text = fcd.read_text()
     assert text.count("<timestep") >= 30 and 'id="a.' in text
+
+
+def test_a_spawn_sumo_cannot_place_where_asked_is_a_clear_error(sim):
+    from marl_hss_sumo.scenario import Spawn
+    from marl_hss_sumo.sumo.locate import SumoError
+
+    # a front bumper at -0.5 m: SUMO reads a negative position as measured from the lane's end
+    with pytest.raises(SumoError, match="not at the requested"):
+        sim.reset([("cav_0", Spawn(True, -3.0, 25.0))], seed=0)

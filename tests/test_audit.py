@@ -1,0 +1,121 @@
+"""The safety audit: the adversarial policy, the grid in worker processes, the worst moment, and the guarantee
+on a reduced grid (slow)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from marl_hss_sumo.env.audit import AdversarialPolicy, AuditCase, grid, run_episode, run_grid
+from marl_hss_sumo.env.merge_env import LANE_LEFT, SLOWER, MergeEnv
+from marl_hss_sumo.scenario import load_scenario, spawn_noise_limit
+
+pytestmark = pytest.mark.sumo
+
+
+def test_adversarial_policy_brakes_in_bursts_and_merges_whenever_it_can():
+    env = MergeEnv(load_scenario("moderate"), shield="hss")
+    try:
+        policy, rng = AdversarialPolicy(), np.random.default_rng([3])
+        env.reset(seed=3)
+        slower_runs, merges = [], 0
+        run: dict[str, int] = {}
+        while env.agents:
+            possible = {a for a in env.agents if env.merge_possible(a)}
+            actions = policy(env, rng)
+            merges += sum(actions[a] == LANE_LEFT for a in possible)
+            for agent, action in actions.items():
+                if action == SLOWER:
+                    run[agent] = run.get(agent, 0) + 1
+                elif run.get(agent):
+                    slower_runs.append(run.pop(agent))
+            env.step(actions)
+        assert merges > 0 and max(slower_runs) >= 3  # hard-braking bursts
+    finally:
+        env.close()
+
+
+def test_case_overrides_use_the_largest_valid_spawn_noise():
+    case = AuditCase("dense", "braking", "random")
+    overrides = case.overrides("moderate")
+    scenario = load_scenario("moderate", overrides)
+    assert scenario.traffic.max_cavs == 12 and scenario.traffic.initial_speed == (20.0, 30.0)
+    limit = spawn_noise_limit(load_scenario("moderate", [*overrides, "traffic.spawn_noise=0"])).noise
+    assert limit - 0.01 <= scenario.traffic.spawn_noise <= limit
+
+
+def test_grid_in_workers_locates_the_worst_moment_and_the_baseline_crashes():
+    cases = [AuditCase("dense", "braking", "aggressive"), AuditCase("dense", "none", "aggressive")]
+    results, records = run_grid("moderate", cases, 6, seed=0, workers=2, chunk=3)
+    shielded, unsafe = results
+    assert [r.case for r in results] == [c.label for c in cases]
+    assert len(records[cases[0].label]) == 6 and shielded.episodes == 6
+    assert shielded.collisions == 0 and unsafe.episodes_with_collision > 0
+    w = shielded.worst
+    assert (
+        w is not None
+        and w.car.startswith("cav_")
+        and math.isfinite(w.x)
+        and w.lane in ("main", "acceleration")
+    )
+    assert w.time_headway == pytest.approx(shielded.min_time_headway)
+    assert 0 <= w.seed < 6 and 0 <= w.step < 100
+
+
+def test_one_episode_is_reproducible_and_reports_comfort():
+    env = MergeEnv(load_scenario("light", ["shield.barrier=braking"]), shield="hss")
+    try:
+        from marl_hss_sumo.env.audit import _CommandProbe
+
+        probe = _CommandProbe(env)
+        first = run_episode(env, "adversarial", 11, probe)
+        again = run_episode(env, "adversarial", 11, probe)
+        assert first == again
+        assert -12.5 - 1e-9 <= first.max_decel < 0 and first.jerk_count > 0
+    finally:
+        env.close()
+
+
+@pytest.mark.slow
+def test_reduced_audit_grid_keeps_the_guarantee():
+    results, _ = run_grid("moderate", grid(), 40, seed=5000, workers=2)
+    for r in results:
+        if r.shield == "hss":
+            assert r.collisions == 0, r
+            if r.barrier == "braking":
+                assert r.min_time_headway >= 0.5 - 0.01, r
+        else:
+            assert r.episodes_with_collision > 0, r
+
+
+def test_audit_command_writes_its_table_and_records(tmp_path):
+    import subprocess
+    import sys
+
+    out = tmp_path / "audit"
+    proc = subprocess.run(
+        [sys.executable, "-m", "marl_hss_sumo.cli", "audit", "--episodes", "2", "--densities", "moderate",
+         "--barriers", "braking,none", "--policies", "adversarial", "--workers", "1", "--out", str(out)],
+        capture_output=True, text=True, check=False, timeout=300,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    table = (out / "audit.md").read_text()
+    assert "moderate/braking/adversarial" in table and "moderate/none/adversarial" in table
+    import pandas as pd
+
+    episodes = pd.read_csv(out / "episodes.csv")
+    assert len(episodes) == 4 and {"worst_x", "initial_h", "max_decel"} <= set(episodes.columns)
+
+
+def test_audit_command_rejects_an_unknown_policy_in_one_line():
+    import subprocess
+    import sys
+
+    proc = subprocess.run(
+        [sys.executable, "-m", "marl_hss_sumo.cli", "audit", "--policies", "random,sneaky"],
+        capture_output=True, text=True, check=False, timeout=120,
+    )  # fmt: skip
+    assert proc.returncode == 2 and "--policies" in proc.stderr and "adversarial" in proc.stderr
+    assert "Traceback" not in proc.stderr
