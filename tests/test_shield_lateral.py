@@ -115,3 +115,37 @@ def test_braking_family_is_stricter_at_equal_speeds() -> None:
     state = lane_change_state(30.0, 30.0)
     assert not slow.certify(state, state.v.copy(), DT).lc_allowed[0]
     assert certify("braking", lane_change_state(30.0, 30.0)).lc_allowed[0]
+
+
+# -- an allowed lane change lands inside the braking barrier's invariant set ---------------------------------
+@pytest.mark.parametrize("eta", [0.0325, 0.3, 1.0])
+def test_an_allowed_lane_change_never_leaves_the_ego_or_the_new_follower_with_h_below_zero(
+    eta: float,
+) -> None:
+    """Random ego / target-lead / target-rear states; wherever the braking rule allows the change, step the ego
+    at its certified speed, the target-lead braking at a_min and the rear accelerating up to a_max: both new
+    pairs (ego behind target-lead, rear behind ego) still have h_b >= 0, so their QPs stay feasible forever."""
+    from marl_hss_sumo.shield.barriers import leader_constraint
+
+    params = ShieldParams(barrier="braking", braking_eta=eta)
+    shield = HybridSafetyShield(params)
+    rng = np.random.default_rng(int(eta * 1000))
+    n = 20000
+    v, tl_v, tr_v = rng.uniform(0, 35, n), rng.uniform(0, 35, n), rng.uniform(0, 35, n)
+    tl_gap, tr_gap = rng.uniform(-2, 120, n), rng.uniform(-2, 120, n)
+    state = NeighbourState(
+        v=v, tl_gap=tl_gap, tl_v=tl_v, tr_gap=tr_gap, tr_v=tr_v, lane_change=np.ones(n, bool)
+    )
+    request = v + rng.uniform(params.a_min, params.a_max, n) * DT
+    result = shield.certify(state, request, DT)
+    ok = result.lc_allowed
+    assert 0.05 < ok.mean() < 0.95  # both outcomes well represented
+    v_next = result.v_safe
+    tl_next = np.maximum(tl_v + params.a_min * DT, 0.0)
+    tr_next = tr_v + rng.uniform(0.0, 1.0, n) * params.a_max * DT  # any rear behaviour up to a_max
+    tl_gap_next = tl_gap + DT * (tl_next - v_next)
+    tr_gap_next = tr_gap + DT * (v_next - tr_next)
+    ones = np.ones(n)
+    h_ego = leader_constraint(params, DT, tl_gap_next, v_next, tl_next, ones).h_now
+    h_rear = leader_constraint(params, DT, tr_gap_next, tr_next, v_next, ones).h_now
+    assert (h_ego[ok] >= -1e-9).all() and (h_rear[ok] >= -1e-9).all()

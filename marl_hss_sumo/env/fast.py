@@ -17,7 +17,7 @@ exponentials and logarithms stay in numpy (whose SIMD versions may round differe
 on another CPU). The SUMO calls (``changeSublane``, ``setSpeed``) stay in Python.
 
 Why here and not in ``shield/``: the kernel fuses the env's topology and motion layer with the shield, and the
-shield library stays pure numpy (DESIGN.md §2), importable and the reference without numba. numba is optional:
+shield library stays pure numpy (docs/architecture.md §2), importable and the reference without numba. numba is optional:
 :func:`load` returns None when it is missing or ``MARL_HSS_SUMO_NO_NUMBA=1``, and the env then runs the
 Python/numpy path. Kernels are compiled on first use and cached on disk (``cache=True``), so a new process or
 worker only loads them.

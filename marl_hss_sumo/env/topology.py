@@ -1,11 +1,13 @@
 """Who is whose leader, target-lane leader and target-lane rear vehicle: pure numpy on one step's snapshot.
 
 Lanes are found from lateral positions, not from SUMO's lane ids, because SUMO's neighbour queries do not look
-from the ramp onto the main road (SUMO_PROBE §3) and a car in the middle of a lane change is in two lanes at
-once. A car *occupies* the lateral band its body covers, plus its target lane's centre band while it changes
-lanes; car j is in car i's path when j's occupancy overlaps i's.
+from the ramp onto the main road (docs/architecture.md §4) and a car in the middle of a lane change is in two
+lanes at once. A car *occupies* the lateral band its body covers, plus both lanes while it moves between them;
+car j is in car i's path when j's occupancy overlaps i's body.
 
-x is the front bumper (SUMO's position); gaps are bumper to bumper.
+Positions are in the road's frame (docs/shield.md §5a): x is the front bumper's world x, y the road-frame
+lateral coordinate ``Simulation`` reports (the ramp lane mapped onto the acceleration lane's band), so one lane
+is one band of y along its whole length. Gaps are bumper to bumper.
 """
 
 from __future__ import annotations

@@ -17,7 +17,7 @@ CVXPY_MODES: tuple[str, ...] = ("compiled", "problem")
 
 @dataclass(frozen=True, slots=True)
 class ShieldParams:
-    """Every constant of the shield (defaults: the paper's values, DESIGN.md §3.1).
+    """Every constant of the shield (defaults: the paper's values, docs/architecture.md §3).
 
     The step length ``dt`` is deliberately *not* a field: it is what the simulator reports, passed to every
     :meth:`HybridSafetyShield.certify` call.

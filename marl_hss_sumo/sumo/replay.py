@@ -2,7 +2,7 @@
 
 SUMO ≥ 1.20 replays natively (``--device.fcd-replay.files``, approximate: lane changes lag). For older SUMO
 (Debian's 1.15) and for an exact replay, every frame's vehicles are placed with ``moveToXY`` through traci
-(SUMO_PROBE §5: position error 0.0000 m).
+(docs/architecture.md §4: position error 0.0000 m).
 """
 
 from __future__ import annotations
