@@ -28,7 +28,7 @@ class ScenarioError(ValueError):
 
 
 class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)  # every number finite
 
 
 class TrafficConfig(_Section):
@@ -137,6 +137,13 @@ class RewardConfig(_Section):
     reward_speed_range: tuple[float, float] = (10.0, 30.0)
     merging_lane_scale: float = Field(1000.0, gt=0.0, description="r_m = -exp(-(x - x_end)^2 / scale)")
     headway_cap: float = Field(60.0, gt=0.0)
+
+    @model_validator(mode="after")
+    def _speed_range_is_a_range(self) -> RewardConfig:
+        lo, hi = self.reward_speed_range
+        if not 0.0 <= lo < hi:
+            raise ValueError(f"reward_speed_range: need 0 <= low < high [m/s], got [{lo:g}, {hi:g}]")
+        return self
 
 
 class Scenario(_Section):

@@ -140,3 +140,17 @@ def test_every_spawn_drawn_at_the_noise_limit_is_on_the_road_and_starts_with_h_n
                     params, 0.067, gap, np.array([rear.speed]), np.array([front.speed]), 1.0
                 )
                 assert h.h_now[0] >= -1e-9
+
+
+@pytest.mark.parametrize(
+    ("override", "words"),
+    [
+        ("reward.collision=inf", "reward.collision"),
+        ("observation.x_scale=nan", "observation.x_scale"),
+        ("reward.reward_speed_range=[20.0, 20.0]", "reward_speed_range"),
+        ("reward.reward_speed_range=[30.0, 10.0]", "reward_speed_range"),
+    ],
+)
+def test_non_finite_numbers_and_empty_ranges_are_rejected(override, words):
+    with pytest.raises(ScenarioError, match=words):
+        load_scenario("moderate", [override])
