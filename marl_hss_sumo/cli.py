@@ -449,6 +449,7 @@ def train(
     and `--resume RUN` replays the unfinished batch, so the result is the same as an uninterrupted run."""
     from marl_hss_sumo.marl import trainer as tr
 
+    run_dir: Path | None = resume
     try:
         if resume is not None:
             run = _read_run(resume)
@@ -483,7 +484,14 @@ def train(
                     _env_factory(config.to_dict(), shield), None, tcfg, run_config=run_config,
                     manifest_extra=_sumo_extra(), progress=update,
                 )  # fmt: skip
-    except (SumoError, ScenarioError, FileNotFoundError, FileExistsError, ValueError, WorkerError) as err:
+    except WorkerError as err:  # the checkpoint of the last update is on disk: say how to go on from it
+        hint = (
+            f"; nothing before the last checkpoint is lost: resume with `--resume {run_dir}`"
+            if run_dir
+            else ""
+        )
+        raise fail(_short(err) + hint) from None
+    except (SumoError, ScenarioError, FileNotFoundError, FileExistsError, ValueError) as err:
         raise fail(_short(err)) from None
     console.print(
         f"{result.status}: {result.episodes_done} episodes in {result.run_dir}"

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import time
 from pathlib import Path
 from typing import Any
 
@@ -50,6 +51,17 @@ class _FailingEnv(CueMatchEnv):
 
 def make_failing_env() -> CueMatchEnv:
     return _FailingEnv()
+
+
+class _HangingEnv(CueMatchEnv):
+    def reset(self, seed=None, options=None):
+        if seed == 3:
+            time.sleep(60)
+        return super().reset(seed=seed, options=options)
+
+
+def make_hanging_env() -> CueMatchEnv:
+    return _HangingEnv()
 
 
 class _InterruptingEnv(CueMatchEnv):
@@ -199,6 +211,29 @@ def test_worker_error_is_reraised_with_its_traceback():
         assert len(ok) == 2
         with pytest.raises(WorkerError, match=r"(?s)failed:.*Traceback.*boom at seed 3"):
             pool.run(params, [EpisodeTask(s, (0, s)) for s in (1, 2, 3, 4)])
+
+
+def test_a_hung_worker_is_an_error_naming_it_not_a_hang():
+    from marl_hss_sumo.marl.mappo import MAPPO
+
+    with RolloutWorkers(make_hanging_env, 2, task_timeout=2.0) as pool:
+        params = MAPPO(pool.spec, MAPPOConfig()).actor_params()
+        started = time.monotonic()
+        with pytest.raises(WorkerError, match=r"worker\(s\) \d sent no result for 2 s \(hung"):
+            pool.run(params, [EpisodeTask(s, (0, s)) for s in (1, 2, 3, 4)])
+        assert time.monotonic() - started < 30
+
+
+def test_a_worker_that_died_between_batches_is_an_error_naming_it():
+    from marl_hss_sumo.marl.mappo import MAPPO
+
+    with RolloutWorkers(make_cue_match_env, 2) as pool:
+        params = MAPPO(pool.spec, MAPPOConfig()).actor_params()
+        pool.run(params, [EpisodeTask(s, (0, s)) for s in (0, 1)])
+        pool._procs[1].kill()
+        pool._procs[1].join(5)
+        with pytest.raises(WorkerError, match="rollout worker 1 died"):
+            pool.run(params, [EpisodeTask(s, (0, s)) for s in (2, 3)])
 
 
 def test_evaluate_checkpoint_with_options_and_workers(tmp_path):

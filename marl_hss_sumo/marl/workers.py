@@ -41,7 +41,10 @@ EpisodeResult = tuple[Trajectory | None, dict[str, float]]
 
 
 class WorkerError(RuntimeError):
-    """An exception inside a rollout worker; the message carries the worker's traceback."""
+    """A rollout worker failed, died or hung; the message names the worker (and carries its traceback)."""
+
+
+TASK_TIMEOUT_S = 300.0  # no result from any busy worker for this long: hung (an episode takes well under 1 s)
 
 
 @dataclass(frozen=True)
@@ -118,10 +121,12 @@ class RolloutWorkers:
         *,
         start_method: str = "spawn",
         start_timeout: float = 120.0,
+        task_timeout: float = TASK_TIMEOUT_S,
     ):
         if n < 1:
             raise ValueError(f"workers must be >= 1, got {n}")
         self.n = n
+        self.task_timeout = task_timeout
         self._local_env: Any = None
         self._procs: list[mp.process.BaseProcess] = []
         self._conns: list[Connection] = []
@@ -184,21 +189,29 @@ class RolloutWorkers:
             raise WorkerError(f"rollout worker {k} failed:\n{msg[1]}")
         return msg
 
+    def _send(self, k: int, message: tuple) -> None:
+        try:
+            self._conns[k].send(message)
+        except (BrokenPipeError, ConnectionResetError, EOFError, OSError):
+            raise WorkerError(
+                f"rollout worker {k} died (exit code {self._procs[k].exitcode}) before it got its next task"
+            ) from None
+
     def run(self, params: Sequence[np.ndarray], tasks: Sequence[EpisodeTask]) -> list[EpisodeResult]:
         """Play ``tasks`` with the actor ``params`` (sent once to each worker); results in task order."""
         if self._local_env is not None:
             policy = NumpyActor(params)
             return [_play(self._local_env, self.spec, policy, task) for task in tasks]
 
-        for conn in self._conns:
-            conn.send(("weights", list(params)))
+        for k in range(self.n):
+            self._send(k, ("weights", list(params)))
         results: list[EpisodeResult | None] = [None] * len(tasks)
         next_task = 0
         in_flight = [0] * self.n
 
         def submit(k: int) -> None:
             nonlocal next_task
-            self._conns[k].send(("run", next_task, tasks[next_task]))
+            self._send(k, ("run", next_task, tasks[next_task]))
             in_flight[k] += 1
             next_task += 1
 
@@ -210,8 +223,15 @@ class RolloutWorkers:
         remaining = len(tasks)
         while remaining:
             ready = wait(
-                [c for k, c in enumerate(self._conns) if in_flight[k]] + [p.sentinel for p in self._procs]
+                [c for k, c in enumerate(self._conns) if in_flight[k]] + [p.sentinel for p in self._procs],
+                timeout=self.task_timeout,
             )
+            if not ready:
+                busy = ", ".join(str(k) for k in range(self.n) if in_flight[k])
+                raise WorkerError(
+                    f"rollout worker(s) {busy} sent no result for {self.task_timeout:.0f} s (hung; "
+                    f"{remaining} of {len(tasks)} episodes of the batch outstanding)"
+                )
             for k, conn in enumerate(self._conns):
                 if conn in ready or (self._procs[k].sentinel in ready and conn.poll()):
                     msg = self._recv(k)
