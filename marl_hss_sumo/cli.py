@@ -447,8 +447,18 @@ def train(
 
     Ctrl-C stops cleanly: the checkpoint of the last update is kept (checkpoints are written after every update)
     and `--resume RUN` replays the unfinished batch, so the result is the same as an uninterrupted run."""
+    import signal
+
     from marl_hss_sumo.marl import trainer as tr
 
+    # SIGTERM (Slurm, Ray, `docker stop`) stops like Ctrl-C: the trainer keeps the last update's checkpoint
+    terminated: list[int] = []
+
+    def _terminate(signum, frame) -> None:
+        terminated.append(signum)
+        raise KeyboardInterrupt
+
+    previous_handler = signal.signal(signal.SIGTERM, _terminate)
     run_dir: Path | None = resume
     try:
         if resume is not None:
@@ -493,6 +503,8 @@ def train(
         raise fail(_short(err) + hint) from None
     except (SumoError, ScenarioError, FileNotFoundError, FileExistsError, ValueError) as err:
         raise fail(_short(err)) from None
+    finally:
+        signal.signal(signal.SIGTERM, previous_handler)
     console.print(
         f"{result.status}: {result.episodes_done} episodes in {result.run_dir}"
         + (
@@ -504,8 +516,8 @@ def train(
     )
     if result.best_eval:
         console.print(f"best evaluation: {_eval_line(result.best_eval)}", highlight=False)
-    if result.status != "completed":
-        raise typer.Exit(130)  # interrupted: scripts must not mistake it for a finished run
+    if result.status != "completed":  # interrupted: scripts must not mistake it for a finished run
+        raise typer.Exit(143 if terminated else 130)  # 128 + SIGTERM / SIGINT, as a shell reports them
 
 
 def _read_run(run: Path) -> dict:

@@ -472,6 +472,7 @@ class Trainer:
             if writer is not None:
                 writer.close()
         with contextlib.suppress(KeyboardInterrupt):  # a second Ctrl-C while reporting must not raise
+            self._note_status(status)
             self._report("done" if status == "completed" else "interrupted", t_start, episodes_at_start)
         return TrainResult(status, self.run_dir, self.episodes_done, self.last_eval, self.best)
 
@@ -573,6 +574,14 @@ class Trainer:
                 self.last_batch,
             )
         )
+
+    def _note_status(self, status: str) -> None:
+        """``status`` ("completed" or "interrupted") and the episodes done, in the manifest: what a scheduler reads."""
+        path = self.run_dir / "manifest.json"
+        if path.exists():
+            manifest = json.loads(path.read_text())
+            manifest["status"] = {"status": status, "episodes_done": self.episodes_done, "at": _now()}
+            _atomic_write_json(path, manifest)
 
     def _note_resume(self) -> None:
         path = self.run_dir / "manifest.json"

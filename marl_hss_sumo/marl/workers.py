@@ -72,8 +72,10 @@ def _play(env: Any, spec: EnvSpec, policy: NumpyActor, task: EpisodeTask) -> Epi
 
 
 def _worker_main(conn: Connection, env_factory: EnvFactory) -> None:
-    # Ctrl-C goes to the whole process group; only the parent handles it (it checkpoints, then closes us).
+    # Ctrl-C (and a scheduler's SIGTERM) goes to the whole process group; only the parent handles it (it
+    # checkpoints, then closes us, killing us if we do not stop).
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     env = None
     try:
         env = env_factory()
@@ -264,7 +266,7 @@ class RolloutWorkers:
                     proc.join(0.5)
                     break
             if proc.is_alive():
-                proc.terminate()
+                proc.kill()  # it ignores SIGTERM
             proc.join(1.0)
             conn.close()
         self._procs, self._conns = [], []

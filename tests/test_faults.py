@@ -1,0 +1,70 @@
+"""Faults with real subprocesses: SIGTERM stops like Ctrl-C (checkpoint kept, status recorded, exit 143) and the
+run resumes to the same result."""
+
+from __future__ import annotations
+
+import csv
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.sumo
+
+TRAIN = [sys.executable, "-m", "marl_hss_sumo.cli", "train", "--scenario", "light", "--workers", "2"]
+
+
+def _rows(path: Path) -> list[dict]:
+    if not path.exists():
+        return []
+    with path.open() as handle:
+        return list(csv.DictReader(handle))
+
+
+def _train(run: Path, episodes: int) -> list[str]:
+    return [*TRAIN, "--episodes", str(episodes), "--eval-every", "40", "--eval-episodes", "2",
+            "--out", str(run.parent), "--name", run.name]  # fmt: skip
+
+
+def _sigterm_after(run: Path, episodes: int, after: int) -> subprocess.CompletedProcess:
+    proc = subprocess.Popen(_train(run, episodes), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 240
+    while len(_rows(run / "metrics" / "episodes.csv")) < after and time.monotonic() < deadline:
+        assert proc.poll() is None, proc.communicate()
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=120)
+    return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
+
+
+def test_sigterm_keeps_the_checkpoint_records_the_status_and_exits_143(tmp_path):
+    run = tmp_path / "run"
+    done = _sigterm_after(run, 200, after=40)
+    assert done.returncode == 143, done.stderr
+    assert "Traceback" not in done.stderr and "--resume" in done.stdout
+    manifest = json.loads((run / "manifest.json").read_text())
+    assert manifest["status"]["status"] == "interrupted" and manifest["status"]["episodes_done"] >= 20
+    assert (run / "checkpoints" / "last.pt").is_file()
+
+
+@pytest.mark.slow
+def test_a_run_stopped_by_sigterm_resumes_to_the_uninterrupted_result(tmp_path):
+    straight, stopped = tmp_path / "straight", tmp_path / "stopped"
+    subprocess.run(_train(straight, 120), check=True, capture_output=True, timeout=600)
+    assert _sigterm_after(stopped, 120, after=50).returncode == 143
+    resumed = subprocess.run(
+        [*TRAIN[:4], "--resume", str(stopped)], capture_output=True, text=True, timeout=600
+    )
+    assert resumed.returncode == 0, resumed.stderr
+    assert json.loads((stopped / "manifest.json").read_text())["status"]["status"] == "completed"
+    assert _rows(stopped / "metrics" / "evaluations.csv") and [
+        {k: v for k, v in row.items() if k != "time_s"}
+        for row in _rows(stopped / "metrics" / "evaluations.csv")
+    ] == [
+        {k: v for k, v in row.items() if k != "time_s"}
+        for row in _rows(straight / "metrics" / "evaluations.csv")
+    ]
