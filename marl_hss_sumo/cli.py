@@ -6,6 +6,7 @@ import hashlib
 import json
 import math
 import os
+import re
 import sys
 import time
 from pathlib import Path
@@ -273,7 +274,7 @@ def audit(
     """Safety audit over a grid: density × barrier × policy, with initial speeds of 20-30 m/s and the largest spawn
     noise the scenario allows. Per case: collisions by kind, min time headway (episodes that start with h >= 0;
     the others are counted apart), infeasible QPs, comfort, and the worst moment."""
-    from marl_hss_sumo.env.audit import BARRIERS, DENSITIES, POLICIES, default_workers, grid, run_grid
+    from marl_hss_sumo.env.audit import BARRIERS, DENSITIES, POLICIES, grid, run_grid
 
     chosen = {}
     for option, text, allowed in (
@@ -293,7 +294,7 @@ def audit(
             case.overrides(scenario, overrides or [])
         except ScenarioError as err:
             raise fail(f"case {case.label}: {err}") from None
-    n_workers = workers or default_workers()
+    n_workers = _workers(workers)
     start = time.perf_counter()
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
@@ -404,8 +405,26 @@ def _short(err: Exception) -> str:
     return text
 
 
-def _default_workers() -> int:
-    return max(1, os.cpu_count() or 1)
+_SLUG = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")  # a run directory's name: one folder, never a path
+
+
+def _usable_cpus() -> int:
+    return max(1, len(os.sched_getaffinity(0)))
+
+
+def _workers(requested: int | None) -> int:
+    """The worker count: the CPUs this process may use by default, and never more (more only oversubscribes;
+    the count changes nothing but the wall time)."""
+    usable = _usable_cpus()
+    if requested is None:
+        return usable
+    if requested > usable:
+        err_console.print(
+            f"note: --workers {requested} capped at {usable}, the CPUs this process may use (os.sched_getaffinity)",
+            highlight=False,
+        )
+        return usable
+    return requested
 
 
 @app.command()
@@ -470,7 +489,7 @@ def train(
                 result = tr.resume(
                     resume,
                     factory,
-                    workers=workers,
+                    workers=_workers(workers),
                     episodes=episodes,
                     manifest_extra=_sumo_extra(),
                     progress=update,
@@ -479,12 +498,16 @@ def train(
             config = scenario_or_exit(scenario, overrides)
             if shield not in ("hss", "none"):
                 raise fail(f"--shield {shield!r}: use hss or none")
+            if name is not None and not _SLUG.fullmatch(name):
+                raise fail(
+                    f"--name {name!r}: use letters, digits, '.', '_' and '-' only (a folder inside --out)"
+                )
             run_name = name or f"{config.name}-{shield}-seed{seed}-{time.strftime('%Y%m%d-%H%M%S')}"
             run_dir = out / run_name
             episodes = episodes or 20_000
             tcfg = tr.TrainConfig(
                 episodes=episodes, episodes_per_update=episodes_per_update, eval_every=eval_every,
-                eval_episodes=eval_episodes, seed=seed, workers=workers or _default_workers(), run_dir=str(run_dir),
+                eval_episodes=eval_episodes, seed=seed, workers=_workers(workers), run_dir=str(run_dir),
             )  # fmt: skip
             run_config = {"scenario": config.to_dict(), "shield": shield, "command": sys.argv}
             bar, update = _progress_printer(episodes)
@@ -592,7 +615,7 @@ def evaluate(
     try:
         frame, summary = tr.evaluate_checkpoint(
             path, _env_factory(cfg["scenario"], cfg["shield"]), tr.heldout_seeds(episodes),
-            workers or _default_workers(), deterministic=False if stochastic else None, options=options,
+            _workers(workers), deterministic=False if stochastic else None, options=options,
         )  # fmt: skip
     except (SumoError, ValueError, WorkerError) as err:
         raise fail(_short(err)) from None

@@ -147,7 +147,9 @@ class RewardConfig(_Section):
 
 
 class Scenario(_Section):
-    name: str
+    name: str = Field(
+        pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]*$", description="a slug: run directories are named by it"
+    )
     description: str = ""
     traffic: TrafficConfig
     vehicle: VehicleConfig = VehicleConfig()

@@ -42,6 +42,9 @@ def test_bad_input_is_a_clear_message_not_a_traceback(tmp_path):
         (["stress", "--set", "shield.eta=7"], "shield.eta"),
         (["train", "--resume", str(tmp_path)], "is not a run directory"),
         (["evaluate", str(tmp_path)], "is not a run directory"),
+        (["train", "--name", "../elsewhere", "--out", str(tmp_path)], "--name '../elsewhere'"),
+        (["stress", "--set", "traffic.spawn_noise=8.0"], "lower traffic.spawn_noise to <= 7.50 m"),
+        (["stress", "--set", "reward.collision=inf"], "reward.collision: Input should be a finite number"),
     ):
         proc = run(*args, check=False)
         assert proc.returncode != 0

@@ -154,3 +154,9 @@ def test_every_spawn_drawn_at_the_noise_limit_is_on_the_road_and_starts_with_h_n
 def test_non_finite_numbers_and_empty_ranges_are_rejected(override, words):
     with pytest.raises(ScenarioError, match=words):
         load_scenario("moderate", [override])
+
+
+@pytest.mark.parametrize("name", ["/elsewhere/x", "../up", "a b", ""])
+def test_a_scenario_name_is_a_slug(name):
+    with pytest.raises(ScenarioError, match="name"):
+        load_scenario("moderate", [f'name="{name}"'])

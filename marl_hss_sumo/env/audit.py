@@ -10,7 +10,6 @@
 from __future__ import annotations
 
 import math
-import os
 import time
 from collections.abc import Callable, Iterable
 from concurrent.futures import ProcessPoolExecutor
@@ -459,7 +458,3 @@ def run_grid(
         result.case, result.overrides = label, overrides
         results.append(result)
     return results, records
-
-
-def default_workers() -> int:
-    return max(1, len(os.sched_getaffinity(0)))
