@@ -68,3 +68,20 @@ def test_a_run_stopped_by_sigterm_resumes_to_the_uninterrupted_result(tmp_path):
         {k: v for k, v in row.items() if k != "time_s"}
         for row in _rows(straight / "metrics" / "evaluations.csv")
     ]
+
+
+def test_a_concurrent_resume_on_a_running_train_is_refused(tmp_path):
+    run = tmp_path / "run"
+    proc = subprocess.Popen(_train(run, 400), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 240
+        while not _rows(run / "metrics" / "episodes.csv") and time.monotonic() < deadline:
+            time.sleep(0.2)
+        second = subprocess.run(
+            [*TRAIN[:4], "--resume", str(run)], capture_output=True, text=True, timeout=120
+        )
+        assert second.returncode == 2 and "is in use by pid" in second.stderr, second.stderr
+        assert "Traceback" not in second.stderr
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.communicate(timeout=120)

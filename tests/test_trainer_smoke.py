@@ -280,3 +280,17 @@ def test_learns_with_two_workers_and_stochastic_evaluation(tmp_path):
     )
     assert result.status == "completed"
     assert result.last_eval["match_rate_mean"] > 0.85 and result.last_eval["reward_mean"] > 6.0
+
+
+def test_a_second_train_on_a_run_directory_in_use_is_refused(tmp_path):
+    from marl_hss_sumo.marl.trainer import RunDirectoryLocked, _lock_run_dir
+
+    run = tmp_path / "run"
+    holder = _lock_run_dir(run)  # as a running train holds it
+    try:
+        with pytest.raises(RunDirectoryLocked, match="is in use by pid"):
+            train(make_cue_match_env, MAPPOConfig(), _cfg(run, episodes=8, eval_every=8))
+    finally:
+        holder.close()
+    result = train(make_cue_match_env, MAPPOConfig(), _cfg(run, episodes=8, eval_every=8))  # free again
+    assert result.status == "completed"

@@ -221,6 +221,34 @@ def _is_better(candidate: Mapping[str, float], best: Mapping[str, float] | None)
 
 # --------------------------------------------------------------------------------------------------- file helpers
 
+LOCK_NAME = ".lock"
+
+
+class RunDirectoryLocked(FileExistsError):
+    """Another train or resume holds this run directory."""
+
+
+def _lock_run_dir(run_dir: Path):
+    """An exclusive lock on RUN/.lock for this process's lifetime (released on close, or when the process dies)."""
+    import fcntl
+
+    run_dir.mkdir(parents=True, exist_ok=True)
+    handle = open(run_dir / LOCK_NAME, "a+")  # noqa: SIM115 - held open on purpose: the lock lives with it
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        handle.seek(0)
+        holder = handle.read().strip() or "another process"
+        handle.close()
+        raise RunDirectoryLocked(
+            f"run directory {run_dir} is in use by {holder}: wait for it to finish, or stop it and resume"
+        ) from None
+    handle.seek(0)
+    handle.truncate()
+    handle.write(f"pid {os.getpid()} on {platform.node()}\n")
+    handle.flush()
+    return handle
+
 
 def _atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write via a temporary file in the same directory + os.replace: readers see the old or the new file, never half."""
@@ -359,7 +387,7 @@ class Trainer:
 
     # --- run directory ---------------------------------------------------------------------------------------
     def _create_run_dir(self, spec: EnvSpec) -> None:
-        if self.run_dir.exists() and any(self.run_dir.iterdir()):
+        if self.run_dir.exists() and any(p.name != LOCK_NAME for p in self.run_dir.iterdir()):
             raise FileExistsError(
                 f"run directory {self.run_dir} exists and is not empty; use resume() or another --out"
             )
@@ -431,6 +459,7 @@ class Trainer:
         episodes_at_start = 0
         status = "interrupted"
         writer = None
+        lock = _lock_run_dir(self.run_dir)  # before anything is written: a second train on it is refused
         try:
             with RolloutWorkers(self.env_factory, cfg.workers) as pool:
                 agent = MAPPO(pool.spec, self.mcfg, seed=cfg.seed)
@@ -471,9 +500,12 @@ class Trainer:
         finally:
             if writer is not None:
                 writer.close()
-        with contextlib.suppress(KeyboardInterrupt):  # a second Ctrl-C while reporting must not raise
-            self._note_status(status)
-            self._report("done" if status == "completed" else "interrupted", t_start, episodes_at_start)
+        try:
+            with contextlib.suppress(KeyboardInterrupt):  # a second Ctrl-C while reporting must not raise
+                self._note_status(status)
+                self._report("done" if status == "completed" else "interrupted", t_start, episodes_at_start)
+        finally:
+            lock.close()  # releases the lock
         return TrainResult(status, self.run_dir, self.episodes_done, self.last_eval, self.best)
 
     def _loop(
