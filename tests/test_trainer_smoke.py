@@ -294,3 +294,15 @@ def test_a_second_train_on_a_run_directory_in_use_is_refused(tmp_path):
         holder.close()
     result = train(make_cue_match_env, MAPPOConfig(), _cfg(run, episodes=8, eval_every=8))  # free again
     assert result.status == "completed"
+
+
+def test_metric_columns_added_by_newer_code_are_kept(tmp_path):
+    from marl_hss_sumo.marl.trainer import _CsvLog
+
+    path = tmp_path / "episodes.csv"
+    _CsvLog(path).append([{"episode": 0, "reward": 1.5}])
+    log = _CsvLog(path)  # a resume with newer code
+    log.append([{"episode": 1, "reward": 2.5, "solver_fallbacks": 0}])
+    rows = _rows(path)
+    assert list(rows[0]) == ["episode", "reward", "solver_fallbacks"]
+    assert rows[0]["solver_fallbacks"] == "" and rows[1]["solver_fallbacks"] == "0"

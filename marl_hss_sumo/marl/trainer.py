@@ -294,6 +294,12 @@ class _CsvLog:
         write_header = self.columns is None
         if self.columns is None:
             self.columns = list(rows[0].keys())
+        added = [k for k in dict.fromkeys(k for row in rows for k in row) if k not in self.columns]
+        if added and not write_header:  # newer code logs more: widen the header, keep every column
+            with open(self.path, newline="") as f:
+                old_rows = list(csv.DictReader(f))
+            self.columns = self.columns + added
+            self._rewrite(old_rows)
         buf = io.StringIO()
         writer = csv.DictWriter(buf, fieldnames=self.columns, extrasaction="ignore", restval="")
         if write_header:
@@ -317,10 +323,14 @@ class _CsvLog:
             and r.get("episode", "").isdigit()
             and keep(int(r["episode"]))
         ]
+        self._rewrite(good)
+
+    def _rewrite(self, rows: list[dict[str, Any]]) -> None:
+        """The whole file, atomically, with the current header (missing values empty)."""
         buf = io.StringIO()
         writer = csv.DictWriter(buf, fieldnames=self.columns, extrasaction="ignore", restval="")
         writer.writeheader()
-        writer.writerows(good)
+        writer.writerows(rows)
         _atomic_write_bytes(self.path, buf.getvalue().encode())
 
 
