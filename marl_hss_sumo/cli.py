@@ -615,7 +615,7 @@ def evaluate(
     try:
         frame, summary = tr.evaluate_checkpoint(
             path, _env_factory(cfg["scenario"], cfg["shield"]), tr.heldout_seeds(episodes),
-            _workers(workers), deterministic=False if stochastic else None, options=options,
+            _workers(workers), deterministic=False if stochastic else None, options=options, run_config=cfg,
         )  # fmt: skip
     except (SumoError, ValueError, WorkerError) as err:
         raise fail(_short(err)) from None

@@ -306,3 +306,40 @@ def test_metric_columns_added_by_newer_code_are_kept(tmp_path):
     rows = _rows(path)
     assert list(rows[0]) == ["episode", "reward", "solver_fallbacks"]
     assert rows[0]["solver_fallbacks"] == "" and rows[1]["solver_fallbacks"] == "0"
+
+
+def test_checkpoints_record_their_provenance_and_refuse_another_scenario(tmp_path):
+    from marl_hss_sumo.marl.trainer import load_checkpoint
+
+    scenario = {"name": "toy", "shield": {"barrier": "braking"}}
+    run = tmp_path / "run"
+    train(
+        make_cue_match_env, MAPPOConfig(), _cfg(run, episodes=8, eval_every=8),
+        run_config={"scenario": scenario, "shield": "hss"},
+    )  # fmt: skip
+    ckpt = load_checkpoint(run / "checkpoints" / "best.pt")
+    assert ckpt["provenance"]["barrier"] == "braking" and ckpt["provenance"]["shield"] == "hss"
+    assert len(ckpt["provenance"]["scenario_sha256"]) == 16
+    same = {"scenario": scenario, "shield": "hss"}
+    evaluate_checkpoint(run / "checkpoints" / "best.pt", make_cue_match_env, [1], run_config=same)
+    other = {"scenario": {**scenario, "shield": {"barrier": "paper"}}, "shield": "hss"}
+    with pytest.raises(ValueError, match="trained on another scenario"):
+        evaluate_checkpoint(run / "checkpoints" / "best.pt", make_cue_match_env, [1], run_config=other)
+    with pytest.raises(ValueError, match="trained with shield 'hss'"):
+        evaluate_checkpoint(
+            run / "checkpoints" / "best.pt", make_cue_match_env, [1], run_config={"shield": "none"}
+        )
+
+
+def test_resume_refuses_a_run_whose_scenario_was_edited(tmp_path):
+    run = tmp_path / "run"
+    scenario = {"name": "toy", "shield": {"barrier": "paper"}}
+    train(
+        make_cue_match_env, MAPPOConfig(), _cfg(run, episodes=8, eval_every=8),
+        run_config={"scenario": scenario, "shield": "hss"},
+    )  # fmt: skip
+    config = json.loads((run / "config.json").read_text())
+    config["run"]["scenario"]["shield"]["barrier"] = "braking"  # valid, but not what the run trained on
+    (run / "config.json").write_text(json.dumps(config))
+    with pytest.raises(ValueError, match="trained on another scenario"):
+        resume(run, make_cue_match_env, episodes=16)

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import hashlib
 import io
 import json
 import math
@@ -383,6 +384,7 @@ class Trainer:
         self.mcfg = mappo_config
         self.cfg = train_config
         self.run_config = dict(run_config or {})
+        self._provenance = provenance(self.run_config)
         self.manifest_extra = dict(manifest_extra or {})
         self.progress = progress
         self.resuming = resuming
@@ -444,6 +446,7 @@ class Trainer:
             "torch_rng": torch.get_rng_state(),
             "best": self.best,
             "last_eval": self.last_eval,
+            "provenance": self._provenance,
         }
 
     def _save(self, agent: MAPPO, best: bool) -> None:
@@ -482,6 +485,7 @@ class Trainer:
                         raise ValueError(
                             f"the env built for resuming differs from the run's: {pool.spec} vs {ckpt['env_spec']}"
                         )
+                    check_provenance(ckpt, self.run_config, self.ckpt_dir / "last.pt")
                     self._restore(agent, ckpt)
                     self._write_config()
                     self._note_resume()
@@ -720,6 +724,52 @@ def resume(
     return trainer.run()
 
 
+def provenance(run_config: Mapping[str, Any]) -> dict[str, Any]:
+    """What a checkpoint records of where it came from: the resolved scenario's hash, the shield mode and barrier,
+    and the code's commit. ``run_config`` is RUN/config.json's ``run`` part (``scenario`` and ``shield``)."""
+    scenario = run_config.get("scenario")
+    digest = (
+        hashlib.sha256(json.dumps(scenario, sort_keys=True).encode()).hexdigest()[:16] if scenario else None
+    )
+    barrier = scenario.get("shield", {}).get("barrier") if isinstance(scenario, Mapping) else None
+    return {
+        "scenario": scenario.get("name") if isinstance(scenario, Mapping) else None,
+        "scenario_sha256": digest,
+        "shield": run_config.get("shield"),
+        "barrier": barrier,
+        "git_commit": _git_info()["commit"],
+    }
+
+
+_WARNED_CODE_CHANGE: set[str] = set()
+
+
+def check_provenance(ckpt: Mapping[str, Any], run_config: Mapping[str, Any], path: str | Path) -> None:
+    """Refuse a checkpoint whose scenario, shield or barrier differs from ``run_config``'s; warn once when the code
+    changed since it was written. Checkpoints from before provenance was recorded pass unchecked."""
+    stored = ckpt.get("provenance")
+    if not stored or not stored.get("scenario_sha256"):
+        return
+    now = provenance(run_config)
+    if now["scenario_sha256"] and now["scenario_sha256"] != stored["scenario_sha256"]:
+        raise ValueError(
+            f"{path} was trained on another scenario ({stored['scenario']}, hash {stored['scenario_sha256']}, "
+            f"shield {stored['shield']}, barrier {stored['barrier']}) than this run's ({now['scenario']}, hash "
+            f"{now['scenario_sha256']}, shield {now['shield']}, barrier {now['barrier']}): use the run it belongs to"
+        )
+    if now["shield"] and now["shield"] != stored["shield"]:
+        raise ValueError(
+            f"{path} was trained with shield {stored['shield']!r}, this run uses {now['shield']!r}"
+        )
+    commit, then = now["git_commit"], stored.get("git_commit")
+    if commit and then and commit != then and str(path) not in _WARNED_CODE_CHANGE:
+        _WARNED_CODE_CHANGE.add(str(path))
+        print(
+            f"warning: {path} was written by code at commit {then[:10]}, this is {commit[:10]}: results may differ",
+            file=sys.stderr,
+        )
+
+
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
     """A checkpoint as a dict (see ``Trainer._checkpoint`` for its keys); ValueError if it is not one."""
     try:
@@ -744,15 +794,20 @@ def evaluate_checkpoint(
     deterministic: bool | None = None,
     options: Callable[[int, int], dict[str, Any] | None] | None = None,
     sampling_seed: int | None = None,
+    run_config: Mapping[str, Any] | None = None,
 ) -> tuple[pd.DataFrame, dict[str, float]]:
     """Evaluate a checkpoint's actor: one episode per env seed; returns (per-episode DataFrame, ``summarize`` dict).
 
     ``seeds`` default ``heldout_seeds(100)``. ``deterministic`` default: the run's ``eval_deterministic``.
-    ``options(i, seed)`` gives the ``env.reset`` options of episode ``i`` (e.g. ``{"fcd_path": ...}`` for the first
+    ``options(i, seed)`` gives the ``env.reset`` options of episode ``i`` (e.g. ``{"fcd_file": ...}`` for the first
     K) or None. ``sampling_seed`` (default the run's seed) seeds stochastic evaluation: ``SeedSequence([s, 1, i])``.
     DataFrame columns: eval_episode, env_seed, reward, length, n_agents, then the env's ``episode_metrics()`` keys.
+    ``run_config`` (RUN/config.json's ``run`` part, which built ``env_factory``): a checkpoint trained on another
+    scenario, shield or barrier is refused.
     """
     ckpt = load_checkpoint(checkpoint_path)
+    if run_config is not None:
+        check_provenance(ckpt, run_config, checkpoint_path)
     tcfg = TrainConfig.from_dict(ckpt["train_config"])
     spec = EnvSpec(**{**ckpt["env_spec"], "agents": tuple(ckpt["env_spec"]["agents"])})
     agent = MAPPO(spec, MAPPOConfig.from_dict(ckpt["mappo_config"]), seed=tcfg.seed)
