@@ -25,3 +25,21 @@ def test_sweep_braking_eta_on_a_tiny_input():
         if line.startswith("| braking") or line.startswith("| paper")
     ]
     assert len(rows) == 2 and "0.576 s" in rows[1]  # the braking barrier at eta 1: the paper's efficiency
+
+
+@pytest.mark.sumo
+def test_policy_comfort_on_a_tiny_run(tmp_path):
+    import json
+
+    train = [sys.executable, "-m", "marl_hss_sumo.cli", "train", "--scenario", "light", "--episodes", "20",
+             "--eval-every", "20", "--eval-episodes", "1", "--workers", "1", "--out", str(tmp_path), "--name", "run"]  # fmt: skip
+    assert subprocess.run(train, capture_output=True, text=True, timeout=300).returncode == 0
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "policy_comfort.py"), str(tmp_path / "run"), "--episodes", "2"],
+        capture_output=True, text=True, check=False, timeout=300,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads(proc.stdout)
+    assert (
+        report["episodes"] == 2 and -12.5 - 1e-9 <= report["max_decel"] <= 0.0 and report["rms_jerk"] >= 0.0
+    )
