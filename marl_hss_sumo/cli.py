@@ -684,5 +684,30 @@ def plot(
     console.print(f"written: {out}", highlight=False)
 
 
+def run() -> None:
+    """The console entry point: the app, with the errors that reach the top turned into one line each (the
+    commands catch what they expect; this is the net under them)."""
+    try:
+        app()
+    except OSError as err:  # a full disk, a folder that cannot be written
+        where = f"{err.filename}: " if getattr(err, "filename", None) else ""
+        reason = err.strerror or str(err)
+        raise SystemExit(
+            _one_line(f"{where}{reason} ({type(err).__name__}); fix that and run the command again")
+        ) from None
+    except Exception as err:
+        if type(err).__name__ in ("TraCIException", "FatalTraCIError"):  # libsumo's and traci's own types
+            message = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+            raise SystemExit(
+                _one_line(f"SUMO stopped: {message}; a training run can continue with `train --resume RUN`")
+            ) from None
+        raise
+
+
+def _one_line(message: str) -> int:
+    fail(message)
+    return 2
+
+
 if __name__ == "__main__":
-    app()
+    run()

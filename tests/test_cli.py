@@ -102,3 +102,15 @@ def test_train_evaluate_resume_smoke(tmp_path: Path):
     assert proc.returncode != 0 and "is not a readable marl-hss-sumo checkpoint" in proc.stderr
     assert "Traceback" not in proc.stderr
     assert (tmp_path / "fig.png").stat().st_size > 10_000
+
+
+@pytest.mark.sumo
+def test_an_os_error_at_the_top_is_one_line(tmp_path):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a folder")
+    proc = run(
+        "audit", "--episodes", "1", "--densities", "moderate", "--barriers", "braking", "--policies", "random",
+        "--workers", "1", "--out", str(blocker / "audit"), check=False,
+    )  # fmt: skip
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert "a-file" in proc.stderr and "run the command again" in proc.stderr
