@@ -219,8 +219,9 @@ def _audit_markdown(results, episodes: int, seed: int, elapsed: float, command: 
         f"{elapsed:.0f} s wall.",
         "",
         "| case | collisions (rear-end/side/lane-end) | episodes with a collision | min TH [s] | infeasible QPs "
-        "| unsafe starts | speed [m/s] | merge rate | max decel [m/s²] | RMS jerk [m/s³] | worst moment |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| unsafe starts | LC steps past the border despite a failed check | speed [m/s] | merge rate | max decel [m/s²] "
+        "| RMS jerk [m/s³] | worst moment |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in results:
         k = r.crash_kinds
@@ -228,6 +229,7 @@ def _audit_markdown(results, episodes: int, seed: int, elapsed: float, command: 
         lines.append(
             f"| {r.case} | {r.collisions} ({k['rear-end']}/{k['side']}/{k['lane-end']}) | "
             f"{r.episodes_with_collision} | {r.min_time_headway:.3f} | {r.infeasible_qps} | {r.unsafe_starts} | "
+            f"{r.commits_despite_check} | "
             f"{r.avg_speed:.2f} | {r.merge_rate:.3f} | {r.max_decel:.1f} | {r.rms_jerk:.1f} | {where} |"
         )
     infeasible = [r for r in results if r.first_infeasible is not None]

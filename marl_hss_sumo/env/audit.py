@@ -118,6 +118,8 @@ class EpisodeRecord:
     infeasible_qps: int
     shield_interventions: int
     lane_change_aborts: int
+    commits_despite_check: int
+    """SUMO steps in which a lane change went on past the lane border although its check failed."""
     merge_rate: float
     avg_speed: float
     sim_steps: int
@@ -238,6 +240,7 @@ def run_episode(env: MergeEnv, policy: str, seed: int, probe: _CommandProbe | No
         infeasible_qps=int(metrics["infeasible_qps"]),
         shield_interventions=int(metrics["shield_interventions"]),
         lane_change_aborts=int(metrics["lane_change_aborts"]),
+        commits_despite_check=int(metrics["lane_change_commits_despite_check"]),
         merge_rate=metrics["merge_rate"],
         avg_speed=metrics["avg_speed"],
         sim_steps=int(metrics["policy_steps"]) * env.scenario.simulation.policy_period,
@@ -270,6 +273,7 @@ class AuditResult:
     shield_interventions: int
     infeasible_qps: int
     lane_change_aborts: int
+    commits_despite_check: int
     merge_rate: float
     avg_speed: float
     sim_steps: int
@@ -317,6 +321,7 @@ def summarise(
         shield_interventions=sum(r.shield_interventions for r in records),
         infeasible_qps=sum(r.infeasible_qps for r in records),
         lane_change_aborts=sum(r.lane_change_aborts for r in records),
+        commits_despite_check=sum(r.commits_despite_check for r in records),
         merge_rate=float(np.mean([r.merge_rate for r in records])) if records else math.nan,
         avg_speed=float(np.mean([r.avg_speed for r in records])) if records else math.nan,
         sim_steps=sim_steps,

@@ -30,6 +30,7 @@ import os
 
 import numpy as np
 
+from marl_hss_sumo.env.counters import ABORTED, COMMITTED_DESPITE_CHECK, INFEASIBLE, INTERVENED, REFUSED
 from marl_hss_sumo.env.topology import LATERAL_MARGIN, NONE, Topology
 
 try:  # the compiled kernels need numba; without it this module only offers load() -> None
@@ -55,8 +56,6 @@ except ImportError:  # pragma: no cover - exercised without numba
 R_LO, R_SPAN, R_COLLISION, R_HIGH_SPEED, R_HEADWAY, R_MERGING, R_TAU_H, R_SCALE, R_CAP, R_MIN_GAP, R_END_X, N_R = (
     range(12)
 )  # fmt: skip
-# rows of the per-slot step counters (MergeEnv.STEP_STATS order)
-C_INTERVENED, C_INFEASIBLE, C_ABORTED, C_REFUSED = range(4)
 
 
 def load() -> bool:
@@ -396,9 +395,9 @@ def substep_kernel(p, idx, columns, cos_all, lane, length, motion, lane_all, len
     for i in range(n):
         s = idx[i]
         if intervened[i]:
-            counts[C_INTERVENED, s] += 1
+            counts[INTERVENED, s] += 1
         if infeasible[i]:
-            counts[C_INFEASIBLE, s] += 1
+            counts[INFEASIBLE, s] += 1
         target = target_y[s]
         if target != target:  # no lane change requested
             continue
@@ -408,6 +407,8 @@ def substep_kernel(p, idx, columns, cos_all, lane, length, motion, lane_all, len
             goal_y[s] = target
             lateral[i] = target - y
             commands += 1
+            if not allowed[i]:
+                counts[COMMITTED_DESPITE_CHECK, s] += 1
         elif (
             started
         ):  # the rule failed midway: back to the origin lane's centre, both lanes occupied meanwhile
@@ -416,10 +417,10 @@ def substep_kernel(p, idx, columns, cos_all, lane, length, motion, lane_all, len
             target_y[s] = math.nan
             lateral[i] = origin - y
             commands += 1
-            counts[C_ABORTED, s] += 1
+            counts[ABORTED, s] += 1
         else:  # refused before it started: nothing moved
             target_y[s] = math.nan
-            counts[C_REFUSED, s] += 1
+            counts[REFUSED, s] += 1
     return v_cmd, lateral, commands
 
 

@@ -19,6 +19,14 @@ from pettingzoo import ParallelEnv
 
 from marl_hss_sumo.env import observation as obs_mod
 from marl_hss_sumo.env import reward as reward_mod
+from marl_hss_sumo.env.counters import (
+    ABORTED,
+    COMMITTED_DESPITE_CHECK,
+    INFEASIBLE,
+    INTERVENED,
+    REFUSED,
+    STEP_STATS,
+)
 from marl_hss_sumo.env.topology import NONE, compute_topology_small
 from marl_hss_sumo.scenario import Scenario, draw_spawns, load_scenario
 from marl_hss_sumo.shield.params import ShieldParams
@@ -32,8 +40,6 @@ ACTION_NAMES = ("lane_left", "idle", "lane_right", "faster", "slower")
 LANE_CHANGE_DONE = 0.05  # [m] within this of the target lane centre a lane change is complete
 ACCEL_BAND = (road.ACCEL_LANE_Y - road.LANE_WIDTH / 2, road.ACCEL_LANE_Y + road.LANE_WIDTH / 2)
 MIN_SPEED_FOR_HEADWAY = 0.1  # [m/s] time headway = gap / max(v, this)
-STEP_STATS = ("intervened", "infeasible", "aborted", "refused")  # rows of a step's per-slot counts
-INTERVENED, INFEASIBLE, ABORTED, REFUSED = range(len(STEP_STATS))
 
 
 class MergeEnv(ParallelEnv):
@@ -189,7 +195,7 @@ class MergeEnv(ParallelEnv):
         done = set(crashed_now) | set(left_now)
         crashed_set = set(crashed_now)
         speed, min_th = self._speed.tolist(), step_min_th.tolist()
-        intervened, infeasible, aborted, refused = step_stats.tolist()
+        intervened, infeasible, aborted, refused, committed = step_stats.tolist()
         regional_l, local_l = regional.tolist(), local.tolist()
         term_lists = [(f"reward_{k}", v.tolist()) for k, v in terms.items()]
         for i, (agent, slot) in enumerate(zip(acting, slots.tolist(), strict=True)):
@@ -204,6 +210,7 @@ class MergeEnv(ParallelEnv):
                 "infeasible": int(infeasible[slot]),
                 "lane_change_aborted": int(aborted[slot]),
                 "lane_change_refused": int(refused[slot]),
+                "lane_change_committed_despite_check": int(committed[slot]),
                 "crash": self._crash_kind[slot] if agent in crashed_set else None,
                 "local_reward": local_l[i],
             }
@@ -247,6 +254,7 @@ class MergeEnv(ParallelEnv):
             "infeasible_qps": float(self._infeasible),
             "lane_change_aborts": float(self._aborts),
             "lane_change_refusals": float(self._refusals),
+            "lane_change_commits_despite_check": float(self._committed_despite_check),
             "merges": float(merged),
             "merge_rate": merged / ramp if ramp else 1.0,
             "policy_steps": float(self._policy_steps),
@@ -277,6 +285,7 @@ class MergeEnv(ParallelEnv):
         self._speed_sum = 0.0
         self._min_th = math.inf
         self._interventions = self._infeasible = self._aborts = self._refusals = self._crashes = 0
+        self._committed_despite_check = 0
         self._vehicle_steps = 0
         self._n_cars = 0
 
@@ -529,6 +538,8 @@ class MergeEnv(ParallelEnv):
             if allowed[i] or (started and bool(self._committed(slot))):
                 self._goal_y[slot] = target
                 self.sim.move_lateral(names[i], target - self._y[slot])
+                if not allowed[i]:
+                    stats[COMMITTED_DESPITE_CHECK, slot] += 1
             elif started:  # the rule failed midway: back to the origin lane's centre
                 # it now moves back from the lane it was entering: both lanes stay occupied until it settles
                 # (its lateral momentum carries it further in first)
@@ -592,6 +603,7 @@ class MergeEnv(ParallelEnv):
         self._infeasible += totals[INFEASIBLE]
         self._aborts += totals[ABORTED]
         self._refusals += totals[REFUSED]
+        self._committed_despite_check += totals[COMMITTED_DESPITE_CHECK]
         self._crashes = sum(self._crash_counter.values())
 
 
