@@ -309,6 +309,11 @@ def apply_overrides(
                 node[part] = _parse_value(value.strip())
             else:
                 node = node.setdefault(part, {})
+                if not isinstance(node, dict):
+                    raise ScenarioError(
+                        f"--set {key}: the file gives {'.'.join(parts[: depth + 1])} a value ({node!r}), but it is a "
+                        "section: write it as a [table] in the file"
+                    )
     return data
 
 

@@ -160,3 +160,12 @@ def test_non_finite_numbers_and_empty_ranges_are_rejected(override, words):
 def test_a_scenario_name_is_a_slug(name):
     with pytest.raises(ScenarioError, match="name"):
         load_scenario("moderate", [f'name="{name}"'])
+
+
+def test_set_below_a_key_the_file_gives_a_scalar_is_a_clear_error(tmp_path):
+    path = tmp_path / "odd.toml"
+    path.write_text(
+        'name = "odd"\nshield = 5\n[traffic]\ncav_count_draws = [[1, 2]]\nmain_spawn_x = [10]\nramp_spawn_x = [5]\n'
+    )
+    with pytest.raises(ScenarioError, match="shield a value"):
+        load_scenario(path, ["shield.barrier=braking"])
