@@ -63,6 +63,15 @@ class TrafficConfig(_Section):
                 f"cav_count_draws allow {self.max_cavs} CAVs but there are only "
                 f"{len(self.main_spawn_x) + len(self.ramp_spawn_x)} spawn points"
             )
+        for count in range(
+            max(self.min_cavs, 2), self.max_cavs + 1
+        ):  # draw_spawns: half (rounded down) on main
+            n_main = min(count // 2, len(self.main_spawn_x))
+            if count - n_main > len(self.ramp_spawn_x):
+                raise ValueError(
+                    f"cav_count_draws allow {count} CAVs, of which {count - n_main} start on the ramp, but "
+                    f"ramp_spawn_x has {len(self.ramp_spawn_x)} points: add ramp points or lower the counts"
+                )
         return self
 
     @property

@@ -169,3 +169,11 @@ def test_set_below_a_key_the_file_gives_a_scalar_is_a_clear_error(tmp_path):
     )
     with pytest.raises(ScenarioError, match="shield a value"):
         load_scenario(path, ["shield.barrier=braking"])
+
+
+def test_spawn_grids_must_hold_every_count_the_draws_allow():
+    with pytest.raises(ScenarioError, match="ramp_spawn_x has 1 points"):
+        load_scenario(
+            "moderate",
+            ["traffic.main_spawn_x=[10, 60, 110, 160, 210, 260, 310, 360]", "traffic.ramp_spawn_x=[5]"],
+        )
