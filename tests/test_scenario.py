@@ -108,9 +108,9 @@ def test_spacing_must_keep_h_nonnegative_under_the_barrier_at_the_initial_speeds
 @pytest.mark.parametrize(
     ("override", "words"),
     [
-        ("traffic.ramp_spawn_x=[5.0, 55.0, 58.0]", "overlapping"),
-        ("traffic.ramp_spawn_x=[5.0, 55.0, 395.0]", "dead end"),
-        ("traffic.main_spawn_x=[10.0, 60.0, 1416.0]", "road's end"),
+        ("traffic.ramp_spawn_x=[5.0, 55.0, 105.0, 108.0]", "overlapping"),
+        ("traffic.ramp_spawn_x=[5.0, 55.0, 105.0, 395.0]", "dead end"),
+        ("traffic.main_spawn_x=[10.0, 60.0, 110.0, 1416.0]", "road's end"),
     ],
 )
 def test_bodies_overlapping_a_ramp_car_too_close_to_the_dead_end_or_past_the_road_are_rejected(
