@@ -343,3 +343,24 @@ def test_resume_refuses_a_run_whose_scenario_was_edited(tmp_path):
     (run / "config.json").write_text(json.dumps(config))
     with pytest.raises(ValueError, match="trained on another scenario"):
         resume(run, make_cue_match_env, episodes=16)
+
+
+class _NanRewardEnv(CueMatchEnv):
+    def step(self, actions):
+        obs, rewards, terminations, truncations, infos = super().step(actions)
+        return obs, {a: float("nan") for a in rewards}, terminations, truncations, infos
+
+
+def make_nan_reward_env() -> CueMatchEnv:
+    return _NanRewardEnv()
+
+
+def test_a_non_finite_reward_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path):
+    from marl_hss_sumo.marl.trainer import NonFiniteError, load_checkpoint
+
+    run = tmp_path / "run"
+    with pytest.raises(NonFiniteError, match="non-finite reward"):
+        train(make_nan_reward_env, MAPPOConfig(), _cfg(run, episodes=8, eval_every=8))
+    assert (
+        load_checkpoint(run / "checkpoints" / "last.pt")["episodes_done"] == 0
+    )  # the state before any update

@@ -335,6 +335,29 @@ class _CsvLog:
         _atomic_write_bytes(self.path, buf.getvalue().encode())
 
 
+class NonFiniteError(ValueError):
+    """A reward, loss or weight is not finite: the run stops before the bad update reaches a checkpoint."""
+
+
+def _check_finite_rewards(results: Sequence[tuple[Any, Mapping[str, float]]], first: int) -> None:
+    for k, (_, metrics) in enumerate(results):
+        reward = metrics.get("reward")
+        if reward is not None and not math.isfinite(reward):
+            raise NonFiniteError(
+                f"training episode {first + k} has a non-finite reward ({reward}); check the scenario's reward "
+                "weights. Nothing was updated: the last checkpoint is the last good state"
+            )
+
+
+def _check_finite_update(agent: Any, stats: Mapping[str, float], episodes: int) -> None:
+    bad = [k for k, v in stats.items() if not math.isfinite(v)]
+    if bad or not all(torch.isfinite(p).all() for p in agent.actor.parameters()):
+        raise NonFiniteError(
+            f"the MAPPO update after episode {episodes} gave non-finite {', '.join(bad) or 'weights'}; it was not "
+            "saved: the last checkpoint is the last good state (lower the learning rates, or check the rewards)"
+        )
+
+
 def _git(*args: str) -> str:
     root = Path(__file__).resolve().parents[2]
     return subprocess.run(
@@ -536,7 +559,9 @@ class Trainer:
             ]
             results = pool.run(agent.actor_params(), tasks)
             t_rollout = time.perf_counter()
+            _check_finite_rewards(results, first)
             stats = agent.update([traj for traj, _ in results])
+            _check_finite_update(agent, stats, self.episodes_done + n)
             t_update = time.perf_counter()
 
             self.episodes_done += n
