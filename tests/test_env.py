@@ -205,3 +205,14 @@ def test_second_libsumo_simulation_in_one_process_is_a_clear_error(make):
     make("light", "hss").reset(seed=0)
     with pytest.raises(Exception, match="one simulation per process"):
         make("light", "hss").reset(seed=0)
+
+
+def test_a_solver_fallback_in_the_env_is_counted_not_silent(make, monkeypatch):
+    env = make("light", "hss", ["shield.solver=cvxpy"])
+    monkeypatch.setattr(
+        env.shield, "_solve_cvxpy", lambda *args, **kwargs: None
+    )  # Clarabel "fails" every step
+    env.reset(seed=0)
+    while env.agents:
+        env.step({a: IDLE for a in env.agents})
+    assert env.episode_metrics()["solver_fallbacks"] == env.episode_metrics()["policy_steps"] * 3

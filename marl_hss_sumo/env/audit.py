@@ -120,6 +120,8 @@ class EpisodeRecord:
     lane_change_aborts: int
     commits_despite_check: int
     """SUMO steps in which a lane change went on past the lane border although its check failed."""
+    solver_fallbacks: int
+    """SUMO steps in which Clarabel gave no answer and the closed form did (``shield.solver = "cvxpy"``)."""
     merge_rate: float
     avg_speed: float
     sim_steps: int
@@ -241,6 +243,7 @@ def run_episode(env: MergeEnv, policy: str, seed: int, probe: _CommandProbe | No
         shield_interventions=int(metrics["shield_interventions"]),
         lane_change_aborts=int(metrics["lane_change_aborts"]),
         commits_despite_check=int(metrics["lane_change_commits_despite_check"]),
+        solver_fallbacks=int(metrics["solver_fallbacks"]),
         merge_rate=metrics["merge_rate"],
         avg_speed=metrics["avg_speed"],
         sim_steps=int(metrics["policy_steps"]) * env.scenario.simulation.policy_period,
@@ -274,6 +277,7 @@ class AuditResult:
     infeasible_qps: int
     lane_change_aborts: int
     commits_despite_check: int
+    solver_fallbacks: int
     merge_rate: float
     avg_speed: float
     sim_steps: int
@@ -322,6 +326,7 @@ def summarise(
         infeasible_qps=sum(r.infeasible_qps for r in records),
         lane_change_aborts=sum(r.lane_change_aborts for r in records),
         commits_despite_check=sum(r.commits_despite_check for r in records),
+        solver_fallbacks=sum(r.solver_fallbacks for r in records),
         merge_rate=float(np.mean([r.merge_rate for r in records])) if records else math.nan,
         avg_speed=float(np.mean([r.avg_speed for r in records])) if records else math.nan,
         sim_steps=sim_steps,

@@ -255,6 +255,7 @@ class MergeEnv(ParallelEnv):
             "lane_change_aborts": float(self._aborts),
             "lane_change_refusals": float(self._refusals),
             "lane_change_commits_despite_check": float(self._committed_despite_check),
+            "solver_fallbacks": float(self._solver_fallbacks),
             "merges": float(merged),
             "merge_rate": merged / ramp if ramp else 1.0,
             "policy_steps": float(self._policy_steps),
@@ -286,6 +287,7 @@ class MergeEnv(ParallelEnv):
         self._min_th = math.inf
         self._interventions = self._infeasible = self._aborts = self._refusals = self._crashes = 0
         self._committed_despite_check = 0
+        self._solver_fallbacks = 0
         self._vehicle_steps = 0
         self._n_cars = 0
 
@@ -502,7 +504,10 @@ class MergeEnv(ParallelEnv):
             per_car[0], per_car[1], lead[0], lead[1], per_car[2], per_car[3], per_car[4], per_car[5],
             lane_change, np.zeros(rows, dtype=bool),
         )  # fmt: skip
-        v_safe, intervened, infeasible, allowed = self.shield.certify_speeds(state, per_car[6], self.dt)
+        v_safe, intervened, infeasible, allowed, fallback = self.shield.certify_speeds(
+            state, per_car[6], self.dt
+        )
+        self._solver_fallbacks += fallback  # Clarabel gave no answer: the closed form did (never silent)
         v_safe, intervened, infeasible = v_safe.tolist(), intervened.tolist(), infeasible.tolist()
         for r in range(n, rows):  # the row-wise minimum over each car's rows, flags or-ed
             i = owner[r]

@@ -90,22 +90,22 @@ class HybridSafetyShield:
 
     def certify_speeds(
         self, state: NeighbourState, v_ll: np.ndarray, dt: float
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """``(v_safe, intervened, infeasible, lc_allowed)`` of :meth:`certify`, the same values, without the
-        rest of the telemetry: for a simulator's hot loop (≈ half the cost for a few vehicles).
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool]:
+        """``(v_safe, intervened, infeasible, lc_allowed, solver_fallback)`` of :meth:`certify`, the same values,
+        without the rest of the telemetry: for a simulator's hot loop (≈ half the cost for a few vehicles).
 
         Like :meth:`NeighbourState.trusted`, the caller guarantees ``v_ll`` is finite and shaped like
         ``state.v``. ``lc_allowed`` may be a shared read-only array.
         """
         _check_dt(dt)
         v_request = np.asarray(v_ll, dtype=float)
-        v_min, _, v_ref, _, v_barrier, v_safe, _ = self._longitudinal(state, v_request, dt)
+        v_min, _, v_ref, _, v_barrier, v_safe, fallback = self._longitudinal(state, v_request, dt)
         tolerance = self.params.tolerance
         if state.lane_change.any():
             lc_allowed = self._lateral(state, v_safe, dt)[0]
         else:
             lc_allowed = _constants(v_safe.shape[0])[0]
-        return v_safe, (v_ref - v_safe) > tolerance, v_barrier < v_min - tolerance, lc_allowed
+        return v_safe, (v_ref - v_safe) > tolerance, v_barrier < v_min - tolerance, lc_allowed, fallback
 
     def lane_change_allowed(self, state: NeighbourState, v_safe: np.ndarray, dt: float) -> np.ndarray:
         """The lateral rule alone at given certified speeds: for a caller that lowers :meth:`certify_speeds`'
