@@ -158,13 +158,12 @@ class RoadGeometry:
         frame. The ramp lane (straight at y = -12.5, then converging onto the acceleration lane) is one lane
         with the acceleration lane: a ramp car's coordinate is its offset from the ramp lane's centre at its x,
         added to the acceleration lane's centre. So one lane is one band of y along its whole length, and two
-        cars in it see each other at any distance (docs/shield.md, "Topology in the road's frame").
+        cars in it see each other at any distance (docs/shield.md §5a).
         """
         on_ramp = lane == RAMP
         if on_ramp.any():
-            centre = np.interp(
-                x[on_ramp], self.ramp_x, self.ramp_y
-            )  # clamps: ramp_in's centre before the bend
+            # np.interp clamps: before the bend, the straight ramp's centre (the table's first point)
+            centre = np.interp(x[on_ramp], self.ramp_x, self.ramp_y)
             y[on_ramp] -= centre - road.ACCEL_LANE_Y
         return y
 
