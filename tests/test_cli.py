@@ -114,3 +114,35 @@ def test_an_os_error_at_the_top_is_one_line(tmp_path):
     )  # fmt: skip
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     assert "a-file" in proc.stderr and "run the command again" in proc.stderr
+
+
+def test_sumo_exceptions_reaching_the_top_are_one_line(monkeypatch, capsys):
+    from marl_hss_sumo import cli
+
+    class TraCIException(Exception):  # the name libsumo's and traci's exceptions carry
+        pass
+
+    def boom():
+        raise TraCIException("Vehicle 'cav_0.3' is not known.\nmore detail")
+
+    monkeypatch.setattr(cli, "app", boom)
+    with pytest.raises(SystemExit) as exit_info:
+        cli.run()
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert (
+        "SUMO stopped: Vehicle 'cav_0.3' is not known." in err
+        and "--resume" in err
+        and "more detail" not in err
+    )
+
+
+def test_workers_are_capped_at_the_usable_cpus(capsys):
+    import os
+
+    from marl_hss_sumo import cli
+
+    usable = len(os.sched_getaffinity(0))
+    assert cli._workers(None) == usable and cli._workers(1) == 1
+    assert cli._workers(usable + 5) == usable
+    assert f"capped at {usable}" in capsys.readouterr().err

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -85,3 +86,45 @@ def test_a_concurrent_resume_on_a_running_train_is_refused(tmp_path):
     finally:
         proc.send_signal(signal.SIGTERM)
         proc.communicate(timeout=120)
+
+
+def _children(pid: int) -> list[int]:
+    path = Path(f"/proc/{pid}/task/{pid}/children")
+    return [int(c) for c in path.read_text().split()] if path.exists() else []
+
+
+def _sigkill_a_worker_after(run: Path, episodes: int, after: int) -> subprocess.CompletedProcess:
+    proc = subprocess.Popen(_train(run, episodes), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 240
+    while len(_rows(run / "metrics" / "episodes.csv")) < after and time.monotonic() < deadline:
+        assert proc.poll() is None, proc.communicate()
+        time.sleep(0.2)
+    workers = [c for c in _children(proc.pid) if "spawn_main" in Path(f"/proc/{c}/cmdline").read_text()]
+    assert len(workers) == 2, workers
+    os.kill(workers[-1], signal.SIGKILL)
+    out, err = proc.communicate(timeout=120)
+    return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
+
+
+def test_a_killed_worker_is_one_line_naming_it_and_how_to_resume(tmp_path):
+    run = tmp_path / "run"
+    done = _sigkill_a_worker_after(run, 400, after=20)
+    assert done.returncode == 2 and "Traceback" not in done.stderr
+    assert "rollout worker 1 died" in done.stderr and f"--resume {run}" in done.stderr
+
+
+@pytest.mark.slow
+def test_after_a_killed_worker_resume_gives_the_uninterrupted_result(tmp_path):
+    straight, broken = tmp_path / "straight", tmp_path / "broken"
+    subprocess.run(_train(straight, 120), check=True, capture_output=True, timeout=600)
+    assert _sigkill_a_worker_after(broken, 120, after=50).returncode == 2
+    resumed = subprocess.run(
+        [*TRAIN[:4], "--resume", str(broken)], capture_output=True, text=True, timeout=600
+    )
+    assert resumed.returncode == 0, resumed.stderr
+    drop = ("time_s",)
+    assert [
+        {k: v for k, v in r.items() if k not in drop} for r in _rows(broken / "metrics" / "evaluations.csv")
+    ] == [
+        {k: v for k, v in r.items() if k not in drop} for r in _rows(straight / "metrics" / "evaluations.csv")
+    ]

@@ -364,3 +364,27 @@ def test_a_non_finite_reward_stops_the_run_and_keeps_the_last_good_checkpoint(tm
     assert (
         load_checkpoint(run / "checkpoints" / "last.pt")["episodes_done"] == 0
     )  # the state before any update
+
+
+def test_a_failing_replace_during_a_checkpoint_corrupts_nothing(tmp_path, monkeypatch):
+    import errno
+    import os
+
+    from marl_hss_sumo.marl import trainer as tr
+
+    run = tmp_path / "run"
+    train(make_cue_match_env, MAPPOConfig(), _cfg(run, episodes=8, eval_every=8))
+    before = (run / "checkpoints" / "last.pt").read_bytes()
+    real_replace = os.replace
+
+    def full_disk(src, dst):
+        if str(dst).endswith("last.pt"):
+            raise OSError(errno.ENOSPC, "No space left on device", str(dst))
+        return real_replace(src, dst)
+
+    monkeypatch.setattr(tr.os, "replace", full_disk)
+    with pytest.raises(OSError, match="No space left"):
+        resume(run, make_cue_match_env, episodes=16)
+    assert (run / "checkpoints" / "last.pt").read_bytes() == before  # the old checkpoint, whole
+    assert tr.load_checkpoint(run / "checkpoints" / "last.pt")["episodes_done"] == 8
+    assert not list((run / "checkpoints").glob(".*tmp*"))  # no half-written leftovers

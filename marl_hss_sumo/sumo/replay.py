@@ -27,10 +27,43 @@ def read_fcd(path: Path) -> Iterator[tuple[float, list[dict[str, str]]]]:
     try:
         for _, element in ET.iterparse(path, events=("end",)):
             if element.tag == "timestep":
-                yield float(element.get("time", "0")), [dict(v.attrib) for v in element.findall("vehicle")]
+                try:
+                    time = float(element.get("time", ""))
+                except ValueError:
+                    raise SumoError(
+                        f"{path}: a <timestep> has no valid time ({element.get('time')!r})"
+                    ) from None
+                yield time, [dict(v.attrib) for v in element.findall("vehicle")]
                 element.clear()
     except ET.ParseError as err:
         raise SumoError(f"{path} is not a complete FCD XML file ({err})") from None
+
+
+FCD_FIELDS = ("id", "x", "y", "angle", "speed", "lane")  # what a replay needs of each vehicle record
+
+
+def parse_vehicle(
+    record: dict[str, str], path: Path, time: float
+) -> tuple[str, str, int, float, float, float, float]:
+    """(id, edge, lane index, x, y, angle, speed) of one FCD vehicle record, or a SumoError naming what is wrong."""
+    missing = [key for key in FCD_FIELDS if key not in record]
+    if missing:
+        raise SumoError(
+            f"{path}: a vehicle record at t = {time:g} s lacks {', '.join(missing)} (a replay needs "
+            f"{', '.join(FCD_FIELDS)}; `marl-hss-sumo evaluate RUN --fcd K` writes them)"
+        )
+    edge, _, index = record["lane"].rpartition("_")
+    try:
+        return (
+            record["id"], edge, int(index), float(record["x"]), float(record["y"]), float(record["angle"]),
+            float(record["speed"]),
+        )  # fmt: skip
+    except ValueError:
+        shown = {key: record[key] for key in FCD_FIELDS[1:]}
+        raise SumoError(
+            f"{path}: the record of vehicle {record['id']!r} at t = {time:g} s has a value that is not a number "
+            f"or a lane id: {shown}"
+        ) from None
 
 
 def native_replay_command(
@@ -64,22 +97,18 @@ def replay_exact(
     frames = 0
     try:
         known: set[str] = set()
-        for _, vehicles in read_fcd(fcd):
+        for time, vehicles in read_fcd(fcd):
             present = set()
-            for v in vehicles:
-                vid = v["id"]
+            for record in vehicles:
+                vid, edge, lane, x, y, angle, speed = parse_vehicle(record, fcd, time)
                 present.add(vid)
                 if vid not in known:
                     conn.vehicle.add(vid, next(iter(ROUTES)), typeID=VTYPE_ID, depart="now")
                     conn.vehicle.setSpeedMode(vid, 0)
                     conn.vehicle.setLaneChangeMode(vid, 0)
                     known.add(vid)
-                edge = v.get("lane", "").rsplit("_", 1)[0]
-                lane = int(v.get("lane", "_0").rsplit("_", 1)[1])
-                conn.vehicle.moveToXY(
-                    vid, edge, lane, float(v["x"]), float(v["y"]), float(v["angle"]), keepRoute=2
-                )
-                conn.vehicle.setSpeed(vid, float(v["speed"]))
+                conn.vehicle.moveToXY(vid, edge, lane, x, y, angle, keepRoute=2)
+                conn.vehicle.setSpeed(vid, speed)
             for gone in known - present:
                 if gone in conn.vehicle.getIDList():
                     conn.vehicle.remove(gone)
