@@ -25,23 +25,31 @@ def test_the_wheel_runs_doctor_build_net_and_stress_outside_the_checkout(tmp_pat
     names = zipfile.ZipFile(wheel).namelist()
     assert {"marl_hss_sumo/scenarios/moderate.toml", "marl_hss_sumo/networks/onramp.edg.xml"} <= set(names)
     assert "marl_hss_sumo/py.typed" in names
-    target = tmp_path / "site"
+    # a fresh venv; its dependencies come from this interpreter's site-packages through a path entry (no .pth
+    # of those is run, so this checkout's editable install stays out), and the wheel is installed properly
+    venv = tmp_path / "venv"
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True, timeout=120)
+    (site,) = (venv / "lib").glob("python3*/site-packages")
+    deps = [p for p in sys.path if p.endswith("-packages") and Path(p).is_dir()]
+    (site / "deps.pth").write_text("\n".join(deps) + "\n")
     install = subprocess.run(
-        [sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--target", str(target), str(wheel)],
+        [sys.executable, "-m", "pip", "--python", str(venv / "bin" / "python"), "install", "-q", "--no-deps",
+         str(wheel)],
         capture_output=True, text=True, timeout=600,
     )  # fmt: skip
     assert install.returncode == 0, install.stderr
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
-    env = {**os.environ, "PYTHONPATH": str(target), "MARL_HSS_SUMO_CACHE": str(tmp_path / "cache")}
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    env["MARL_HSS_SUMO_CACHE"] = str(tmp_path / "cache")
+    command = venv / "bin" / "marl-hss-sumo"  # the wheel's own entry point
     for args in (["doctor"], ["build-net"], ["stress", "--episodes", "1", "--json"]):
         proc = subprocess.run(
-            [sys.executable, "-m", "marl_hss_sumo.cli", *args], cwd=elsewhere, env=env,
-            capture_output=True, text=True, timeout=300,
-        )  # fmt: skip
+            [str(command), *args], cwd=elsewhere, env=env, capture_output=True, text=True, timeout=300
+        )
         assert proc.returncode == 0, (args, proc.stderr)
     where = subprocess.run(
-        [sys.executable, "-c", "import marl_hss_sumo; print(marl_hss_sumo.__file__)"], cwd=elsewhere, env=env,
-        capture_output=True, text=True, timeout=60,
+        [str(venv / "bin" / "python"), "-c", "import marl_hss_sumo; print(marl_hss_sumo.__file__)"],
+        cwd=elsewhere, env=env, capture_output=True, text=True, timeout=60,
     )  # fmt: skip
-    assert where.stdout.startswith(str(target))  # the installed copy ran, not the checkout
+    assert where.stdout.startswith(str(site))  # the installed copy ran, not the checkout
