@@ -233,7 +233,6 @@ PARTS = [
     ("compute_topology_small", "_topology_of"),
     ("_motion_and_shield", None),
     ("_fast_substep", None),
-    ("_fast_remember_neighbours", None),
     ("fast.topology", "_topology_of"),
     ("HybridSafetyShield.certify", "_motion_and_shield"),
     ("HybridSafetyShield.certify_speeds", "_motion_and_shield"),

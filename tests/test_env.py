@@ -216,3 +216,28 @@ def test_a_solver_fallback_in_the_env_is_counted_not_silent(make, monkeypatch):
     while env.agents:
         env.step({a: IDLE for a in env.agents})
     assert env.episode_metrics()["solver_fallbacks"] == env.episode_metrics()["policy_steps"] * 3
+
+
+def test_a_crash_terminates_every_agent_and_its_penalty_reaches_the_neighbours(make):
+    """The paper's semantics: a crash that ends the episode terminates all agents (no bootstrap), and the crashed
+    cars' -w_c enters their neighbours' regional reward in the step they crash."""
+    env = make("light", "none")
+    # main road: A (30 m/s) runs into B (10 m/s) 10 m ahead; C follows A far enough behind not to crash
+    env.reset(
+        seed=0,
+        options={"spawns": [Spawn(False, 40.0, 25.0), Spawn(False, 100.0, 30.0), Spawn(False, 115.0, 10.0)]},
+    )
+    c, a, b = env.agents
+    for _ in range(10):
+        actions = {c: IDLE, a: FASTER, b: SLOWER}
+        _, rewards, terminations, truncations, infos = env.step(
+            {k: v for k, v in actions.items() if k in env.agents}
+        )
+        if any(info["crash"] for info in infos.values()):
+            break
+    assert infos[a]["crash"] and infos[b]["crash"] and infos[c]["crash"] is None
+    assert all(terminations.values()) and not any(truncations.values()) and env.agents == []
+    assert infos[a]["local_reward"] < -190  # -w_c = -200 plus its other terms
+    # C's regional reward: the mean over C and its leader A (the crashed car, at its last position)
+    assert rewards[c] == pytest.approx((infos[c]["local_reward"] + infos[a]["local_reward"]) / 2)
+    assert rewards[c] < -90

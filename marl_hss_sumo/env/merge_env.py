@@ -11,6 +11,7 @@ import functools
 import math
 from collections import Counter
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -165,14 +166,7 @@ class MergeEnv(ParallelEnv):
             if crashed_now and cfg.simulation.end_on_crash:
                 break
         self._policy_steps += 1
-        final = sim.kinematics()  # cached: the next step's first read costs nothing
-        if len(final):
-            fidx = self._index(final.names)
-            if self._fast:
-                self._fast_remember_neighbours(fidx, final)
-            else:
-                self._remember(fidx, final)
-                self._remember_neighbours(fidx, final, self._topology_of(fidx, final, followers=True))
+        self._after_step(sim.kinematics(), [slot_of[name] for name in crashed_now])
         for name in crashed_now + left_now:
             self._alive[slot_of[name]] = False
         crashed_mask = np.zeros(n_possible, dtype=bool)
@@ -186,9 +180,8 @@ class MergeEnv(ParallelEnv):
             local = sum(terms.values())
             regional = reward_mod.regional_average(local, self._regional_neighbours(slots))
         observations = self._observations(slots, centre, kin)
-        episode_over = self._policy_steps >= cfg.simulation.episode_policy_steps or (
-            bool(crashed_now) and cfg.simulation.end_on_crash
-        )
+        crash_ends_it = bool(crashed_now) and cfg.simulation.end_on_crash
+        episode_over = self._policy_steps >= cfg.simulation.episode_policy_steps or crash_ends_it
         self._accumulate(slots, step_stats, step_min_th, crashed_now)
 
         obs, rewards, terminations, truncations, infos = {}, {}, {}, {}, {}
@@ -201,7 +194,8 @@ class MergeEnv(ParallelEnv):
         for i, (agent, slot) in enumerate(zip(acting, slots.tolist(), strict=True)):
             obs[agent] = observations[i]
             rewards[agent] = regional_l[i]
-            terminations[agent] = terminated = agent in done
+            # a crash that ends the episode ends it for everyone: terminated, no bootstrap (the paper's env)
+            terminations[agent] = terminated = agent in done or crash_ends_it
             truncations[agent] = episode_over and not terminated
             info = {
                 "speed": speed[slot],
@@ -427,19 +421,40 @@ class MergeEnv(ParallelEnv):
                 self.sim.move_lateral(names[i], float(lateral[i]))
         return v_cmd
 
-    def _fast_remember_neighbours(self, idx: np.ndarray, snap) -> None:
-        """:meth:`_remember`, then :meth:`_topology_of` and :meth:`_remember_neighbours`, compiled."""
-        from marl_hss_sumo.env.fast import neighbours_kernel, remember_kernel
+    def _after_step(self, final, crashed: list[int]) -> None:
+        """After the substeps: remember the cars still on the road (``final``), then find everyone's neighbours for
+        the regional reward among them *and* the cars that crashed in this step, at their last positions, so that a
+        crash penalty reaches the neighbours' regional reward (the paper's semantics)."""
+        idx = self._index(final.names) if len(final) else np.zeros(0, dtype=int)
+        if len(final):
+            if self._fast:
+                from marl_hss_sumo.env.fast import remember_kernel
 
-        params = self._fast_params
-        remember_kernel(
-            params, idx, snap.columns, snap.lane, snap.length, self._motion, self._lane, self._length,
-            self._merged, self._goal_y, self._target_y,
-        )  # fmt: skip
-        neighbours_kernel(
-            params, idx, snap.x, snap.y, snap.length, self._goal_y, self._target_y, self._origin_y,
-            self._headway_gap, self._neighbours,
-        )  # fmt: skip
+                remember_kernel(
+                    self._fast_params, idx, final.columns, final.lane, final.length, self._motion, self._lane,
+                    self._length, self._merged, self._goal_y, self._target_y,
+                )  # fmt: skip
+            else:
+                self._remember(idx, final)
+        where = final
+        if crashed:
+            gone = np.array(crashed, dtype=int)
+            idx = np.concatenate([idx, gone])
+            where = SimpleNamespace(
+                x=np.concatenate([final.x, self._x[gone]]), y=np.concatenate([final.y, self._y[gone]]),
+                length=np.concatenate([final.length, self._length[gone]]),
+            )  # fmt: skip
+        if not len(idx):
+            return
+        if self._fast:
+            from marl_hss_sumo.env.fast import neighbours_kernel
+
+            neighbours_kernel(
+                self._fast_params, idx, where.x, where.y, where.length, self._goal_y, self._target_y,
+                self._origin_y, self._headway_gap, self._neighbours,
+            )  # fmt: skip
+        else:
+            self._remember_neighbours(idx, where, self._topology_of(idx, where, followers=True))
 
     def _fast_rewards(self, slots: np.ndarray, crashed: np.ndarray, centre_all: np.ndarray):
         """:meth:`_local_terms`, their sum and the regional average, compiled around numpy's exp and log."""
