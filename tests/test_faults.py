@@ -31,15 +31,20 @@ def _train(run: Path, episodes: int) -> list[str]:
             "--out", str(run.parent), "--name", run.name]  # fmt: skip
 
 
-def _sigterm_after(run: Path, episodes: int, after: int) -> subprocess.CompletedProcess:
+def _train_then(run: Path, episodes: int, after: int, fault) -> subprocess.CompletedProcess:
+    """Start a training run, wait until ``after`` episodes are logged, do ``fault(process)``, let it end."""
     proc = subprocess.Popen(_train(run, episodes), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 240
     while len(_rows(run / "metrics" / "episodes.csv")) < after and time.monotonic() < deadline:
         assert proc.poll() is None, proc.communicate()
         time.sleep(0.2)
-    proc.send_signal(signal.SIGTERM)
+    fault(proc)
     out, err = proc.communicate(timeout=120)
     return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
+
+
+def _sigterm_after(run: Path, episodes: int, after: int) -> subprocess.CompletedProcess:
+    return _train_then(run, episodes, after, lambda proc: proc.send_signal(signal.SIGTERM))
 
 
 def test_sigterm_keeps_the_checkpoint_records_the_status_and_exits_143(tmp_path):
@@ -52,23 +57,31 @@ def test_sigterm_keeps_the_checkpoint_records_the_status_and_exits_143(tmp_path)
     assert (run / "checkpoints" / "last.pt").is_file()
 
 
-@pytest.mark.slow
-def test_a_run_stopped_by_sigterm_resumes_to_the_uninterrupted_result(tmp_path):
+def _resumes_to_the_uninterrupted_result(tmp_path: Path, stop) -> None:
+    """Train 120 episodes straight, and again stopped by ``stop(run)`` then resumed: the same evaluations."""
     straight, stopped = tmp_path / "straight", tmp_path / "stopped"
     subprocess.run(_train(straight, 120), check=True, capture_output=True, timeout=600)
-    assert _sigterm_after(stopped, 120, after=50).returncode == 143
+    stop(stopped)
     resumed = subprocess.run(
         [*TRAIN[:4], "--resume", str(stopped)], capture_output=True, text=True, timeout=600
     )
     assert resumed.returncode == 0, resumed.stderr
     assert json.loads((stopped / "manifest.json").read_text())["status"]["status"] == "completed"
-    assert _rows(stopped / "metrics" / "evaluations.csv") and [
-        {k: v for k, v in row.items() if k != "time_s"}
-        for row in _rows(stopped / "metrics" / "evaluations.csv")
-    ] == [
-        {k: v for k, v in row.items() if k != "time_s"}
-        for row in _rows(straight / "metrics" / "evaluations.csv")
-    ]
+
+    def evaluations(run: Path) -> list[dict]:
+        return [
+            {k: v for k, v in r.items() if k != "time_s"} for r in _rows(run / "metrics" / "evaluations.csv")
+        ]
+
+    assert evaluations(stopped) and evaluations(stopped) == evaluations(straight)
+
+
+@pytest.mark.slow
+def test_a_run_stopped_by_sigterm_resumes_to_the_uninterrupted_result(tmp_path):
+    def stop(run: Path) -> None:
+        assert _sigterm_after(run, 120, after=50).returncode == 143
+
+    _resumes_to_the_uninterrupted_result(tmp_path, stop)
 
 
 def test_a_concurrent_resume_on_a_running_train_is_refused(tmp_path):
@@ -94,16 +107,12 @@ def _children(pid: int) -> list[int]:
 
 
 def _sigkill_a_worker_after(run: Path, episodes: int, after: int) -> subprocess.CompletedProcess:
-    proc = subprocess.Popen(_train(run, episodes), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 240
-    while len(_rows(run / "metrics" / "episodes.csv")) < after and time.monotonic() < deadline:
-        assert proc.poll() is None, proc.communicate()
-        time.sleep(0.2)
-    workers = [c for c in _children(proc.pid) if "spawn_main" in Path(f"/proc/{c}/cmdline").read_text()]
-    assert len(workers) == 2, workers
-    os.kill(workers[-1], signal.SIGKILL)
-    out, err = proc.communicate(timeout=120)
-    return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
+    def kill_worker(proc: subprocess.Popen) -> None:
+        workers = [c for c in _children(proc.pid) if "spawn_main" in Path(f"/proc/{c}/cmdline").read_text()]
+        assert len(workers) == 2, workers
+        os.kill(workers[-1], signal.SIGKILL)
+
+    return _train_then(run, episodes, after, kill_worker)
 
 
 def test_a_killed_worker_is_one_line_naming_it_and_how_to_resume(tmp_path):
@@ -115,16 +124,7 @@ def test_a_killed_worker_is_one_line_naming_it_and_how_to_resume(tmp_path):
 
 @pytest.mark.slow
 def test_after_a_killed_worker_resume_gives_the_uninterrupted_result(tmp_path):
-    straight, broken = tmp_path / "straight", tmp_path / "broken"
-    subprocess.run(_train(straight, 120), check=True, capture_output=True, timeout=600)
-    assert _sigkill_a_worker_after(broken, 120, after=50).returncode == 2
-    resumed = subprocess.run(
-        [*TRAIN[:4], "--resume", str(broken)], capture_output=True, text=True, timeout=600
-    )
-    assert resumed.returncode == 0, resumed.stderr
-    drop = ("time_s",)
-    assert [
-        {k: v for k, v in r.items() if k not in drop} for r in _rows(broken / "metrics" / "evaluations.csv")
-    ] == [
-        {k: v for k, v in r.items() if k not in drop} for r in _rows(straight / "metrics" / "evaluations.csv")
-    ]
+    def stop(run: Path) -> None:
+        assert _sigkill_a_worker_after(run, 120, after=50).returncode == 2
+
+    _resumes_to_the_uninterrupted_result(tmp_path, stop)
