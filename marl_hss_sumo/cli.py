@@ -399,12 +399,10 @@ def _env_factory(scenario_dict: dict, shield: str):
 
 
 def _short(err: Exception) -> str:
-    """A worker's error carries its whole traceback: show its last line, which names the problem."""
-    text = str(err).strip()
-    if isinstance(err, WorkerError):
-        last = [line for line in text.splitlines() if line.strip()][-1]
-        return f"a rollout worker failed: {last}"
-    return text
+    """One line for the command line; a worker error: the worker and its exception's type and message."""
+    if isinstance(err, WorkerError):  # the worker's exception type and message, not its traceback's last line
+        return err.summary.strip().splitlines()[0]
+    return str(err).strip()
 
 
 _SLUG = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")  # a run directory's name: one folder, never a path
@@ -552,9 +550,18 @@ def _read_run(run: Path) -> dict:
         raise fail(f"{run} is not a run directory (no config.json); give the folder `train` created")
     try:
         run_config = json.loads(path.read_text()).get("run", {})
-        return {"scenario": run_config["scenario"], "shield": run_config["shield"], **run_config}
+        run = {"scenario": run_config["scenario"], "shield": run_config["shield"], **run_config}
     except (json.JSONDecodeError, KeyError, AttributeError, UnicodeDecodeError) as err:
         raise fail(f"{path} is not a marl-hss-sumo run config ({type(err).__name__}: {err})") from None
+    from pydantic import ValidationError
+
+    from marl_hss_sumo.scenario import Scenario, _format_errors
+
+    try:  # here, before any worker builds an env from it
+        Scenario.model_validate(run["scenario"])
+    except ValidationError as err:
+        raise fail(_format_errors(err, f"{path} (run.scenario)")) from None
+    return run
 
 
 def _atomic_write(path: Path, text: str) -> None:
@@ -698,6 +705,12 @@ def run() -> None:
             _one_line(f"{where}{reason} ({type(err).__name__}); fix that and run the command again")
         ) from None
     except Exception as err:
+        from pydantic import ValidationError
+
+        if isinstance(err, ValidationError):  # a config the commands did not validate themselves
+            from marl_hss_sumo.scenario import _format_errors
+
+            raise SystemExit(_one_line(_format_errors(err, err.title))) from None
         if type(err).__name__ in ("TraCIException", "FatalTraCIError"):  # libsumo's and traci's own types
             message = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
             raise SystemExit(

@@ -146,3 +146,35 @@ def test_workers_are_capped_at_the_usable_cpus(capsys):
     assert cli._workers(None) == usable and cli._workers(1) == 1
     assert cli._workers(usable + 5) == usable
     assert f"capped at {usable}" in capsys.readouterr().err
+
+
+def test_resuming_a_run_whose_config_was_edited_invalid_names_the_key(tmp_path, moderate):
+    import copy
+
+    scenario = copy.deepcopy(moderate.to_dict())
+    scenario["shield"]["tau"] = -1.0
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "config.json").write_text(json.dumps({"run": {"scenario": scenario, "shield": "hss"}}))
+    proc = run("train", "--resume", str(run_dir), "--workers", "2", check=False)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert (
+        "run.scenario" in proc.stderr
+        and "shield.tau" in proc.stderr
+        and "For further information" not in proc.stderr
+    )
+
+
+def test_a_validation_error_reaching_the_top_is_one_line(monkeypatch, capsys):
+    from marl_hss_sumo import cli
+    from marl_hss_sumo.scenario import Scenario
+
+    def boom():
+        Scenario.model_validate({"name": "x", "traffic": {"cav_count_draws": "many"}})
+
+    monkeypatch.setattr(cli, "app", boom)
+    with pytest.raises(SystemExit) as exit_info:
+        cli.run()
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert "traffic.cav_count_draws" in err and "For further information" not in err

@@ -209,8 +209,9 @@ def test_worker_error_is_reraised_with_its_traceback():
         params = MAPPO(pool.spec, MAPPOConfig()).actor_params()
         ok = pool.run(params, [EpisodeTask(s, (0, s)) for s in (0, 1)])
         assert len(ok) == 2
-        with pytest.raises(WorkerError, match=r"(?s)failed:.*Traceback.*boom at seed 3"):
+        with pytest.raises(WorkerError, match=r"(?s)failed:.*Traceback.*boom at seed 3") as err:
             pool.run(params, [EpisodeTask(s, (0, s)) for s in (1, 2, 3, 4)])
+        assert err.value.summary.endswith("failed: RuntimeError: boom at seed 3")  # type and message
 
 
 def test_a_hung_worker_is_an_error_naming_it_not_a_hang():

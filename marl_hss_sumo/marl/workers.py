@@ -10,7 +10,7 @@ Protocol, one ``Pipe`` per worker:
                       ("close",)
     worker -> parent  ("ready", EnvSpec)            once, after building the env
                       ("result", task_id, trajectory | None, metrics)
-                      ("error", traceback_text)
+                      ("error", traceback_text, "ExceptionType: message")
 
 Results do not depend on the number of workers: every task carries its own env seed and sampling seed, every task
 of a call to ``run`` uses the same weights, and results come back in task order. Tasks are handed out dynamically
@@ -41,7 +41,12 @@ EpisodeResult = tuple[Trajectory | None, dict[str, float]]
 
 
 class WorkerError(RuntimeError):
-    """A rollout worker failed, died or hung; the message names the worker (and carries its traceback)."""
+    """A rollout worker failed, died or hung; the message names the worker (and carries its traceback).
+    ``summary``: one line, the worker and the exception's type and message (what a person needs first)."""
+
+    def __init__(self, message: str, summary: str | None = None) -> None:
+        super().__init__(message)
+        self.summary = summary or message
 
 
 TASK_TIMEOUT_S = 300.0  # no result from any busy worker for this long: hung (an episode takes well under 1 s)
@@ -96,9 +101,10 @@ def _worker_main(conn: Connection, env_factory: EnvFactory) -> None:
                 conn.send(("result", task_id, traj, metrics))
     except (EOFError, BrokenPipeError):
         pass  # the parent went away; nothing to report to
-    except BaseException:
+    except BaseException as err:
+        message = f"{type(err).__name__}: {str(err).strip()}"
         with contextlib.suppress(OSError, BrokenPipeError):
-            conn.send(("error", traceback.format_exc()))
+            conn.send(("error", traceback.format_exc(), message))
     finally:
         if env is not None:
             with contextlib.suppress(Exception):
@@ -188,7 +194,9 @@ class RolloutWorkers:
             code = self._procs[k].exitcode
             raise WorkerError(f"rollout worker {k} died (exit code {code})") from None
         if msg[0] == "error":
-            raise WorkerError(f"rollout worker {k} failed:\n{msg[1]}")
+            raise WorkerError(
+                f"rollout worker {k} failed:\n{msg[1]}", summary=f"rollout worker {k} failed: {msg[2]}"
+            )
         return msg
 
     def _send(self, k: int, message: tuple) -> None:
