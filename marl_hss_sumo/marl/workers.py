@@ -190,7 +190,8 @@ class RolloutWorkers:
             raise WorkerError(f"rollout worker {k} did not answer within {timeout:.0f} s")
         try:
             msg = conn.recv()
-        except EOFError:
+        except (EOFError, ConnectionResetError, BrokenPipeError):  # which one depends on timing and platform
+            self._procs[k].join(1.0)
             code = self._procs[k].exitcode
             raise WorkerError(f"rollout worker {k} died (exit code {code})") from None
         if msg[0] == "error":
