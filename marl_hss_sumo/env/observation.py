@@ -2,7 +2,9 @@
 
 Rows are [ego, nearest 1..k within the perception range, sorted by |Δx|]; features are
 [present, x, y, vx, vy, heading]. The ego row is absolute, the others are relative to the ego (x, y, vx, vy);
-heading is relative to the road for every row. Not clipped, as the reference (the ego's x/150 grows to ≈ 6).
+heading is every row's own world yaw (the road's direction on its straight sections). Positions are in the road's
+frame (x: the front bumper's world x less half a length along the heading; y: road-frame lateral). Not clipped, as
+the reference (the ego's x/150 grows to ≈ 6). ``tests/test_meaning.py`` pins a hand-placed scene.
 """
 
 from __future__ import annotations
@@ -51,7 +53,7 @@ def build_observations(
         seen = visible[rows[:, None], order]  # (n, min(k, n))
         neighbours = kin[order]  # (n, m, 5)
         relative = neighbours - kin[:, None, :]
-        relative[..., 4] = neighbours[..., 4]  # heading stays road-relative, not ego-relative
+        relative[..., 4] = neighbours[..., 4]  # heading stays each car's own, not ego-relative
         m = order.shape[1]
         obs[:, 1 : m + 1, 0] = seen
         obs[:, 1 : m + 1, 1:] = np.where(seen[..., None], relative, 0.0)
