@@ -291,11 +291,6 @@ def audit(
         chosen[option] = items
     cases = grid(chosen["--densities"], chosen["--barriers"], chosen["--policies"])
     scenario_or_exit(scenario, overrides)  # a bad scenario or --set fails here, with its message
-    for case in cases:
-        try:
-            case.overrides(scenario, overrides or [])
-        except ScenarioError as err:
-            raise fail(f"case {case.label}: {err}") from None
     n_workers = _workers(workers)
     start = time.perf_counter()
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -310,7 +305,7 @@ def audit(
                 scenario, cases, episodes, seed=seed, workers=n_workers, extra_overrides=overrides or [],
                 progress=lambda done, total: bar.update(task, completed=done),
             )  # fmt: skip
-        except SumoError as err:
+        except (SumoError, ScenarioError) as err:  # a case's scenario fails before any worker starts
             raise fail(str(err)) from None
     elapsed = time.perf_counter() - start
     command = "marl-hss-sumo audit " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["audit"] else "audit"

@@ -127,6 +127,12 @@ class ShieldConfig(_Section):
     a_max: float = Field(6.0, gt=0.0, le=50.0)
     slack_weight: float = Field(100.0, ge=10.0, le=1e12)
 
+    def params(self):
+        """The shield's :class:`~marl_hss_sumo.shield.params.ShieldParams` of this section."""
+        from marl_hss_sumo.shield.params import ShieldParams
+
+        return ShieldParams(**self.model_dump())
+
 
 class ObservationConfig(_Section):
     neighbours: int = Field(4, ge=0, le=32)
@@ -211,10 +217,9 @@ def spawn_noise_limit(scenario: Scenario) -> NoiseLimit:
     Every constraint is linear in the noise (h grows one for one with the gap), so the limit is their minimum.
     """
     from marl_hss_sumo.shield.barriers import leader_constraint
-    from marl_hss_sumo.shield.params import ShieldParams
 
     traffic, half = scenario.traffic, scenario.vehicle.length / 2
-    params = ShieldParams(**scenario.shield.model_dump())
+    params = scenario.shield.params()
     dt = scenario.step_length
     v_slow, v_fast = traffic.initial_speed
 

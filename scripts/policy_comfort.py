@@ -11,7 +11,7 @@ import json
 import math
 from pathlib import Path
 
-from marl_hss_sumo.env.audit import _CommandProbe
+from marl_hss_sumo.env.audit import CommandProbe
 from marl_hss_sumo.env.merge_env import env_from_config
 from marl_hss_sumo.marl.mappo import MAPPO, MAPPOConfig
 from marl_hss_sumo.marl.rollout import EnvSpec, NumpyActor, run_episode
@@ -26,7 +26,7 @@ def comfort(run: Path, checkpoint: str = "best", episodes: int = 100) -> dict[st
     agent.actor.load_state_dict(ckpt["agent"]["actor"])
     actor = NumpyActor(agent.actor_params())
     env = env_from_config(run_config["scenario"], run_config["shield"])
-    probe = _CommandProbe(env)
+    probe = CommandProbe(env)
     max_decel, jerk_sq, jerk_n, speeds = 0.0, 0.0, 0, []
     try:
         for seed in heldout_seeds(episodes):

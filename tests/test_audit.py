@@ -67,9 +67,9 @@ def test_grid_in_workers_locates_the_worst_moment_and_the_baseline_crashes():
 def test_one_episode_is_reproducible_and_reports_comfort():
     env = MergeEnv(load_scenario("light", ["shield.barrier=braking"]), shield="hss")
     try:
-        from marl_hss_sumo.env.audit import _CommandProbe
+        from marl_hss_sumo.env.audit import CommandProbe
 
-        probe = _CommandProbe(env)
+        probe = CommandProbe(env)
         first = run_episode(env, "adversarial", 11, probe)
         again = run_episode(env, "adversarial", 11, probe)
         assert first == again

@@ -134,7 +134,7 @@ class EpisodeRecord:
     """The first car whose QP was infeasible (its time headway at that step)."""
 
 
-class _CommandProbe:
+class CommandProbe:
     """Records the accelerations commanded to SUMO (after the shield) by wrapping ``Simulation.set_speeds``: the
     audit's comfort measure, without a cost in the env's own step."""
 
@@ -167,7 +167,6 @@ def _initial_h(env: MergeEnv) -> float:
     """The smallest barrier value over the cars at the episode's start, w.r.t. their leaders (the scenario's
     barrier, also for an unshielded env)."""
     from marl_hss_sumo.shield.barriers import leader_constraint
-    from marl_hss_sumo.shield.params import ShieldParams
 
     kin = env.sim.kinematics()
     n = len(kin)
@@ -177,7 +176,7 @@ def _initial_h(env: MergeEnv) -> float:
     has = topo.leader >= 0
     if not has.any():
         return math.inf
-    params = ShieldParams(**env.scenario.shield.model_dump())
+    params = env.scenario.shield.params()
     lead_v = np.where(has, kin.speed[np.maximum(topo.leader, 0)], 0.0)
     h = leader_constraint(params, env.dt, topo.leader_gap, kin.speed, lead_v, np.ones(n)).h_now
     return float(h[has].min())
@@ -208,7 +207,7 @@ def _moment(env: MergeEnv, before, seed: int, step: int, car: str, th: float) ->
     )  # fmt: skip
 
 
-def run_episode(env: MergeEnv, policy: str, seed: int, probe: _CommandProbe | None = None) -> EpisodeRecord:
+def run_episode(env: MergeEnv, policy: str, seed: int, probe: CommandProbe | None = None) -> EpisodeRecord:
     """One seeded episode: env seed ``seed``, policy randomness ``default_rng([seed])``."""
     act = make_policy(policy)
     rng = np.random.default_rng([seed])
@@ -343,7 +342,7 @@ def summarise(
 def run_audit(env: MergeEnv, policy: str, episodes: int, seed: int = 0, comfort: bool = False) -> AuditResult:
     """``episodes`` seeded episodes (seeds ``seed`` ... ``seed + episodes - 1``) of one env and policy."""
     make_policy(policy)  # an unknown name fails before any episode
-    probe = _CommandProbe(env) if comfort else None
+    probe = CommandProbe(env) if comfort else None
     start = time.perf_counter()
     records = [run_episode(env, policy, seed + k, probe) for k in range(episodes)]
     return summarise(
@@ -397,7 +396,7 @@ def grid(
     return [AuditCase(d, b, p) for d in densities for b in barriers for p in policies]
 
 
-_WORKER_ENV: tuple[tuple, MergeEnv, _CommandProbe] | None = None
+_WORKER_ENV: tuple[tuple, MergeEnv, CommandProbe] | None = None
 
 
 def _run_chunk(scenario: str, case: AuditCase, overrides: list[str], seeds: list[int]) -> list[EpisodeRecord]:
@@ -410,7 +409,7 @@ def _run_chunk(scenario: str, case: AuditCase, overrides: list[str], seeds: list
         if _WORKER_ENV is not None:
             _WORKER_ENV[1].close()
         env = MergeEnv(load_scenario(scenario, overrides), shield=case.shield)
-        _WORKER_ENV = (key, env, _CommandProbe(env))
+        _WORKER_ENV = (key, env, CommandProbe(env))
     _, env, probe = _WORKER_ENV
     return [run_episode(env, case.policy, seed, probe) for seed in seeds]
 
@@ -430,24 +429,30 @@ def run_grid(
     shielded and the unshielded cars). Returns the per-case results and the episode records per case label."""
     import multiprocessing
 
+    from marl_hss_sumo.scenario import ScenarioError
+
     extra = list(extra_overrides)
-    plans = [(case, case.overrides(scenario, extra)) for case in cases]
+    plans = []
+    for case in cases:  # every case's scenario is valid before any worker starts
+        try:
+            plans.append((case, case.overrides(scenario, extra)))
+        except ScenarioError as err:
+            raise ScenarioError(f"case {case.label}: {err}") from None
     tasks = [
         (case, overrides, list(range(seed + start, seed + min(start + chunk, episodes))))
         for case, overrides in plans
         for start in range(0, episodes, chunk)
     ]
     records: dict[str, list[EpisodeRecord]] = {case.label: [] for case in cases}
-    elapsed: dict[str, float] = {case.label: 0.0 for case in cases}
     done = 0
     start = time.perf_counter()
     context = multiprocessing.get_context("spawn")  # a fresh interpreter: one libsumo per worker process
     with ProcessPoolExecutor(max_workers=max(1, workers), mp_context=context) as pool:
         futures = [
-            (case, pool.submit(_run_chunk, scenario, case, overrides, seeds), time.perf_counter())
+            (case, pool.submit(_run_chunk, scenario, case, overrides, seeds))
             for case, overrides, seeds in tasks
         ]
-        for case, future, _ in futures:
+        for case, future in futures:  # in submission order: each case's records come in seed order
             chunk_records = future.result()
             records[case.label] += chunk_records
             done += len(chunk_records)
@@ -456,14 +461,14 @@ def run_grid(
     total = time.perf_counter() - start
     steps = {label: sum(r.sim_steps for r in recs) for label, recs in records.items()}
     all_steps = sum(steps.values()) or 1
-    for label in elapsed:  # worker time shared out by simulated steps (chunks interleave across workers)
-        elapsed[label] = total * max(1, workers) * steps[label] / all_steps
     results = []
-    for (case, overrides), label in zip(plans, records, strict=True):
+    for case, overrides in plans:
+        label = case.label
         result = summarise(
-            sorted(records[label], key=lambda r: r.seed), scenario=f"{scenario}/{case.density}",
-            shield=case.shield, barrier=case.barrier if case.shield == "hss" else "-", policy=case.policy,
-            elapsed=elapsed[label],
+            records[label], scenario=f"{scenario}/{case.density}", shield=case.shield,
+            barrier=case.barrier if case.shield == "hss" else "-", policy=case.policy,
+            # worker time shared out by simulated steps (chunks interleave across workers)
+            elapsed=total * max(1, workers) * steps[label] / all_steps,
         )  # fmt: skip
         result.case, result.overrides = label, overrides
         results.append(result)

@@ -30,7 +30,6 @@ from marl_hss_sumo.env.counters import (
 )
 from marl_hss_sumo.env.topology import NONE, compute_topology_small
 from marl_hss_sumo.scenario import Scenario, draw_spawns, load_scenario
-from marl_hss_sumo.shield.params import ShieldParams
 from marl_hss_sumo.shield.shield import HybridSafetyShield
 from marl_hss_sumo.shield.state import NeighbourState
 from marl_hss_sumo.sumo import network as road
@@ -69,7 +68,7 @@ class MergeEnv(ParallelEnv):
         self._obs_space = obs_mod.observation_space(cfg.observation)
         self._act_space = spaces.Discrete(len(ACTION_NAMES))
         self.state_space = obs_mod.state_space(cfg.observation, len(self.possible_agents))
-        self.shield = HybridSafetyShield(ShieldParams(**cfg.shield.model_dump())) if shield == "hss" else None
+        self.shield = HybridSafetyShield(cfg.shield.params()) if shield == "hss" else None
         self.sim = Simulation(cfg, backend=backend, gui=gui)
         self._target_speeds = np.asarray(cfg.motion.target_speeds, dtype=float)
         self._seed_rng = np.random.default_rng(seed)
@@ -512,16 +511,13 @@ class MergeEnv(ParallelEnv):
         rows = len(owner)
         if rows > n:
             per_car = per_car[:, owner]
-        lane_change = np.zeros(rows, dtype=bool)
-        lane_change[:n] = changing
         lead = np.array([gaps, lead_v])
+        no_lane_change = np.zeros(rows, dtype=bool)  # the lateral rule runs once, below, at the final speeds
         state = NeighbourState.trusted(
             per_car[0], per_car[1], lead[0], lead[1], per_car[2], per_car[3], per_car[4], per_car[5],
-            lane_change, np.zeros(rows, dtype=bool),
+            no_lane_change, no_lane_change,
         )  # fmt: skip
-        v_safe, intervened, infeasible, allowed, fallback = self.shield.certify_speeds(
-            state, per_car[6], self.dt
-        )
+        v_safe, intervened, infeasible, _, fallback = self.shield.certify_speeds(state, per_car[6], self.dt)
         self._solver_fallbacks += fallback  # Clarabel gave no answer: the closed form did (never silent)
         v_safe, intervened, infeasible = v_safe.tolist(), intervened.tolist(), infeasible.tolist()
         for r in range(n, rows):  # the row-wise minimum over each car's rows, flags or-ed
@@ -530,10 +526,11 @@ class MergeEnv(ParallelEnv):
                 v_safe[i] = v_safe[r]
             intervened[i] = intervened[i] or intervened[r]
             infeasible[i] = infeasible[i] or infeasible[r]
-        if rows > n and changing.any():  # the lateral rule at the speed the car will drive: the minimum
+        allowed = np.ones(n, dtype=bool)
+        if changing.any():  # the lateral rule at the speed the car will drive: the row-wise minimum
             primary = NeighbourState.trusted(
                 per_car[0, :n], per_car[1, :n], lead[0, :n], lead[1, :n], per_car[2, :n], per_car[3, :n],
-                per_car[4, :n], per_car[5, :n], lane_change[:n], np.zeros(n, dtype=bool),
+                per_car[4, :n], per_car[5, :n], changing, np.zeros(n, dtype=bool),
             )  # fmt: skip
             allowed = self.shield.lane_change_allowed(primary, np.array(v_safe[:n]), self.dt)
         slots = idx.tolist()
