@@ -164,6 +164,7 @@ def test_unsafe_lane_change_is_aborted_midway_and_the_car_returns(make):
     assert trace[aborted_at + 1]["infos"]["cav_1"]["intervened"] > 0
     peak = max(step["cav_0"][0] for step in trace)
     assert peak > -6.0 + 0.5  # it really had moved towards the main lane
+    assert peak > trace[aborted_at]["cav_0"][0] + 0.1  # lateral momentum: further in after the abort
     assert peak < -4.0  # and never crossed the lane border
     y, lane = trace[-1]["cav_0"]
     assert aborted_at >= 1 and lane == ACCEL and y == pytest.approx(-6.0, abs=0.05)
