@@ -182,7 +182,7 @@ def stress(
 ) -> None:
     """Safety audit of one case: seeded episodes with a built-in policy; collisions, headways, interventions,
     comfort, and the worst moment (seed, step, car, place, leader)."""
-    from marl_hss_sumo.env.audit import POLICIES, run_audit
+    from marl_hss_sumo.audit import POLICIES, run_audit
     from marl_hss_sumo.env.merge_env import MergeEnv
 
     if policy not in POLICIES:
@@ -276,7 +276,7 @@ def audit(
     """Safety audit over a grid: density × barrier × policy, with initial speeds of 20-30 m/s and the largest spawn
     noise the scenario allows. Per case: collisions by kind, min time headway (episodes that start with h >= 0;
     the others are counted apart), infeasible QPs, comfort, and the worst moment."""
-    from marl_hss_sumo.env.audit import BARRIERS, DENSITIES, POLICIES, grid, run_grid
+    from marl_hss_sumo.audit import BARRIERS, DENSITIES, POLICIES, grid, run_grid
 
     chosen = {}
     for option, text, allowed in (

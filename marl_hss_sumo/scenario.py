@@ -18,9 +18,12 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from marl_hss_sumo.paths import data_dir
+from marl_hss_sumo.shield.params import ShieldParams
+from marl_hss_sumo.sumo.network import MERGE_END_X, ROAD_END_X
 
 # Road extents for validating spawn points (networks/onramp.*.xml; x is the main road's coordinate).
-ROAD_LENGTH, RAMP_END = 1420.0, 420.0  # the road's end; the acceleration lane's dead end
+ShieldMode = Literal["hss", "none"]
+"""``hss``: the Hybrid Safety Shield certifies every command; ``none``: the unsafe-MARL baseline."""
 
 
 class ScenarioError(ValueError):
@@ -52,11 +55,11 @@ class TrafficConfig(_Section):
             raise ValueError(
                 "cav_count_draws allow an episode without CAVs; the smallest count must be at least 1"
             )
-        if not all(0.0 <= x < ROAD_LENGTH for x in self.main_spawn_x):
-            raise ValueError(f"main_spawn_x: every point must be in [0, {ROAD_LENGTH:g}) m (the main road)")
-        if not all(0.0 <= x < RAMP_END for x in self.ramp_spawn_x):
+        if not all(0.0 <= x < ROAD_END_X for x in self.main_spawn_x):
+            raise ValueError(f"main_spawn_x: every point must be in [0, {ROAD_END_X:g}) m (the main road)")
+        if not all(0.0 <= x < MERGE_END_X for x in self.ramp_spawn_x):
             raise ValueError(
-                f"ramp_spawn_x: every point must be in [0, {RAMP_END:g}) m (ramp and acceleration lane)"
+                f"ramp_spawn_x: every point must be in [0, {MERGE_END_X:g}) m (ramp and acceleration lane)"
             )
         if self.max_cavs > len(self.main_spawn_x) + len(self.ramp_spawn_x):
             raise ValueError(
@@ -117,23 +120,6 @@ class MotionConfig(_Section):
         return self
 
 
-class ShieldConfig(_Section):
-    barrier: Literal["paper", "braking"] = "paper"
-    solver: Literal["closed_form", "cvxpy"] = "closed_form"
-    tau: float = Field(0.5, gt=0.0, le=10.0)
-    eta: float = Field(0.0325, gt=0.0, le=1.0, description="decay rate of the paper barrier")
-    braking_eta: float = Field(1.0, gt=0.0, le=1.0, description="decay rate of the braking barrier")
-    a_min: float = Field(-12.5, lt=0.0, ge=-50.0)
-    a_max: float = Field(6.0, gt=0.0, le=50.0)
-    slack_weight: float = Field(100.0, ge=10.0, le=1e12)
-
-    def params(self):
-        """The shield's :class:`~marl_hss_sumo.shield.params.ShieldParams` of this section."""
-        from marl_hss_sumo.shield.params import ShieldParams
-
-        return ShieldParams(**self.model_dump())
-
-
 class ObservationConfig(_Section):
     neighbours: int = Field(4, ge=0, le=32)
     perception_range: float = Field(180.0, gt=0.0, le=2000.0)
@@ -170,7 +156,7 @@ class Scenario(_Section):
     vehicle: VehicleConfig = VehicleConfig()
     simulation: SimulationConfig = SimulationConfig()
     motion: MotionConfig = MotionConfig()
-    shield: ShieldConfig = ShieldConfig()
+    shield: ShieldParams = ShieldParams()
     observation: ObservationConfig = ObservationConfig()
     reward: RewardConfig = RewardConfig()
 
@@ -219,7 +205,7 @@ def spawn_noise_limit(scenario: Scenario) -> NoiseLimit:
     from marl_hss_sumo.shield.barriers import leader_constraint
 
     traffic, half = scenario.traffic, scenario.vehicle.length / 2
-    params = scenario.shield.params()
+    params = scenario.shield
     dt = scenario.step_length
     v_slow, v_fast = traffic.initial_speed
 
@@ -252,19 +238,19 @@ def spawn_noise_limit(scenario: Scenario) -> NoiseLimit:
     furthest = max(traffic.main_spawn_x)
     limits.append(
         NoiseLimit(
-            ROAD_LENGTH - half - furthest,
+            ROAD_END_X - half - furthest,
             "traffic.main_spawn_x",
-            f"the point {furthest:g} m puts a front bumper past the road's end at x = {ROAD_LENGTH:g} m",
+            f"the point {furthest:g} m puts a front bumper past the road's end at x = {ROAD_END_X:g} m",
         )  # fmt: skip
     )
     last = max(traffic.ramp_spawn_x)
-    wall_gap = RAMP_END - (last + half)
+    wall_gap = MERGE_END_X - (last + half)
     limits.append(
         NoiseLimit(
             h_at_gap(wall_gap, v_fast, 0.0),
             "traffic.ramp_spawn_x",
             f"the point {last:g} m starts a ramp car at {v_fast:g} m/s with h < 0 towards the dead end at "
-            f"x = {RAMP_END:g} m ({params.barrier} barrier)",
+            f"x = {MERGE_END_X:g} m ({params.barrier} barrier)",
         )  # fmt: skip
     )
     return min(limits, key=lambda limit: limit.noise)

@@ -11,9 +11,6 @@ In one process (one libsumo simulation at a time, each closed before the next op
   (c) shield on   ``MergeEnv(shield="hss")``, closed form (the default), random policy
   (d) cvxpy       (c) with ``shield.solver=cvxpy``
 
-(b) and (c) run twice per round, with the numba fast path (``env/fast.py``, when numba is installed) and
-with the Python/numpy path (``MARL_HSS_SUMO_NO_NUMBA=1``, marked "py"), on the same traffic and actions.
-
 Steps/s count SUMO steps and time only ``env.step`` (the reset is reported separately, as is the cost of a whole
 episode: reset + 100 policy steps + the random policy). Reported: the median over the rounds, and the ratio of
 time per SUMO step to (a) measured in the same run; "best": the fastest round of each (on a shared machine the
@@ -25,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import os
 import statistics
 import time
 from collections import defaultdict
@@ -157,24 +153,9 @@ def run_bare(scenario, seeds: list[int], commands: dict[int, list]) -> dict[str,
     return {"step_s": step_s, "sim_steps": sim_steps, "reset_s": 0.0, "episode_s": 0.0}
 
 
-@contextlib.contextmanager
-def numba_path(on: bool):
-    """Envs built inside run the numba fast path (when available) or, ``on=False``, the Python path."""
-    before = os.environ.get("MARL_HSS_SUMO_NO_NUMBA")
-    os.environ["MARL_HSS_SUMO_NO_NUMBA"] = "0" if on else "1"
-    try:
-        yield
-    finally:
-        if before is None:
-            del os.environ["MARL_HSS_SUMO_NO_NUMBA"]
-        else:
-            os.environ["MARL_HSS_SUMO_NO_NUMBA"] = before
-
-
 def run_variant(name: str, seeds: list[int]) -> dict[str, float]:
     overrides = ["shield.solver=cvxpy"] if name == "d" else []
-    with numba_path(not name.endswith("py")):
-        env = MergeEnv(load_scenario("moderate", overrides), shield="none" if name[0] == "b" else "hss")
+    env = MergeEnv(load_scenario("moderate", overrides), shield="none" if name[0] == "b" else "hss")
     run_env_episodes(env, seeds[:1])  # warm-up (cvxpy compiles its problem for each vehicle count)
     result = run_env_episodes(env, seeds)
     env.close()
@@ -222,47 +203,30 @@ class _ApiProxy:
 # (label, parent label or None): exclusive time = inclusive - children's inclusive
 PARTS = [
     ("libsumo simulationStep", "Simulation.step"),
-    ("Simulation.step", None),
-    ("Simulation.snapshot", None),
-    ("Simulation.kinematics", None),
-    ("Simulation.set_speeds", None),
-    ("Simulation.move_lateral", "_lateral"),
-    ("_remember", None),
-    ("_topology_of", None),
-    ("compute_topology", "_topology_of"),
-    ("compute_topology_small", "_topology_of"),
-    ("_motion_and_shield", None),
-    ("_fast_substep", None),
-    ("fast.topology", "_topology_of"),
-    ("HybridSafetyShield.certify", "_motion_and_shield"),
-    ("HybridSafetyShield.certify_speeds", "_motion_and_shield"),
-    ("_lateral", None),
-    ("_remember_neighbours", None),
-    ("_observations", None),
-    ("_local_terms", None),
-    ("_regional_neighbours", None),
+    ("Simulation.step", "_simulate"),
+    ("Simulation.kinematics", None),  # in _simulate and _after_step, counted in both
+    ("Simulation.set_speeds", "_actuate"),
+    ("Simulation.move_lateral", "_actuate"),
+    ("kernels.substep", "_simulate"),
+    ("_actuate", "_simulate"),
+    ("_simulate", None),
+    ("_after_step", None),
+    ("_observe", None),
+    ("_rewards", None),
+    ("_infos", None),
     ("_apply_actions", None),
     ("_accumulate", None),
 ]
 
 
-def breakdown(seeds: list[int], fast: bool) -> None:
-    import marl_hss_sumo.env.merge_env as merge_env_module
+def breakdown(seeds: list[int]) -> None:
+    from marl_hss_sumo.env import kernels
 
     timers = _Timers()
-    with numba_path(fast):
-        env = MergeEnv(load_scenario("moderate"), shield="hss")
-    if env._fast:
-        from marl_hss_sumo.env import fast as fast_module
-
-        timers.wrap(fast_module, "topology", "fast.topology")
-        env._topology_fn = fast_module.topology
+    env = MergeEnv(load_scenario("moderate"), shield="hss")
     env.sim.api = _ApiProxy(env.sim.api, timers)
-    for name in ("compute_topology", "compute_topology_small"):
-        timers.wrap(merge_env_module, name, name)
-    for attr in ("certify", "certify_speeds"):
-        timers.wrap(env.shield, attr, f"HybridSafetyShield.{attr}")
-    for attr in ("step", "snapshot", "kinematics", "set_speeds", "move_lateral"):
+    timers.wrap(kernels, "substep", "kernels.substep")
+    for attr in ("step", "kinematics", "set_speeds", "move_lateral"):
         timers.wrap(env.sim, attr, f"Simulation.{attr}")
     for label, _ in PARTS:
         if label.startswith("_"):
@@ -279,8 +243,7 @@ def breakdown(seeds: list[int], fast: bool) -> None:
             exclusive[parent] -= exclusive[label]
     accounted = sum(exclusive.values())
     total = result["step_s"]
-    path = "numba fast path" if env._fast else "Python path"
-    print(f"\nwhere one SUMO step goes: (c) shield on, closed form, {path}; {steps} SUMO steps, "
+    print(f"\nwhere one SUMO step goes: (c) shield on, closed form; {steps} SUMO steps, "
           f"{total / steps * 1e6:.1f} µs per SUMO step in env.step (instrumented)")  # fmt: skip
     print(f"  {'part':<28}{'µs/SUMO step':>13}{'share':>8}{'calls/SUMO step':>17}")
     rows = [(label, exclusive[label]) for label, _ in PARTS if label in exclusive]
@@ -295,9 +258,7 @@ def breakdown(seeds: list[int], fast: bool) -> None:
 LABELS = {
     "a": "(a) bare SUMO (replayed setSpeed/changeSublane)",
     "b": "(b) env, shield off",
-    "b-py": "(b) env, shield off, py",
     "c": "(c) env, shield on, closed form",
-    "c-py": "(c) env, shield on, closed form, py",
     "d": "(d) env, shield on, cvxpy",
 }
 
@@ -314,7 +275,7 @@ def main() -> None:
 
     scenario = load_scenario("moderate")
     seeds = eight_cav_seeds(scenario.traffic, args.episodes)
-    variants = ["a", "b", "b-py", "c", "c-py"] + ([] if args.no_cvxpy else ["d"])
+    variants = ["a", "b", "c"] + ([] if args.no_cvxpy else ["d"])
     commands = record_commands(scenario, seeds)
     results: dict[str, list[dict[str, float]]] = {v: [] for v in variants}
     for _ in range(args.repeats):
@@ -345,13 +306,10 @@ def main() -> None:
             f"{best[v] / best['a']:8.2f}{steps[v]:9.0f}{episode}"
         )
     resets = statistics.median(r["reset_s"] for r in results["c"]) / args.episodes * 1e3
-    for fast, slow in (("b", "b-py"), ("c", "c-py")):
-        print(f"{fast} vs {slow}: numba fast path {us[slow] / us[fast]:.2f}× the steps/s of the Python path")
     print(f"reset (c): {resets:.2f} ms per episode; ms/episode = reset + env.step + the random policy")
     if not args.no_breakdown:
         with contextlib.suppress(KeyboardInterrupt):
-            breakdown(seeds, fast=True)
-            breakdown(seeds, fast=False)
+            breakdown(seeds)
 
 
 if __name__ == "__main__":

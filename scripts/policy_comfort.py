@@ -11,7 +11,7 @@ import json
 import math
 from pathlib import Path
 
-from marl_hss_sumo.env.audit import CommandProbe
+from marl_hss_sumo.audit import CommandProbe
 from marl_hss_sumo.env.merge_env import env_from_config
 from marl_hss_sumo.marl.mappo import MAPPO, MAPPOConfig
 from marl_hss_sumo.marl.rollout import EnvSpec, NumpyActor, run_episode

@@ -52,7 +52,7 @@ def closed_loop(params: ShieldParams, rollouts: int, steps: int, seed: int) -> d
 
 
 def sumo_case(scenario: str, barrier: str, eta: float, policy: str, episodes: int, seed: int) -> dict:
-    from marl_hss_sumo.env.audit import run_audit
+    from marl_hss_sumo.audit import run_audit
     from marl_hss_sumo.env.merge_env import MergeEnv
     from marl_hss_sumo.scenario import load_scenario
 

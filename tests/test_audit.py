@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from marl_hss_sumo.env.audit import AdversarialPolicy, AuditCase, grid, run_episode, run_grid
+from marl_hss_sumo.audit import AdversarialPolicy, AuditCase, grid, run_episode, run_grid
 from marl_hss_sumo.env.merge_env import LANE_LEFT, SLOWER, MergeEnv
 from marl_hss_sumo.scenario import load_scenario, spawn_noise_limit
 
@@ -67,7 +67,7 @@ def test_grid_in_workers_locates_the_worst_moment_and_the_baseline_crashes():
 def test_one_episode_is_reproducible_and_reports_comfort():
     env = MergeEnv(load_scenario("light", ["shield.barrier=braking"]), shield="hss")
     try:
-        from marl_hss_sumo.env.audit import CommandProbe
+        from marl_hss_sumo.audit import CommandProbe
 
         probe = CommandProbe(env)
         first = run_episode(env, "adversarial", 11, probe)

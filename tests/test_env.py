@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from pettingzoo.test import parallel_api_test, parallel_seed_test
 
-from marl_hss_sumo.env.audit import run_audit
+from marl_hss_sumo.audit import run_audit
 from marl_hss_sumo.env.merge_env import FASTER, IDLE, LANE_LEFT, SLOWER, MergeEnv
 from marl_hss_sumo.scenario import Spawn, load_scenario
 from marl_hss_sumo.sumo.simulation import ACCEL, MAIN
@@ -211,7 +211,7 @@ def test_second_libsumo_simulation_in_one_process_is_a_clear_error(make):
 def test_a_solver_fallback_in_the_env_is_counted_not_silent(make, monkeypatch):
     env = make("light", "hss", ["shield.solver=cvxpy"])
     monkeypatch.setattr(
-        env.shield, "_solve_cvxpy", lambda *args, **kwargs: None
+        "marl_hss_sumo.shield.cvxpy_qp.LongitudinalProgram.solve_compiled", lambda *args, **kwargs: None
     )  # Clarabel "fails" every step
     env.reset(seed=0)
     while env.agents:

@@ -5,19 +5,31 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from marl_hss_sumo.env.reward import local_rewards
+from marl_hss_sumo.env import kernels
+from marl_hss_sumo.env.merge_env import TERMS, reward_constants
 from marl_hss_sumo.scenario import RewardConfig, Spawn, load_scenario
+from marl_hss_sumo.sumo.simulation import ACCEL, MAIN
 
-W = RewardConfig()  # the paper's weights: w_c 200, w_v 1, w_h 4, w_m 4, tau_h 0.5 s, speeds 10-30 m/s
-MERGE_END_X = 420.0
+W = reward_constants(
+    RewardConfig()
+)  # the paper's weights: w_c 200, w_v 1, w_h 4, w_m 4, tau_h 0.5 s, 10-30 m/s
 
 
 def _terms(speed=25.0, x=200.0, accel_lane=False, gap=1e9, crashed=False):
-    terms = local_rewards(
-        W, np.array([speed]), np.array([x]), np.array([accel_lane]), np.array([gap]), np.array([crashed]),
-        MERGE_END_X,
-    )  # fmt: skip
-    return {k: float(v[0]) for k, v in terms.items()}
+    """The reward kernel's terms for one car whose centre is at ``x``."""
+    cars = np.zeros(1, kernels.CAR)
+    cars["speed"], cars["lane"], cars["headway_gap"], cars["leader"] = (
+        speed,
+        ACCEL if accel_lane else MAIN,
+        gap,
+        kernels.NONE,
+    )
+    cars["follower"] = cars["ahead"] = cars["behind"] = kernels.NONE
+    road = np.zeros(1, kernels.ROAD)[0]
+    road["accel"] = ACCEL
+    terms, local, regional = kernels.rewards(W, road, cars, np.array([0]), np.array([crashed]), np.array([x]))
+    assert local[0] == regional[0] == pytest.approx(terms[:, 0].sum())  # alone: its own reward
+    return {k: float(v) for k, v in zip(TERMS, terms[:, 0], strict=True)}
 
 
 def test_a_crash_costs_w_c():

@@ -6,9 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from marl_hss_sumo.env import fast
+from marl_hss_sumo.env.kernels import NONE, snapshot_neighbours
 from marl_hss_sumo.env.merge_env import IDLE, SLOWER, MergeEnv
-from marl_hss_sumo.env.topology import NONE, compute_topology_small
 from marl_hss_sumo.scenario import Spawn, load_scenario
 from marl_hss_sumo.sumo import network as road
 
@@ -46,12 +45,8 @@ def _along_lane(env: MergeEnv) -> tuple[list[int], np.ndarray]:
     )
 
 
-def _leaders(snap, use_kernel: bool):
-    n = len(snap)
-    off, nan = np.zeros(n, dtype=bool), np.full(n, np.nan)
-    args = (snap.x, snap.y, snap.length, 1.0, off, nan, nan, off, nan, off, road.MERGE_END_X)
-    topo = fast.topology(*args) if use_kernel else compute_topology_small(*args)
-    return topo.leader.tolist()
+def _leaders(env: MergeEnv) -> list[int]:
+    return snapshot_neighbours(env.road_constants, env.sim.kinematics())["leader"].tolist()
 
 
 def _spread(rng: np.random.Generator, low: float, high: float, count: int, spacing: float) -> list[float]:
@@ -71,9 +66,7 @@ def test_two_ramp_cars_on_the_converging_section_60_m_apart(env):
     # the rear car, much faster, is 60 m behind: in world y the two cars' bands do not overlap (1.6 m apart)
     env.reset(seed=0, options={"spawns": [Spawn(True, 235.0, 28.0), Spawn(True, 295.0, 12.0)]})
     rear, front = env.agents
-    snap = env.sim.kinematics()
-    assert _leaders(snap, use_kernel=False) == [1, NONE]
-    assert _leaders(snap, use_kernel=True) == [1, NONE]
+    assert _leaders(env) == [1, NONE]
     min_th, intervened = np.inf, 0
     for _ in range(60):
         if not env.agents:
@@ -101,6 +94,4 @@ def test_leader_is_the_nearest_car_ahead_in_the_same_lane_along_the_lane(env, se
     for i in range(len(along)):
         ahead = [j for j in range(len(along)) if family[j] == family[i] and along[j] > along[i]]
         expected.append(min(ahead, key=lambda j: along[j]) if ahead else NONE)
-    snap = env.sim.kinematics()
-    assert _leaders(snap, use_kernel=False) == expected
-    assert _leaders(snap, use_kernel=True) == expected
+    assert _leaders(env) == expected

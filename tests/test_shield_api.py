@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from marl_hss_sumo.shield import HybridSafetyShield, NeighbourState, ShieldParams, ShieldResult
+from marl_hss_sumo.shield import HybridSafetyShield, NeighbourState, Obstacles, ShieldParams, ShieldResult
 
 DT = 0.067
 
@@ -19,19 +19,19 @@ DT = 0.067
 @pytest.mark.parametrize(
     ("field", "value", "allowed"),
     [
-        ("tau", 0.0, "(0, 10]"),
-        ("tau", float("nan"), "(0, 10]"),
-        ("eta", 1.5, "(0, 1]"),
-        ("a_min", 1.0, "[-50, 0)"),
-        ("a_max", -1.0, "(0, 50]"),
-        ("slack_weight", 1e18, "[10, 1e+12]"),
-        ("barrier", "cbf", "'paper', 'braking'"),
-        ("solver", "osqp", "'closed_form', 'cvxpy'"),
-        ("cvxpy_mode", "fast", "'compiled', 'problem'"),
+        ("tau", 0.0, "greater than 0"),
+        ("tau", float("nan"), "finite number"),
+        ("eta", 1.5, "less than or equal to 1"),
+        ("a_min", 1.0, "less than 0"),
+        ("a_max", -1.0, "greater than 0"),
+        ("slack_weight", 1e18, "less than or equal to 1000000000000"),
+        ("barrier", "cbf", "'paper' or 'braking'"),
+        ("solver", "osqp", "'closed_form' or 'cvxpy'"),
+        ("cvxpy_mode", "fast", "'compiled' or 'problem'"),
     ],
 )
 def test_params_reject_bad_values_naming_field_and_range(field: str, value: object, allowed: str) -> None:
-    with pytest.raises(ValueError, match=rf"ShieldParams\.{field} .*{re.escape(allowed)}"):
+    with pytest.raises(ValueError, match=rf"(?s)ShieldParams\n{field}\n.*{re.escape(allowed)}"):
         ShieldParams(**{field: value})
 
 
@@ -40,7 +40,7 @@ def test_params_are_frozen_and_default_to_the_paper() -> None:
     assert (params.tau, params.eta, params.a_min, params.a_max) == (0.5, 0.0325, -12.5, 6.0)
     assert params.barrier == "paper" and params.solver == "closed_form"
     assert params.x_buff(1 / 15) == pytest.approx(6.1 / 15 * 0.5)
-    with pytest.raises(AttributeError):
+    with pytest.raises(ValueError, match="frozen"):
         params.tau = 1.0  # type: ignore[misc]
 
 
@@ -179,3 +179,32 @@ def test_shield_imports_neither_sumo_nor_torch_nor_cvxpy() -> None:
         "assert not bad, bad\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+@pytest.mark.parametrize("barrier", ["paper", "braking"])
+@pytest.mark.parametrize("solver", ["closed_form", "cvxpy"])
+def test_several_obstacles_per_car_certify_against_the_closest_bound(barrier, solver):
+    """A car with its leader and two more obstacles (a wall, a second lane's leader) gets the smallest of the
+    three single-obstacle answers, and their flags or-ed; other cars are unaffected."""
+    shield = HybridSafetyShield(ShieldParams(barrier=barrier, solver=solver))
+    v, request = np.array([25.0, 22.0]), np.array([26.0, 23.0])
+    more = Obstacles(vehicle=[0, 0], gap=[60.0, 9.0], v=[0.0, 18.0])
+    both = shield.certify(
+        NeighbourState(v=v, lead_gap=[40.0, 30.0], lead_v=[25.0, 22.0], ahead=more), request, DT
+    )
+    singles = [
+        shield.certify(NeighbourState(v=v[:1], lead_gap=[gap], lead_v=[speed]), request[:1], DT)
+        for gap, speed in ((40.0, 25.0), (60.0, 0.0), (9.0, 18.0))
+    ]
+    assert both.v_safe[0] == pytest.approx(min(r.v_safe[0] for r in singles), abs=1e-6)
+    assert both.infeasible[0] == any(r.infeasible[0] for r in singles)
+    assert both.h_lead[0] == pytest.approx(min(r.h_lead[0] for r in singles))
+    alone = shield.certify(NeighbourState(v=v[1:], lead_gap=[30.0], lead_v=[22.0]), request[1:], DT)
+    assert both.v_safe[1] == pytest.approx(alone.v_safe[0], abs=1e-6)
+
+
+def test_obstacles_must_name_a_vehicle_of_the_state():
+    with pytest.raises(ValueError, match="ahead.vehicle must index"):
+        NeighbourState(v=[10.0], ahead=Obstacles(vehicle=[1], gap=[5.0], v=[0.0]))
+    with pytest.raises(ValueError, match="one length"):
+        Obstacles(vehicle=[0, 1], gap=[5.0], v=[0.0])

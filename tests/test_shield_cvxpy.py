@@ -96,14 +96,16 @@ def test_slack_absorbs_exactly_the_infeasibility(barrier: str) -> None:
     constraint = leader_constraint(params, DT, gap, v, lead_v, np.ones(3))
     v_min, v_max = np.maximum(v - 12.5 * DT, 0), v + 6.0 * DT
     program = LongitudinalProgram(3, params.slack_weight, barrier == "braking")
+    # the compiled closed form's shortfall at its answer (v_min where infeasible)
+    closed_form = HybridSafetyShield(params).certify(
+        NeighbourState(v, lead_gap=gap, lead_v=lead_v), v_max, DT
+    )
     for solve in (program.solve_compiled, program.solve_problem):
         speed, slack = solve(constraint, v_max, v_min, v_max, DT)
         infeasible = constraint.max_speed() < v_min
         assert infeasible.tolist() == [True, False, False]
         np.testing.assert_allclose(speed[0], v_min[0], atol=AGREEMENT)
-        np.testing.assert_allclose(
-            slack * DT, constraint.shortfall(np.maximum(v_min, 0)) * infeasible, atol=1e-6
-        )
+        np.testing.assert_allclose(slack * DT, closed_form.slack * infeasible, atol=1e-6)
 
 
 @pytest.mark.parametrize("barrier", ["paper", "braking"])

@@ -1,53 +1,114 @@
-"""The pure-Python neighbour search agrees with the numpy reference, bit for bit (no SUMO needed)."""
+"""The neighbour search on hand-placed scenes (no SUMO): who is whose leader, follower, target-lane neighbour,
+which lanes a car moving sideways occupies, and who sees the dead end."""
 
 from __future__ import annotations
 
-import dataclasses
+import math
 
 import numpy as np
 import pytest
 
-from marl_hss_sumo.env.topology import NONE, Topology, compute_topology, compute_topology_small
+from marl_hss_sumo.env import kernels
+from marl_hss_sumo.env.kernels import NONE
+from marl_hss_sumo.jit import record
+from marl_hss_sumo.sumo.simulation import ACCEL, MAIN, RAMP
 
-LANES = (-2.0, -6.0, -10.0)
-FIELDS = tuple(f.name for f in dataclasses.fields(Topology) if f.name != "any_moving")  # the arrays
-
-
-def _random_case(rng: np.random.Generator, n: int):
-    x = rng.uniform(300.0, 440.0, n)
-    if n > 2:  # exact ties and near-ties in position
-        x[1] = x[0]
-        x[2] = np.nextafter(x[0], np.inf)
-    length = np.full(n, 5.0) if rng.random() < 0.5 else rng.uniform(3.0, 12.0, n)
-    y = rng.choice(LANES, n) + rng.choice([0.0, 0.0, 0.3, -0.3, 1.1, -1.9, 2.0], n)
-    moving = rng.random(n) < 0.4
-    lane_a = np.where(moving, rng.choice(LANES, n), np.nan)
-    lane_b = np.where(moving, rng.choice(LANES, n), np.nan)
-    changing = (rng.random(n) < 0.4) | moving
-    target_y = np.where(changing, rng.choice(LANES, n), np.nan)
-    sees_wall = rng.random(n) < 0.5
-    return x, y, length, 1.0, moving, lane_a, lane_b, changing, target_y, sees_wall, 420.0
+MAIN_Y, ACCEL_Y, WALL_X = -2.0, -6.0, 420.0
+ROAD = record(
+    kernels.ROAD, half_width=1.0, wall_x=WALL_X, band_hi=-4.0, accel_y=ACCEL_Y, main_y=MAIN_Y, ramp=RAMP,
+    main=MAIN, accel=ACCEL, gain=1.0, a_min=-12.5, a_max=6.0, dt=1 / 15, min_speed=0.1, settle=0.05, reach=180.0,
+)  # fmt: skip
 
 
-@pytest.mark.parametrize("seed", range(300))
-def test_small_topology_is_the_numpy_reference(seed):
-    rng = np.random.default_rng(seed)
-    args = _random_case(rng, int(rng.integers(1, 11)))
-    if seed % 7 == 0:  # nobody changing lanes: the fast branches
-        args = (*args[:4], np.zeros_like(args[4]), *args[5:7], np.zeros_like(args[7]), *args[8:])
-    reference, small = compute_topology(*args), compute_topology_small(*args)
-    for name in FIELDS:
-        expected, got = getattr(reference, name), getattr(small, name)
-        assert got.dtype == expected.dtype and got.tobytes() == expected.tobytes(), name
-    assert small.any_moving == reference.any_moving
-    assert compute_topology_small(*args, followers=False).follower is None
+def search(x, y, lane_changes=(), followers=True):
+    """``lane_changes``: (car, target, goal, origin) tuples."""
+    n = len(x)
+    cars = np.zeros(n, kernels.CAR)
+    cars["x"], cars["y"], cars["length"] = x, y, 5.0
+    changes = np.full(n, np.nan, kernels.LANE_CHANGE)
+    for car, target, goal, origin in lane_changes:
+        changes[car] = (target, goal, origin)
+    return kernels.neighbours(ROAD, cars, changes, np.arange(n), followers)
 
 
-def test_small_topology_simple_platoon():
-    x = np.array([100.0, 130.0, 160.0])
-    flags = np.zeros(3, dtype=bool)
-    nan = np.full(3, np.nan)
-    y = np.full(3, -2.0)
-    topo = compute_topology_small(x, y, np.full(3, 5.0), 1.0, flags, nan, nan, flags, nan, flags, 420.0)
-    assert topo.leader.tolist() == [1, 2, NONE] and topo.follower.tolist() == [NONE, 0, 1]
-    assert topo.leader_gap.tolist() == [25.0, 25.0, np.inf]
+def test_a_platoon_leads_and_follows_bumper_to_bumper():
+    topo = search([100.0, 130.0, 160.0], [MAIN_Y] * 3)
+    assert topo["leader"].tolist() == [1, 2, NONE] and topo["follower"].tolist() == [NONE, 0, 1]
+    assert topo["leader_gap"].tolist() == [25.0, 25.0, math.inf]  # front bumper to the leader's rear: 30 - 5
+    assert topo["physical_gap"].tolist() == topo["leader_gap"].tolist()
+
+
+def test_the_other_lane_is_not_in_the_path():
+    topo = search([100.0, 120.0], [MAIN_Y, ACCEL_Y])
+    assert topo["leader"].tolist() == [NONE, NONE]
+
+
+def test_a_car_moving_sideways_occupies_both_lanes_and_watches_both_leaders():
+    # car 0 left the acceleration lane for the main lane and is halfway; car 1 follows in the main lane, car 2 in
+    # the acceleration lane; car 3 leads in the main lane, car 4 in the acceleration lane
+    x = [200.0, 180.0, 170.0, 240.0, 230.0]
+    y = [-4.0, MAIN_Y, ACCEL_Y, MAIN_Y, ACCEL_Y]
+    topo = search(x, y, [(0, MAIN_Y, MAIN_Y, ACCEL_Y)])
+    assert topo["leader"][1] == 0 and topo["leader"][2] == 0  # both followers see it
+    assert topo["origin_leader"][0] == 4 and topo["goal_leader"][0] == 3
+    assert topo["origin_gap"][0] == 25.0 and topo["goal_gap"][0] == 35.0
+    assert topo["physical_gap"][1] == 15.0  # bodies overlap too: the car is straddling the border
+
+
+def test_a_requested_lane_change_finds_the_target_lane_lead_and_rear():
+    x = [200.0, 230.0, 185.0, 260.0]
+    y = [ACCEL_Y, MAIN_Y, MAIN_Y, ACCEL_Y]
+    topo = search(x, y, [(0, MAIN_Y, np.nan, ACCEL_Y)])
+    assert topo["target_lead"][0] == 1 and topo["target_lead_gap"][0] == 25.0
+    assert topo["target_rear"][0] == 2 and topo["target_rear_gap"][0] == 10.0  # its rear to their front
+    assert topo["leader"][0] == 3  # its own lane's leader is unchanged
+    assert topo["target_lead"][3] == NONE  # only cars that request a change are searched
+
+
+@pytest.mark.parametrize(
+    ("y", "change", "sees"),
+    [
+        (ACCEL_Y, None, True),  # on the acceleration lane
+        (MAIN_Y, None, False),  # on the main road
+        (
+            -4.5,
+            (MAIN_Y, MAIN_Y, ACCEL_Y),
+            True,
+        ),  # changing, centre not yet across the border: may still abort
+        (-2.6, (MAIN_Y, MAIN_Y, ACCEL_Y), False),  # across the border: committed, and above the band
+        (-2.6, (np.nan, ACCEL_Y, MAIN_Y), True),  # aborting back towards the acceleration lane
+    ],
+)
+def test_who_sees_the_dead_end(y, change, sees):
+    topo = search([400.0], [y], [(0, *change)] if change else [])
+    assert topo["wall_gap"][0] == (WALL_X - 400.0 if sees else math.inf)
+
+
+def test_past_the_dead_end_there_is_no_wall():
+    assert search([421.0], [ACCEL_Y])["wall_gap"][0] == math.inf
+
+
+def test_the_shield_rows_of_a_step_are_each_cars_leader_then_its_other_obstacles():
+    """kernels.prepare: car 0 on the acceleration lane near the dead end, straddling towards the main lane behind
+    car 1 (main lane) with car 2 ahead in the acceleration lane: three rows for it."""
+    n = 3
+    cars = np.zeros(n, kernels.CAR)
+    cars["target_speed"] = 30.0
+    changes = np.full(n, np.nan, kernels.LANE_CHANGE)
+    changes[0] = (MAIN_Y, MAIN_Y, ACCEL_Y)
+    counts = np.zeros(n, kernels.COUNTS)
+    counts["min_th"] = np.inf
+    columns = np.array([[380.0, 410.0, 395.0], [-4.5, MAIN_Y, ACCEL_Y], [20.0, 25.0, 10.0], [0.0, 0.0, 0.0]])
+    lane = np.array([ACCEL, MAIN, ACCEL])
+    v, c, v_ll, owner, gap, lead_v, *_ = kernels.prepare(
+        ROAD, cars, changes, counts, np.arange(n), columns, lane, np.full(n, 5.0), np.ones(n)
+    )
+    rows = sorted(zip(owner.tolist(), gap.tolist(), lead_v.tolist(), strict=True))
+    # car 0: its own-path leader (car 2, the nearest ahead overlapping its body), the goal lane's leader (car 1),
+    # and the dead end 40 m ahead; the origin lane's leader is car 2 again (no second row). Car 1 has nobody ahead
+    # (a row that constrains nothing), car 2 nobody and the dead end.
+    assert rows == [
+        (0, 10.0, 10.0), (0, 25.0, 25.0), (0, 40.0, 0.0), (1, math.inf, 0.0), (2, 25.0, 0.0), (2, math.inf, 0.0)
+    ]  # fmt: skip
+    assert v_ll.tolist() == pytest.approx([20.0 + 6.0 / 15, 25.0 + 5.0 / 15, 10.0 + 6.0 / 15])
+    assert counts["min_th"].tolist() == pytest.approx([10.0 / 20.0, math.inf, math.inf])

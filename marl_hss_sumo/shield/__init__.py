@@ -3,31 +3,34 @@
 It imports neither SUMO nor torch; cvxpy is imported only for ``solver="cvxpy"``. Typical use, once per
 simulation step, for all N vehicles at once::
 
-    from marl_hss_sumo.shield import HybridSafetyShield, NeighbourState, ShieldParams
+    from marl_hss_sumo.shield import HybridSafetyShield, NeighbourState, Obstacles, ShieldParams
 
     shield = HybridSafetyShield(ShieldParams(barrier="paper"))
-    state = NeighbourState(v=speeds, lead_gap=gaps, lead_v=leader_speeds)
+    state = NeighbourState(v=speeds, lead_gap=gaps, lead_v=leader_speeds,
+                           ahead=Obstacles(vehicle=[2], gap=[35.0], v=[0.0]))  # e.g. vehicle 2 sees a lane end
     result = shield.certify(state, v_ll=speeds + accel_requests * dt, dt=dt)
     # apply result.v_safe (or result.a_safe); keep lanes where ~result.lc_allowed
 
-See docs/shield.md for the formulation, both barriers and their guarantees.
+This is the shield the training environment runs: its compiled step calls the same
+:func:`~marl_hss_sumo.shield.barriers.certify_rows`. See docs/shield.md for the formulation and guarantees.
 """
 
 from .affine import AffineBarrier, invariance_row, stack
-from .barriers import SpeedConstraint, leader_constraint, rear_barrier
+from .barriers import SpeedConstraint, leader_constraint, stopping_excess
 from .params import ShieldParams
 from .shield import HybridSafetyShield
-from .state import NeighbourState, ShieldResult
+from .state import NeighbourState, Obstacles, ShieldResult
 
 __all__ = [
     "AffineBarrier",
     "HybridSafetyShield",
     "NeighbourState",
+    "Obstacles",
     "ShieldParams",
     "ShieldResult",
     "SpeedConstraint",
     "invariance_row",
     "leader_constraint",
-    "rear_barrier",
     "stack",
+    "stopping_excess",
 ]

@@ -1,4 +1,4 @@
-"""The two barrier families as vectorised numpy, one entry per vehicle.
+"""The shield's math, written once: scalar compiled functions of one vehicle and one obstacle.
 
 Every longitudinal invariance condition h(t+1) + (eta - 1)·h(t) >= 0 of this shield is one inequality on the
 ego's next-step speed v (the only decision variable), of the form
@@ -12,136 +12,255 @@ ego's next-step speed v (the only decision variable), of the form
   so (*) is an interval [0, v_cbf] with a closed form, and the program stays convex for cvxpy.
 
 Here c = cos(psi + beta) of the ego, w = max(0, v_o + a_min·dt) the leader's worst-case next speed.
-See docs/shield.md for the derivations (invariance proof, equilibria).
+
+A car may have several obstacles ahead (its leader, a lane's dead end, the leaders of both lanes while it moves
+between them): one *row* each. Each row's feasible set is an interval below its v_cbf, so the exact minimiser
+of the one-variable program is the request clipped to the smallest v_cbf over the car's rows. :func:`certify_rows`
+is that program for any number of cars and rows; :class:`~marl_hss_sumo.shield.HybridSafetyShield` and the
+environment's compiled step both call it. See docs/shield.md for the derivations.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
+from marl_hss_sumo.jit import jit, record, record_dtype
+
 from .params import ShieldParams
 
-FloatArray = np.ndarray
+BIG = 1e30  # stands in for +inf where a formula would otherwise compute inf/inf
 
-_BIG = 1e30  # stands in for +inf where a formula would otherwise compute inf/inf
+CONSTANTS = np.dtype([
+    ("dt", "f8"), ("decay", "f8"), ("tau", "f8"), ("x_buff", "f8"), ("a_min", "f8"), ("a_max", "f8"),
+    ("brake", "f8"), ("beta", "f8"), ("tolerance", "f8"),
+])  # fmt: skip
+"""The scalars of one shield at one step length, as a numba record (:func:`constants`)."""
 
-
-@dataclass(slots=True)
-class SpeedConstraint:
-    """(*) for N vehicles, plus the barrier value now. K = +inf: no vehicle, no constraint."""
-
-    k: FloatArray
-    beta: float
-    w: FloatArray
-    bound: FloatArray
-    """K of (*)."""
-    h_now: FloatArray
-    eta: float
-
-    def lhs(self, v: FloatArray) -> FloatArray:
-        """g(v)."""
-        if self.beta == 0.0:
-            return self.k * v
-        return self.k * v + self.beta * np.maximum(0.0, v * v - self.w * self.w)
-
-    def max_speed(self) -> FloatArray:
-        """v_cbf: the largest v >= 0 with g(v) <= K (negative when none, +inf when unconstrained)."""
-        v_linear = self.bound / self.k
-        if self.beta == 0.0:
-            return v_linear
-        # g is linear below w and quadratic above; the quadratic root is >= v_linear exactly when
-        # v_linear <= w (g <= linear part there), so the answer is the smaller of the two.
-        finite_bound = np.minimum(self.bound, _BIG)
-        constant = 2.0 * (self.beta * self.w * self.w + finite_bound)
-        discriminant = np.maximum(self.k * self.k + 2.0 * self.beta * constant, 0.0)
-        v_quadratic = constant / (self.k + np.sqrt(discriminant))  # cancellation-free root form
-        return np.where(np.isinf(self.bound), np.inf, np.minimum(v_linear, v_quadratic))
-
-    def shortfall(self, v: FloatArray) -> FloatArray:
-        """(1 - eta)·h(t) - h(t+1) at next speed v, clipped at 0: the slack the program needs [m]."""
-        return np.maximum(self.lhs(v) - self.bound, 0.0)
-
-    def h_next(self, v: FloatArray) -> FloatArray:
-        """h(t+1) at next speed v under the worst case (identity: h(t+1) = (1 - eta)·h(t) + K - g(v))."""
-        return (1.0 - self.eta) * self.h_now + self.bound - self.lhs(v)
-
-    def decay(self, v: FloatArray) -> FloatArray:
-        """h(t+1) + (eta - 1)·h(t) = K - g(v): >= 0 is the invariance condition (+inf: no vehicle)."""
-        return self.bound - self.lhs(v)
+RESULT = record_dtype([
+    ("v_safe", "f8"), ("v_ref", "f8"), ("v_barrier", "f8"), ("h_lead", "f8"), ("h_lead_next", "f8"),
+    ("slack", "f8"), ("intervened", "?"), ("infeasible", "?"), ("lc_allowed", "?"),
+    ("h_tl", "f8"), ("h_tl_next", "f8"), ("h_tr", "f8"), ("h_tr_next", "f8"),
+])  # fmt: skip
+"""Per car: what :func:`certify_rows` returns (``ShieldResult`` documents each field)."""
+CLOSED_FORM = np.empty(0)
+"""``certify_rows``' ``solved`` when no solver ran: the exact closed form answers."""
 
 
-def worst_case_leader_speed(v_leader: FloatArray, params: ShieldParams, dt: float) -> FloatArray:
-    """v_o^ll = max(0, v_o + a_min·dt): the vehicle ahead brakes as hard as it can."""
-    return np.maximum(v_leader + params.a_min * dt, 0.0)
+def constants(params: ShieldParams, dt: float) -> np.record:
+    """The record the kernels read: ``params`` at step length ``dt``."""
+    return record(
+        CONSTANTS, dt=dt, decay=params.decay, tau=params.tau, x_buff=params.x_buff(dt), a_min=params.a_min,
+        a_max=params.a_max, brake=params.brake, tolerance=params.tolerance,
+        beta=1.0 / (2.0 * params.brake) if params.barrier == "braking" else 0.0,
+    )  # fmt: skip
 
 
-def worst_case_rear_speed(v_rear: FloatArray, params: ShieldParams, dt: float) -> FloatArray:
-    """v_r + a_max·dt: the vehicle behind accelerates as hard as it can."""
-    return v_rear + params.a_max * dt
+@jit
+def _max(a, b):  # np.maximum(a, b) without NaN
+    return a if a >= b else b
 
 
-def stopping_excess(v_follower: FloatArray, v_leader: FloatArray, params: ShieldParams) -> FloatArray:
+@jit
+def _min(a, b):  # np.minimum(a, b) without NaN
+    return a if a <= b else b
+
+
+@jit
+def limits(s, v, v_ll):
+    """(v_min, v_max, v_ref): the control limits (no reversing: braking stops at a standstill) and the request
+    clipped to them."""
+    v_min = _max(v + s.a_min * s.dt, 0.0)
+    v_max = v + s.a_max * s.dt
+    return v_min, v_max, _min(_max(v_ll, v_min), v_max)
+
+
+@jit
+def _stopping_excess(s, v_follower, v_leader):
     """max(0, v_f² - v_l²)/(2|a_min|): how much further the follower needs to stop when both brake at a_min."""
-    return np.maximum(v_follower * v_follower - v_leader * v_leader, 0.0) / (2.0 * params.brake)
+    return _max(v_follower * v_follower - v_leader * v_leader, 0.0) / (2.0 * s.brake)
+
+
+@jit
+def leader_row(s, gap, v, lead_v, c):
+    """(k, w, K, h(t)) of (*) w.r.t. a vehicle ``gap`` ahead at speed ``lead_v`` (gap = +inf: none, K = +inf)."""
+    w = _max(lead_v + s.a_min * s.dt, 0.0)
+    if s.beta == 0.0:  # paper
+        h_now = gap - s.tau * v - s.x_buff
+        return c * s.dt, w, s.decay * h_now + s.dt * w, h_now
+    reserve = s.tau * v + _stopping_excess(s, v, lead_v)  # the speed-dependent part of x_safe now
+    # K = Δx + dt·w - x_buff - (1 - eta)·H(t), regrouped so that Δx = +inf gives K = +inf (not inf - inf)
+    bound = s.decay * (gap - s.x_buff) + s.dt * w + (1.0 - s.decay) * reserve
+    return c * s.dt + s.tau, w, bound, gap - s.x_buff - reserve
+
+
+@jit
+def lhs(s, k, w, v):
+    """g(v) of (*)."""
+    if s.beta == 0.0:
+        return k * v
+    return k * v + s.beta * _max(0.0, v * v - w * w)
+
+
+@jit
+def barrier_speed(s, k, w, bound):
+    """v_cbf: the largest v >= 0 with g(v) <= K (negative when none, +inf when unconstrained)."""
+    v_linear = bound / k
+    if s.beta == 0.0:
+        return v_linear
+    if math.isinf(bound):
+        return math.inf
+    # g is linear below w and quadratic above; the quadratic root is >= v_linear exactly when v_linear <= w
+    # (g <= its linear part there), so the answer is the smaller of the two
+    constant = 2.0 * (s.beta * w * w + _min(bound, BIG))
+    discriminant = _max(k * k + 2.0 * s.beta * constant, 0.0)
+    return _min(v_linear, constant / (k + math.sqrt(discriminant)))  # cancellation-free root form
+
+
+@jit
+def next_barrier(s, h_now, decay):
+    """h(t+1) = (1 - eta)·h(t) + [h(t+1) + (eta - 1)·h(t)] (+inf when nobody is there)."""
+    return math.inf if math.isinf(h_now) else (1.0 - s.decay) * h_now + decay
+
+
+@jit
+def rear_row(s, gap, v_rear, v, c, v_next):
+    """(h(t), h(t+1), h(t+1) + (eta - 1)·h(t)) of the target-rear vehicle ``gap`` behind the ego, the ego moving
+    at ``v_next``. Its worst case is accelerating at a_max; ``paper`` uses that speed in x_safe (Eq. 21 as the
+    reference reads it), ``braking`` evaluates the barrier at the present and the worst-case next state."""
+    v_rear_next = v_rear + s.a_max * s.dt
+    closing = s.dt * (c * v_next - v_rear_next)  # change of the gap over the step
+    if s.beta == 0.0:
+        h_now = gap - s.tau * v_rear_next - s.x_buff
+        return h_now, h_now + closing, s.decay * h_now + closing
+    excess_now = _stopping_excess(s, v_rear, v)
+    excess_next = _stopping_excess(s, v_rear_next, v_next)
+    h_now = gap - s.tau * v_rear - s.x_buff - excess_now
+    h_next = gap + closing - s.tau * v_rear_next - s.x_buff - excess_next
+    # regrouped so that gap = +inf gives +inf, not inf - inf
+    decay = (
+        s.decay * (gap - s.x_buff) + closing - s.tau * v_rear_next - excess_next
+        + (1.0 - s.decay) * (s.tau * v_rear + excess_now)
+    )  # fmt: skip
+    return h_now, h_next, decay
+
+
+@jit
+def lane_change(s, v, c, v_safe, tl_gap, tl_v, tr_gap, tr_v):
+    """Paper Eq. 20-21 at the certified speed: (allowed, h_tl, h_tl(t+1), h_tr, h_tr(t+1)). Both neighbours need
+    h(t) >= 0 and the invariance condition (+inf: nobody there)."""
+    k, w, bound, h_tl = leader_row(s, tl_gap, v, tl_v, c)
+    tl_decay = bound - lhs(s, k, w, v_safe)
+    h_tr, h_tr_next, tr_decay = rear_row(s, tr_gap, tr_v, v, c, v_safe)
+    worst = _min(_min(h_tl, tl_decay), _min(h_tr, tr_decay))
+    return worst >= -s.tolerance, h_tl, next_barrier(s, h_tl, tl_decay), h_tr, h_tr_next
+
+
+@jit
+def certify_rows(s, v, c, v_ll, owner, gap, lead_v, tl_gap, tl_v, tr_gap, tr_v, changing, solved):
+    """The shield for n cars (``v``, ``c``, ``v_ll``, the target-lane neighbours and ``changing``: length n) and
+    their obstacle rows (``owner``, ``gap``, ``lead_v``: row r is an obstacle ahead of car ``owner[r]``). A car
+    without a row is unconstrained. ``solved``: per car, a solver's answer to use instead of the closed form
+    (nan: none), or :data:`CLOSED_FORM`. Returns a ``RESULT`` array, the lateral rule evaluated at each car's final v_safe."""
+    n = v.shape[0]
+    out = np.empty(n, RESULT)
+    for i in range(n):
+        row = out[i]
+        row.v_barrier = row.h_lead = row.h_lead_next = math.inf
+        row.slack = 0.0
+    for r in range(owner.shape[0]):
+        row = out[owner[r]]
+        k, w, bound, h_now = leader_row(s, gap[r], v[owner[r]], lead_v[r], c[owner[r]])
+        row.v_barrier = _min(row.v_barrier, barrier_speed(s, k, w, bound))
+        row.h_lead = _min(row.h_lead, h_now)
+    for i in range(n):
+        row = out[i]
+        v_min, v_max, row.v_ref = limits(s, v[i], v_ll[i])
+        best = _min(row.v_ref, row.v_barrier)
+        if solved.shape[0] and solved[i] == solved[i]:
+            best = solved[i]
+        row.v_safe = _min(_max(best, v_min), v_max)  # below v_min (infeasible): braking at a_min wins
+        row.intervened = (row.v_ref - row.v_safe) > s.tolerance  # v_safe <= v_ref: the barrier only lowers
+        row.infeasible = row.v_barrier < v_min - s.tolerance
+        row.lc_allowed, row.h_tl, row.h_tl_next, row.h_tr, row.h_tr_next = (
+            True,
+            math.inf,
+            math.inf,
+            math.inf,
+            math.inf,
+        )
+        if changing[i]:
+            row.lc_allowed, row.h_tl, row.h_tl_next, row.h_tr, row.h_tr_next = lane_change(
+                s, v[i], c[i], row.v_safe, tl_gap[i], tl_v[i], tr_gap[i], tr_v[i]
+            )
+    for r in range(owner.shape[0]):  # telemetry at the certified speed
+        row = out[owner[r]]
+        k, w, bound, h_now = leader_row(s, gap[r], v[owner[r]], lead_v[r], c[owner[r]])
+        decay = bound - lhs(s, k, w, row.v_safe)
+        row.slack = _max(row.slack, _max(-decay, 0.0))  # the barrier shortfall (1 - eta)·h(t) - h(t+1) [m]
+        row.h_lead_next = _min(row.h_lead_next, next_barrier(s, h_now, decay))
+    return out
+
+
+@jit
+def program_rows(s, v, c, v_ll, owner, gap, lead_v):
+    """(k, w, K, v_min, v_max, v_ref) of every row, for a solver that takes (*) as data (cvxpy)."""
+    rows = owner.shape[0]
+    out = np.empty((6, rows))
+    for r in range(rows):
+        i = owner[r]
+        out[0, r], out[1, r], out[2, r], _ = leader_row(s, gap[r], v[i], lead_v[r], c[i])
+        out[3, r], out[4, r], out[5, r] = limits(s, v[i], v_ll[i])
+    return out
+
+
+@dataclass(frozen=True)
+class SpeedConstraint:
+    """(*) for N vehicles (one row each), as arrays: :func:`leader_row` and :func:`barrier_speed` vectorised."""
+
+    k: np.ndarray
+    beta: float
+    w: np.ndarray
+    bound: np.ndarray
+    """K of (*): +inf where nobody is ahead."""
+    h_now: np.ndarray | None = None
+    v_cbf: np.ndarray | None = None
+
+    def max_speed(self) -> np.ndarray:
+        """v_cbf: the largest v >= 0 with g(v) <= K (negative when none, +inf when unconstrained)."""
+        return self.v_cbf
+
+
+@jit
+def _leader_rows(s, gap, v, lead_v, c):
+    out = np.empty((5, gap.shape[0]))
+    for i in range(gap.shape[0]):
+        k, w, bound, h_now = leader_row(s, gap[i], v[i], lead_v[i], c[i])
+        out[0, i], out[1, i], out[2, i], out[3, i], out[4, i] = (
+            k,
+            w,
+            bound,
+            h_now,
+            barrier_speed(s, k, w, bound),
+        )
+    return out
 
 
 def leader_constraint(
-    params: ShieldParams,
-    dt: float,
-    gap: FloatArray,
-    v_ego: FloatArray,
-    v_leader: FloatArray,
-    cos_heading: FloatArray,
+    params: ShieldParams, dt: float, gap, v_ego, v_leader, cos_heading=1.0
 ) -> SpeedConstraint:
-    """The invariance condition (*) w.r.t. a vehicle ahead (own-lane leader or target-lane leader)."""
-    x_buff = params.x_buff(dt)
-    w = worst_case_leader_speed(v_leader, params, dt)
-    eta, tau = params.decay, params.tau
-    if params.barrier == "paper":
-        h_now = gap - tau * v_ego - x_buff
-        return SpeedConstraint(cos_heading * dt, 0.0, w, eta * h_now + dt * w, h_now, eta)
-    excess_now = stopping_excess(v_ego, v_leader, params)
-    reserve = tau * v_ego + excess_now  # the speed-dependent part of x_safe now
-    h_now = gap - x_buff - reserve
-    # K = Δx + dt·w - x_buff - (1 - eta)·H(t), regrouped so that Δx = +inf gives K = +inf (not inf - inf).
-    bound = eta * (gap - x_buff) + dt * w + (1.0 - eta) * reserve
-    return SpeedConstraint(cos_heading * dt + tau, 1.0 / (2.0 * params.brake), w, bound, h_now, eta)
+    """(*) w.r.t. a vehicle ahead, for arrays (or scalars) of gaps and speeds."""
+    s = constants(params, dt)
+    gap, v_ego, v_leader, cos_heading = (
+        np.array(a, dtype=float).reshape(-1) for a in np.broadcast_arrays(gap, v_ego, v_leader, cos_heading)
+    )  # fmt: skip
+    k, w, bound, h_now, v_cbf = _leader_rows(s, gap, v_ego, v_leader, cos_heading)
+    return SpeedConstraint(k, float(s["beta"]), w, bound, h_now, v_cbf)
 
 
-def rear_barrier(
-    params: ShieldParams,
-    dt: float,
-    gap: FloatArray,
-    v_rear: FloatArray,
-    v_ego: FloatArray,
-    cos_heading: FloatArray,
-    v_ego_next: FloatArray,
-) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """(h(t), h(t+1), h(t+1) + (eta - 1)·h(t)) of the target-rear vehicle following the ego, the ego moving at
-    ``v_ego_next``; +inf throughout where there is no rear vehicle.
-
-    The rear vehicle's worst case is accelerating at a_max; ``paper`` uses that speed in x_safe (Eq. 21 as the
-    reference reads it), ``braking`` evaluates the barrier at the present and at the worst-case next state.
-    """
-    x_buff = params.x_buff(dt)
-    eta, tau = params.decay, params.tau
-    v_rear_next = worst_case_rear_speed(v_rear, params, dt)
-    closing = dt * (cos_heading * v_ego_next - v_rear_next)  # change of the gap over the step
-    if params.barrier == "paper":
-        h_now = gap - tau * v_rear_next - x_buff
-        return h_now, h_now + closing, eta * h_now + closing
-    excess_now = stopping_excess(v_rear, v_ego, params)
-    excess_next = stopping_excess(v_rear_next, v_ego_next, params)
-    h_now = gap - tau * v_rear - x_buff - excess_now
-    h_next = gap + closing - tau * v_rear_next - x_buff - excess_next
-    # regrouped so that gap = +inf gives +inf, not inf - inf
-    decay = (
-        eta * (gap - x_buff)
-        + closing
-        - tau * v_rear_next
-        - excess_next
-        + (1.0 - eta) * (tau * v_rear + excess_now)
-    )
-    return h_now, h_next, decay
+def stopping_excess(v_follower, v_leader, params: ShieldParams):
+    """:func:`_stopping_excess` for arrays or scalars."""
+    s = constants(params, 1.0)
+    return np.vectorize(lambda a, b: _stopping_excess(s, a, b), otypes=[float])(v_follower, v_leader)

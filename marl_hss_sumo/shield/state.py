@@ -11,7 +11,29 @@ import numpy as np
 FloatArray = np.ndarray
 BoolArray = np.ndarray
 
+IntArray = np.ndarray
+
 _GAP_SPEED_PAIRS = (("lead_gap", "lead_v"), ("tl_gap", "tl_v"), ("tr_gap", "tr_v"))
+
+
+@dataclass(slots=True)
+class Obstacles:
+    """Obstacles ahead of some vehicles, one row each: ``vehicle[r]`` (an index into the state's vehicles) has
+    something ``gap[r]`` ahead (bumper to bumper) moving at ``v[r]`` (0: a wall). A vehicle may have any number."""
+
+    vehicle: IntArray
+    gap: FloatArray
+    v: FloatArray
+
+    def __post_init__(self) -> None:
+        self.vehicle = np.array(self.vehicle, dtype=np.int64, ndmin=1)
+        self.gap, self.v = np.array(self.gap, dtype=float, ndmin=1), np.array(self.v, dtype=float, ndmin=1)
+        if not self.vehicle.shape == self.gap.shape == self.v.shape or self.vehicle.ndim != 1:
+            raise ValueError("Obstacles: vehicle, gap and v must be 1-D arrays of one length")
+        if np.any(self.vehicle < 0) or np.any(np.isnan(self.gap)) or np.any(self.gap == -np.inf):
+            raise ValueError("Obstacles: vehicle must be >= 0 and gap a number or +inf")
+        if not np.all(np.isfinite(self.v)) or np.any(self.v < 0.0):
+            raise ValueError("Obstacles: v must be finite and >= 0")
 
 
 @dataclass(slots=True)
@@ -44,6 +66,9 @@ class NeighbourState:
     """The ego requests, or is executing, a lane change this step. False: the lateral rule is skipped."""
     lc_in_progress: BoolArray | None = None
     """Optional: the lane change has already started (only used to label a refusal as an abort)."""
+    ahead: Obstacles | None = None
+    """Optional: more obstacles ahead than ``lead_gap`` (a lane's dead end, the leaders of both lanes while a car
+    moves between them): one barrier row each, and each car's speed is certified against all of its rows."""
 
     def __post_init__(self) -> None:
         v = np.array(self.v, dtype=float, ndmin=1)
@@ -72,35 +97,22 @@ class NeighbourState:
             setattr(self, speed_name, speed)
         self.lane_change = _flags("lane_change", self.lane_change, n)
         self.lc_in_progress = _flags("lc_in_progress", self.lc_in_progress, n)
+        if self.ahead is not None and np.any(self.ahead.vehicle >= n):
+            raise ValueError(
+                f"NeighbourState.ahead.vehicle must index the {n} vehicles, got {self.ahead.vehicle}"
+            )
+
+    def rows(self) -> tuple[IntArray, FloatArray, FloatArray]:
+        """(owner, gap, speed) of every obstacle row: each vehicle's leader first, then ``ahead``."""
+        owner = np.arange(len(self))
+        if self.ahead is None:
+            return owner, self.lead_gap, self.lead_v
+        more = self.ahead
+        return (np.concatenate([owner, more.vehicle]), np.concatenate([self.lead_gap, more.gap]),
+                np.concatenate([self.lead_v, more.v]))  # fmt: skip
 
     def __len__(self) -> int:
         return self.v.shape[0]
-
-    @classmethod
-    def trusted(
-        cls,
-        v: FloatArray,
-        cos_heading: FloatArray,
-        lead_gap: FloatArray,
-        lead_v: FloatArray,
-        tl_gap: FloatArray,
-        tl_v: FloatArray,
-        tr_gap: FloatArray,
-        tr_v: FloatArray,
-        lane_change: BoolArray,
-        lc_in_progress: BoolArray,
-    ) -> NeighbourState:
-        """Build without validation, for a simulator's hot loop (validation costs ~50 µs per step).
-
-        The caller guarantees what ``__post_init__`` would check: 1-D float arrays of one length, speeds finite
-        and >= 0, cos_heading in (0, 1], gaps a number or +inf, absent vehicles' speeds 0, bool flags.
-        """
-        state = object.__new__(cls)
-        state.v, state.cos_heading = v, cos_heading
-        state.lead_gap, state.lead_v, state.tl_gap, state.tl_v = lead_gap, lead_v, tl_gap, tl_v
-        state.tr_gap, state.tr_v = tr_gap, tr_v
-        state.lane_change, state.lc_in_progress = lane_change, lc_in_progress
-        return state
 
     @classmethod
     def empty(cls, n: int) -> NeighbourState:

@@ -17,8 +17,9 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from marl_hss_sumo.env.kernels import NONE, snapshot_neighbours
 from marl_hss_sumo.env.merge_env import FASTER, LANE_LEFT, SLOWER, MergeEnv
-from marl_hss_sumo.env.topology import NONE, compute_topology_small
+from marl_hss_sumo.shield.barriers import leader_constraint
 
 Policy = Callable[[MergeEnv, np.random.Generator], dict[str, int]]
 
@@ -166,30 +167,14 @@ class CommandProbe:
 def _initial_h(env: MergeEnv) -> float:
     """The smallest barrier value over the cars at the episode's start, w.r.t. their leaders (the scenario's
     barrier, also for an unshielded env)."""
-    from marl_hss_sumo.shield.barriers import leader_constraint
-
     kin = env.sim.kinematics()
-    n = len(kin)
-    if n < 2:
-        return math.inf
-    topo = _plain_topology(kin)
-    has = topo.leader >= 0
+    topo = snapshot_neighbours(env.road_constants, kin)
+    has = topo["leader"] >= 0
     if not has.any():
         return math.inf
-    params = env.scenario.shield.params()
-    lead_v = np.where(has, kin.speed[np.maximum(topo.leader, 0)], 0.0)
-    h = leader_constraint(params, env.dt, topo.leader_gap, kin.speed, lead_v, np.ones(n)).h_now
-    return float(h[has].min())
-
-
-def _plain_topology(kin):
-    n = len(kin)
-    off, nan = np.zeros(n, dtype=bool), np.full(n, np.nan)
-    from marl_hss_sumo.sumo import network as road
-
-    return compute_topology_small(
-        kin.x, kin.y, kin.length, 1.0, off, nan, nan, off, nan, off, road.MERGE_END_X
-    )
+    lead_v = kin.speed[topo["leader"][has]]
+    h = leader_constraint(env.scenario.shield, env.dt, topo["leader_gap"][has], kin.speed[has], lead_v).h_now
+    return float(h.min())
 
 
 def _moment(env: MergeEnv, before, seed: int, step: int, car: str, th: float) -> Moment:
@@ -198,12 +183,12 @@ def _moment(env: MergeEnv, before, seed: int, step: int, car: str, th: float) ->
     if car not in kin.index():
         kin = before
     i = kin.index()[car]
-    topo = _plain_topology(kin)
-    j = int(topo.physical_leader[i])
+    topo = snapshot_neighbours(env.road_constants, kin)
+    j = int(topo["physical_leader"][i])
     return Moment(
         seed, step, car, th, float(kin.x[i]), float(kin.y[i]), LANE_NAMES.get(int(kin.lane[i]), "?"),
         float(kin.speed[i]), kin.names[j] if j != NONE else "-", float(kin.speed[j]) if j != NONE else math.nan,
-        float(topo.physical_gap[i]),
+        float(topo["physical_gap"][i]),
     )  # fmt: skip
 
 
