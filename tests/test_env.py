@@ -242,3 +242,28 @@ def test_a_crash_terminates_every_agent_and_its_penalty_reaches_the_neighbours(m
     # C's regional reward: the mean over C and its leader A (the crashed car, at its last position)
     assert rewards[c] == pytest.approx((infos[c]["local_reward"] + infos[a]["local_reward"]) / 2)
     assert rewards[c] < -90
+
+
+def test_after_an_abort_the_car_may_ask_again_at_once_and_the_rule_decides(make):
+    """The reference re-targets at the next policy step: LANE_LEFT while returning from an abort is a request
+    (not ignored until the car has settled), checked by the lateral rule like any other: here the target-rear
+    car is still too close, so the rule turns it down again, midway (an abort, the car keeps returning)."""
+    env = make("light", "hss")
+    env.reset(seed=0, options={"spawns": [Spawn(True, 340.0, 20.0), Spawn(False, 316.0, 20.0)]})
+    aborts, could_ask = [], []
+    for k in range(25):
+        if not env.agents:
+            break
+        if aborts:  # after the first abort: ask again every step
+            could_ask.append(env.merge_possible("cav_0"))
+            action = LANE_LEFT
+        else:
+            action = LANE_LEFT if k == 0 else IDLE if k == 1 else SLOWER
+        _, _, _, _, infos = env.step(
+            {"cav_0": action, "cav_1": FASTER} if "cav_1" in env.agents else {"cav_0": action}
+        )
+        if "cav_0" in infos and infos["cav_0"]["lane_change_aborted"]:
+            aborts.append(k)
+    assert could_ask and could_ask[0]  # it could ask while still returning
+    assert len(aborts) >= 2 and aborts[1] == aborts[0] + 1  # asked at once, turned down midway by the rule
+    assert env.episode_metrics()["crashes"] == 0

@@ -160,13 +160,14 @@ class MergeEnv(ParallelEnv):
         self.sim.close()
 
     def merge_possible(self, agent: str) -> bool:
-        """Whether LANE_LEFT would start a lane change now: only from the acceleration lane into the main lane."""
-        slot, cars, changes = self._slot[agent], self._cars, self._lane_changes
+        """Whether LANE_LEFT would request a lane change now: only from the acceleration lane into the main lane,
+        and none requested yet. A car returning from an aborted change may ask again at once (the reference
+        re-targets at the next policy step); the lateral rule decides, as for any request."""
+        slot, cars = self._slot[agent], self._cars
         return bool(
             cars["lane"][slot] == ACCEL
             and cars["x"][slot] < road.MERGE_END_X
-            and math.isnan(changes["goal"][slot])
-            and math.isnan(changes["target"][slot])
+            and math.isnan(self._lane_changes["target"][slot])
         )
 
     # -- metrics --------------------------------------------------------------------------------------------
@@ -225,11 +226,9 @@ class MergeEnv(ParallelEnv):
                 )
                 self._cars["target_speed"][slot] = speeds[min(max(index, 0), last)]
             elif action == LANE_LEFT and self.merge_possible(agent):
-                self._lane_changes[slot] = (
-                    road.MAIN_LANE_Y,
-                    np.nan,
-                    road.ACCEL_LANE_Y,
-                )  # target, goal, origin
+                # the goal stays: a car steering back after an abort occupies both lanes until the rule decides
+                self._lane_changes["target"][slot] = road.MAIN_LANE_Y
+                self._lane_changes["origin"][slot] = road.ACCEL_LANE_Y
 
     def _simulate(self, counts: np.ndarray) -> tuple[list[str], list[str]]:
         """The policy step's SUMO steps; each: read the cars, certify their commands, actuate, advance SUMO.
