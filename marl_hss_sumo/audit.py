@@ -192,11 +192,14 @@ def _moment(env: MergeEnv, before, seed: int, step: int, car: str, th: float) ->
     )  # fmt: skip
 
 
-def run_episode(env: MergeEnv, policy: str, seed: int, probe: CommandProbe | None = None) -> EpisodeRecord:
-    """One seeded episode: env seed ``seed``, policy randomness ``default_rng([seed])``."""
+def run_episode(
+    env: MergeEnv, policy: str, seed: int, probe: CommandProbe | None = None, options: dict | None = None
+) -> EpisodeRecord:
+    """One seeded episode: env seed ``seed``, policy randomness ``default_rng([seed])``; ``options`` go to
+    ``env.reset`` (e.g. a ``video_file``)."""
     act = make_policy(policy)
     rng = np.random.default_rng([seed])
-    env.reset(seed=seed)
+    env.reset(seed=seed, options=options)
     initial_h = _initial_h(env)
     if probe is not None:
         probe.reset()
@@ -324,12 +327,23 @@ def summarise(
     )
 
 
-def run_audit(env: MergeEnv, policy: str, episodes: int, seed: int = 0, comfort: bool = False) -> AuditResult:
-    """``episodes`` seeded episodes (seeds ``seed`` ... ``seed + episodes - 1``) of one env and policy."""
+def run_audit(
+    env: MergeEnv,
+    policy: str,
+    episodes: int,
+    seed: int = 0,
+    comfort: bool = False,
+    options: Callable[[int, int], dict | None] | None = None,
+) -> AuditResult:
+    """``episodes`` seeded episodes (seeds ``seed`` ... ``seed + episodes - 1``) of one env and policy;
+    ``options(k, seed)``: the ``env.reset`` options of episode k (e.g. a video for the first few), or None."""
     make_policy(policy)  # an unknown name fails before any episode
     probe = CommandProbe(env) if comfort else None
     start = time.perf_counter()
-    records = [run_episode(env, policy, seed + k, probe) for k in range(episodes)]
+    records = [
+        run_episode(env, policy, seed + k, probe, options(k, seed + k) if options else None)
+        for k in range(episodes)
+    ]
     return summarise(
         records, scenario=env.scenario.name, shield=env.shield_mode,
         barrier=env.scenario.shield.barrier if env.shield_mode == "hss" else "-", policy=policy,

@@ -10,14 +10,15 @@ import re
 import sys
 import time
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import typer
 from rich.console import Console
 from rich.table import Table
 
 from marl_hss_sumo.marl.workers import WorkerError
-from marl_hss_sumo.scenario import ScenarioError, load_scenario
+from marl_hss_sumo.scenario import ScenarioError, ShieldMode, load_scenario
+from marl_hss_sumo.shield.params import Barrier
 from marl_hss_sumo.sumo.locate import SumoError, backend_available, find_sumo
 
 app = typer.Typer(
@@ -49,6 +50,10 @@ def main(
 
 ScenarioOpt = Annotated[
     str, typer.Option("--scenario", "-s", help="Scenario name (light, moderate) or path to a .toml file.")
+]
+VideoFormatOpt = Annotated[
+    Literal["gif", "mp4"],
+    typer.Option(help="gif (needs nothing more) or mp4 (pip install 'marl-hss-sumo[video]')."),
 ]
 SetOpt = Annotated[
     list[str] | None,
@@ -108,6 +113,9 @@ def doctor(
     if not backends["sumolib"]["importable"]:
         problems.append(backends["sumolib"]["where"])
     report["native_fcd_replay"] = install.native_fcd_replay if report["version"] else None
+    from marl_hss_sumo.sumo.replay import display_status
+
+    report["display"] = display_status()
     report["problems"] = problems
     if as_json:
         print(json.dumps(report, indent=2))
@@ -121,6 +129,7 @@ def doctor(
             table.add_row(
                 f"import {name}", ("[green]yes[/] " if info["importable"] else "[red]no[/] ") + info["where"]
             )
+        table.add_row("display (sumo-gui)", report["display"])
         replay = report["native_fcd_replay"]
         table.add_row(
             "FCD replay",
@@ -172,12 +181,17 @@ def stress(
     ] = "aggressive",
     episodes: Annotated[int, typer.Option(min=1, help="Number of seeded episodes.")] = 50,
     shield: Annotated[
-        str, typer.Option(help="hss (Hybrid Safety Shield) or none (unsafe baseline).")
+        ShieldMode, typer.Option(help="hss (Hybrid Safety Shield) or none (unsafe baseline).")
     ] = "hss",
     barrier: Annotated[
-        str | None, typer.Option(help="Shield barrier: paper or braking (default: the scenario's).")
+        Barrier | None, typer.Option(help="Shield barrier: paper or braking (default: the scenario's).")
     ] = None,
     seed: Annotated[int, typer.Option(help="Episode k uses seed SEED + k.")] = 0,
+    video: Annotated[
+        int, typer.Option(min=0, help="Record the first K episodes as videos into --video-dir.")
+    ] = 0,
+    video_dir: Annotated[Path, typer.Option(help="Where --video writes.")] = Path("videos"),
+    video_format: VideoFormatOpt = "gif",
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
 ) -> None:
     """Safety audit of one case: seeded episodes with a built-in policy; collisions, headways, interventions,
@@ -187,19 +201,27 @@ def stress(
 
     if policy not in POLICIES:
         raise fail(f"--policy {policy!r}: use one of {', '.join(POLICIES)}")
-    if shield not in ("hss", "none"):
-        raise fail(f"--shield {shield!r}: use hss or none")
     if barrier is not None:
-        if barrier not in ("paper", "braking"):
-            raise fail(f"--barrier {barrier!r}: use paper or braking")
         overrides = [*(overrides or []), f"shield.barrier={barrier}"]
     config = scenario_or_exit(scenario, overrides)
+    case = f"{config.name}-{shield}-{config.shield.barrier if shield == 'hss' else 'unshielded'}-{policy}"
+
+    def options(k: int, episode_seed: int) -> dict | None:
+        if k >= video:
+            return None
+        stem = video_dir / f"{case}-seed{episode_seed}"
+        return {"video_file": f"{stem}.{video_format}", "telemetry_file": f"{stem}.csv"}
+
     try:
         env = MergeEnv(config, shield=shield)
-        result = run_audit(env, policy, episodes, seed, comfort=True)
+        result = run_audit(env, policy, episodes, seed, comfort=True, options=options)
         env.close()
-    except SumoError as err:
-        raise fail(str(err)) from None
+    except (SumoError, ValueError) as err:
+        raise fail(_short(err)) from None
+    if video:
+        console.print(
+            f"videos: {video_dir}/{case}-seed*.{video_format} (and the telemetry CSVs)", highlight=False
+        )
     if as_json:
         print(json.dumps(result.as_dict()))
         return
@@ -426,7 +448,7 @@ def _workers(requested: int | None) -> int:
 def train(
     scenario: ScenarioOpt = "moderate",
     shield: Annotated[
-        str, typer.Option(help="hss: MARL-HSS (shielded); none: the unsafe MARL baseline.")
+        ShieldMode, typer.Option(help="hss: MARL-HSS (shielded); none: the unsafe MARL baseline.")
     ] = "hss",
     seed: Annotated[
         int, typer.Option(min=0, max=1999, help="Run seed: weights, sampling, training env seeds.")
@@ -491,8 +513,6 @@ def train(
                 )
         else:
             config = scenario_or_exit(scenario, overrides)
-            if shield not in ("hss", "none"):
-                raise fail(f"--shield {shield!r}: use hss or none")
             if name is not None and not _SLUG.fullmatch(name):
                 raise fail(
                     f"--name {name!r}: use letters, digits, '.', '_' and '-' only (a folder inside --out)"
@@ -592,8 +612,13 @@ def evaluate(
         int, typer.Option(min=1, help="Evaluation episodes on fixed seeds training never saw.")
     ] = 100,
     fcd: Annotated[
-        int, typer.Option(min=0, help="Write SUMO FCD for the first K episodes into RUN/evaluation/.")
-    ] = 0,
+        int,
+        typer.Option(
+            min=0, help="Write SUMO FCD and telemetry for the first K episodes (replay, plot-episode)."
+        ),
+    ] = 1,
+    video: Annotated[int, typer.Option(min=0, help="Record the first K episodes as videos.")] = 0,
+    video_format: VideoFormatOpt = "gif",
     workers: Annotated[int | None, typer.Option(min=1, help="Worker processes (default: CPU cores).")] = None,
     stochastic: Annotated[bool, typer.Option(help="Sample actions instead of the greedy policy.")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as one JSON object.")] = False,
@@ -614,7 +639,14 @@ def evaluate(
         fcd_dir.mkdir(parents=True, exist_ok=True)
 
     def options(i: int, seed: int):
-        return {"fcd_file": str(fcd_dir / f"episode-{i}.xml")} if i < fcd else None
+        chosen = {}
+        if i < fcd:
+            chosen["fcd_file"] = str(fcd_dir / f"episode-{i}.xml")
+        if i < max(fcd, video):
+            chosen["telemetry_file"] = str(out_dir / "telemetry" / f"episode-{i}.csv")
+        if i < video:
+            chosen["video_file"] = str(out_dir / "video" / f"episode-{i}.{video_format}")
+        return chosen or None
 
     try:
         frame, summary = tr.evaluate_checkpoint(
@@ -636,7 +668,8 @@ def evaluate(
     for key, value in summary.items():
         table.add_row(key, f"{value:.4g}" if isinstance(value, float) else str(value))
     console.print(table)
-    console.print(f"written: {out_dir}/episodes.csv, summary.json" + (f", {fcd} FCD files" if fcd else ""))
+    extras = (f", {fcd} FCD files (fcd/)" if fcd else "") + (f", {video} videos (video/)" if video else "")
+    console.print(f"written: {out_dir}/episodes.csv, summary.json{extras}", highlight=False)
 
 
 @app.command()
@@ -648,8 +681,16 @@ def replay(
         bool, typer.Option(help="Place cars with moveToXY (exact; the only way on SUMO < 1.20).")
     ] = False,
     gui: Annotated[bool, typer.Option(help="Open sumo-gui (--no-gui replays headless, as a check).")] = True,
+    speed: Annotated[float, typer.Option(help="Playback speed: 1 = real time, 2 = twice as fast.")] = 1.0,
+    screenshot: Annotated[
+        Path | None,
+        typer.Option(help="Save a PNG of the merge area (under Xvfb when there is no display) and exit."),
+    ] = None,
+    at: Annotated[
+        float | None, typer.Option(help="With --screenshot: the time [s] (default: the end).")
+    ] = None,
 ) -> None:
-    """Replay an episode's FCD output in sumo-gui."""
+    """Replay an episode's FCD output in sumo-gui, at real time; the window stays open at the end."""
     from marl_hss_sumo.scenario import Scenario
     from marl_hss_sumo.sumo import replay as rp
 
@@ -662,13 +703,64 @@ def replay(
         raise fail(f"FCD file {fcd} does not exist; write one with `marl-hss-sumo evaluate RUN --fcd K`")
     try:
         install = find_sumo()
-        if exact or not install.native_fcd_replay:
-            frames = rp.replay_exact(fcd, scenario, gui=gui)
+        if screenshot is not None:  # exact: the same on every SUMO version
+            with rp.display():
+                frames = rp.replay_exact(fcd, scenario, screenshot=screenshot, at=at)
+            if not screenshot.is_file():
+                raise SumoError(f"sumo-gui did not write {screenshot}")
+            console.print(f"written: {screenshot} (after {frames} frames)", highlight=False)
+        elif exact or not install.native_fcd_replay:
+            frames = rp.replay_exact(fcd, scenario, gui=gui, speed=speed)
             console.print(f"replayed {frames} frames of {fcd}", highlight=False)
         else:
-            raise typer.Exit(rp.launch_native(fcd, scenario, gui=gui))
+            raise typer.Exit(rp.launch_native(fcd, scenario, gui=gui, speed=speed))
     except SumoError as err:
         raise fail(str(err)) from None
+
+
+@app.command("plot-episode")
+def plot_episode(
+    target: Annotated[
+        Path, typer.Argument(help="A run directory (with --episode), a telemetry CSV, or an FCD file.")
+    ],
+    episode: Annotated[int, typer.Option(help="Episode k of RUN/evaluation/<checkpoint>/.")] = 0,
+    checkpoint: Annotated[str, typer.Option(help="Which evaluation folder of the run.")] = "best",
+    out: Annotated[
+        Path | None, typer.Option(help="Output path without suffix (PNG and PDF are written).")
+    ] = None,
+) -> None:
+    """One episode: the space-time diagram, every car's time headway, and the shield's interventions over time."""
+    import pandas as pd
+
+    from marl_hss_sumo.plots import episode_from_fcd, plot_episode
+
+    if target.is_dir():
+        folder = target / "evaluation" / checkpoint
+        candidates = [
+            folder / "telemetry" / f"episode-{episode}.csv",
+            folder / "fcd" / f"episode-{episode}.xml",
+        ]
+    elif target.suffix == ".xml":  # its telemetry, when evaluate wrote one beside it, has the shield's events
+        candidates = [target.parent.parent / "telemetry" / f"{target.stem}.csv", target]
+    else:
+        candidates = [target]
+    source = next((path for path in candidates if path.is_file()), None)
+    if source is None:
+        raise fail(
+            f"none of {', '.join(map(str, candidates))} exists; write one with "
+            "`marl-hss-sumo evaluate RUN --fcd K` (or `stress --video K`)"
+        )
+    try:
+        frame = episode_from_fcd(source) if source.suffix == ".xml" else pd.read_csv(source)
+        missing = {"time", "agent", "x", "lane", "speed", "time_headway", "intervened"} - set(frame.columns)
+        if missing:
+            raise ValueError(
+                f"{source} lacks the column(s) {', '.join(sorted(missing))}: not a telemetry CSV"
+            )
+        written = plot_episode(frame, out or source.with_suffix(""), title=str(source))
+    except (SumoError, ValueError, pd.errors.ParserError) as err:
+        raise fail(str(err)) from None
+    console.print(f"written: {', '.join(map(str, written))}", highlight=False)
 
 
 @app.command()

@@ -60,3 +60,98 @@ def plot_training(runs: list[Path], out: Path) -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=130)
     plt.close(fig)
+
+
+# -- one episode ----------------------------------------------------------------------------------------------
+EPISODE_COLUMNS = ("time", "agent", "x", "lane", "speed", "time_headway", "intervened", "changing_lanes")
+
+
+def episode_from_fcd(fcd: Path) -> pd.DataFrame:
+    """An FCD file as the episode table of :func:`plot_episode` (no shield telemetry: ``intervened`` is nan). The
+    time headway comes from the env's own neighbour search on each recorded step."""
+    from marl_hss_sumo.env.kernels import ROAD, snapshot_neighbours
+    from marl_hss_sumo.jit import record
+    from marl_hss_sumo.sumo import network as road
+    from marl_hss_sumo.sumo.replay import parse_vehicle, read_fcd
+    from marl_hss_sumo.sumo.simulation import ACCEL, MAIN, RAMP, _road_geometry
+
+    geometry = _road_geometry(str(road.build_network().net_file))
+    names = {MAIN: "main", ACCEL: "acceleration", RAMP: "ramp"}
+    constants = record(
+        ROAD, half_width=1.0, wall_x=road.MERGE_END_X, band_hi=road.ACCEL_LANE_Y + road.LANE_WIDTH / 2,
+        accel_y=road.ACCEL_LANE_Y, main_y=road.MAIN_LANE_Y, ramp=RAMP, main=MAIN, accel=ACCEL, gain=0.0, a_min=0.0,
+        a_max=0.0, dt=0.0, min_speed=0.1, settle=0.0, reach=0.0,
+    )  # fmt: skip
+    rows = []
+    for time, vehicles in read_fcd(fcd):
+        parsed = [parse_vehicle(v, fcd, time) for v in vehicles]
+        if not parsed:
+            continue
+        ids, lanes = [p[0].split(".")[0] for p in parsed], [v["lane"] for v in vehicles]
+        x, y = np.array([p[3] for p in parsed]), np.array([p[4] for p in parsed])
+        speed = np.array([p[6] for p in parsed])
+        code = np.array([geometry.lane_code.get(lane, MAIN) for lane in lanes])
+        kin = pd.DataFrame({"x": x, "y": geometry.road_lateral(x, y.copy(), code), "length": 5.0})
+        gap = snapshot_neighbours(constants, kin.to_records())["physical_gap"]
+        th = gap / np.maximum(speed, 0.1)
+        rows += [
+            (time, ids[i], x[i], names[int(code[i])], speed[i], th[i], np.nan, False) for i in range(len(ids))
+        ]
+    return pd.DataFrame(rows, columns=list(EPISODE_COLUMNS))
+
+
+def plot_episode(episode: pd.DataFrame, out: Path, title: str = "") -> list[Path]:
+    """The space-time diagram (x against t per car, coloured by speed, lane changes marked), every car's time
+    headway with the 0.5 s line, and the shield's interventions over time; written as PNG and PDF."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import LineCollection
+
+    fig, (space, headway, shield) = plt.subplots(3, 1, figsize=(9, 9), sharex=True, height_ratios=[3, 2, 1])
+    norm = plt.Normalize(0.0, max(30.0, float(episode["speed"].max())))
+    for agent, car in episode.groupby("agent", sort=True):
+        points = car[["time", "x"]].to_numpy()
+        segments = np.stack([points[:-1], points[1:]], axis=1)
+        lines = LineCollection(segments, cmap="viridis", norm=norm, linewidths=2)
+        lines.set_array(car["speed"].to_numpy()[:-1])
+        space.add_collection(lines)
+        previous = car[
+            "lane"
+        ].shift()  # into or out of the main lane (the ramp runs on into the acceleration lane)
+        moved = (
+            (car["lane"] != previous) & previous.notna() & ((car["lane"] == "main") | (previous == "main"))
+        )
+        changes = car[moved]
+        space.scatter(changes["time"], changes["x"], marker="^", color="black", s=18, zorder=3)
+        space.annotate(
+            agent.rsplit("_", 1)[-1], points[-1], fontsize=7, xytext=(2, 0), textcoords="offset points"
+        )
+        headway.plot(car["time"], car["time_headway"].clip(upper=5.0), lw=1, label=agent)
+    space.autoscale_view()
+    space.axhline(420.0, color="grey", ls=":", lw=1)
+    space.set_ylabel("x [m]  (▲ lane change, ⋯ end of the acceleration lane)")
+    fig.colorbar(lines, ax=space, label="speed [m/s]")
+    headway.axhline(0.5, color="red", ls="--", lw=1, label="0.5 s")
+    headway.set_ylabel("time headway [s] (≤ 5 shown)")
+    headway.set_ylim(bottom=min(0.0, float(episode["time_headway"].min())))
+    per_step = episode.groupby("time")["intervened"].sum(min_count=1)
+    if per_step.notna().any():
+        shield.bar(per_step.index, per_step.to_numpy(), width=0.15, color="darkorange")
+        shield.set_ylabel("interventions\n(SUMO steps)")
+    else:
+        shield.text(
+            0.5, 0.5, "no shield telemetry (an FCD file alone)", ha="center", transform=shield.transAxes
+        )
+    shield.set_xlabel("time [s]")
+    fig.suptitle(title or "episode")
+    fig.tight_layout()
+    written = []
+    for suffix in (".png", ".pdf"):
+        path = out.with_suffix(suffix)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(path, dpi=120)
+        written.append(path)
+    plt.close(fig)
+    return written

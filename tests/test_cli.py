@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import imageio.v3 as iio
 import pandas as pd
 import pytest
 
@@ -83,9 +84,24 @@ def test_train_evaluate_resume_smoke(tmp_path: Path):
     assert json.loads((run_dir / "config.json").read_text())["run"]["scenario"]["name"] == "light"
     assert len(pd.read_csv(run_dir / "metrics/episodes.csv")) == 8
 
-    summary = json.loads(run("evaluate", str(run_dir), "--episodes", "3", "--fcd", "1", "--json").stdout)
+    summary = json.loads(
+        run("evaluate", str(run_dir), "--episodes", "3", "--fcd", "1", "--video", "1", "--json").stdout
+    )
     assert summary["episodes"] == 3 and summary["crash_count"] == 0
     assert (run_dir / "evaluation/best/fcd/episode-0.xml").stat().st_size > 1000
+    video = iio.imread(run_dir / "evaluation/best/video/episode-0.gif")
+    telemetry = pd.read_csv(run_dir / "evaluation/best/telemetry/episode-0.csv")
+    assert len(video) == telemetry["time"].nunique() == 101  # the reset's frame and one per policy step
+    assert not (run_dir / "evaluation/best/video/episode-1.gif").exists()
+    written = run("plot-episode", str(run_dir)).stdout
+    assert (run_dir / "evaluation/best/telemetry/episode-0.png").stat().st_size > 10_000, written
+    run(
+        "plot-episode",
+        str(run_dir / "evaluation/best/fcd/episode-0.xml"),
+        "--out",
+        str(tmp_path / "from-fcd"),
+    )
+    assert (tmp_path / "from-fcd.pdf").is_file()
     assert len(pd.read_csv(run_dir / "evaluation/best/episodes.csv")) == 3
 
     run("train", "--resume", str(run_dir), "--episodes", "12", "--workers", "1")

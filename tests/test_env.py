@@ -11,6 +11,7 @@ import pytest
 from pettingzoo.test import parallel_api_test, parallel_seed_test
 
 from marl_hss_sumo.audit import run_audit
+from marl_hss_sumo.env import kernels
 from marl_hss_sumo.env.merge_env import FASTER, IDLE, LANE_LEFT, SLOWER, MergeEnv
 from marl_hss_sumo.scenario import Spawn, load_scenario
 from marl_hss_sumo.sumo.simulation import ACCEL, MAIN
@@ -250,20 +251,25 @@ def test_after_an_abort_the_car_may_ask_again_at_once_and_the_rule_decides(make)
     car is still too close, so the rule turns it down again, midway (an abort, the car keeps returning)."""
     env = make("light", "hss")
     env.reset(seed=0, options={"spawns": [Spawn(True, 340.0, 20.0), Spawn(False, 316.0, 20.0)]})
-    aborts, could_ask = [], []
+    aborts = []
     for k in range(25):
         if not env.agents:
             break
-        if aborts:  # after the first abort: ask again every step
-            could_ask.append(env.merge_possible("cav_0"))
-            action = LANE_LEFT
-        else:
-            action = LANE_LEFT if k == 0 else IDLE if k == 1 else SLOWER
+        # LANE_LEFT, then hold and brake until the rule aborts; after the first abort, ask again every step
+        action = LANE_LEFT if aborts or k == 0 else IDLE if k == 1 else SLOWER
         _, _, _, _, infos = env.step(
             {"cav_0": action, "cav_1": FASTER} if "cav_1" in env.agents else {"cav_0": action}
         )
         if "cav_0" in infos and infos["cav_0"]["lane_change_aborted"]:
             aborts.append(k)
-    assert could_ask and could_ask[0]  # it could ask while still returning
+        if len(aborts) == 1 and k == aborts[0]:  # returning; a re-request keeps both lanes in its occupancy
+            assert env.merge_possible("cav_0")  # it may ask while still returning
+            env._apply_actions(["cav_0"], {"cav_0": LANE_LEFT})
+            change = env._lane_changes[0]
+            assert {change["origin"], change["goal"]} == {-6.0, -2.0} and change["target"] == -2.0
+            topo = kernels.neighbours(
+                env.road_constants, env._cars, env._lane_changes, np.array([0, 1]), True
+            )
+            assert topo["leader"][1] == 0  # the main-lane car behind still has it as its leader
     assert len(aborts) >= 2 and aborts[1] == aborts[0] + 1  # asked at once, turned down midway by the rule
     assert env.episode_metrics()["crashes"] == 0

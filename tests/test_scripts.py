@@ -43,3 +43,26 @@ def test_policy_comfort_on_a_tiny_run(tmp_path):
     assert (
         report["episodes"] == 2 and -12.5 - 1e-9 <= report["max_decel"] <= 0.0 and report["rms_jerk"] >= 0.0
     )
+
+
+@pytest.mark.sumo
+def test_readme_gifs_on_a_tiny_input(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "readme_gifs.py"), "--out", str(tmp_path), "--steps", "3"],
+        capture_output=True, text=True, check=False, timeout=300,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert {p.name for p in tmp_path.glob("*.gif")} == {"shielded_merge.gif", "unsafe_crash.gif"}
+
+
+@pytest.mark.sumo
+def test_trajectory_digest_compares_streams(tmp_path):
+    script = [sys.executable, str(ROOT / "scripts" / "trajectory_digest.py"), "--episodes", "1"]
+    first = subprocess.run(
+        [*script, "--out", str(tmp_path / "d.json")], capture_output=True, text=True, timeout=300
+    )
+    assert first.returncode == 0, first.stderr
+    again = subprocess.run(
+        [*script, "--compare", str(tmp_path / "d.json")], capture_output=True, text=True, timeout=300
+    )
+    assert again.returncode == 0 and "differ: none" in again.stderr  # the same code: the same trajectories

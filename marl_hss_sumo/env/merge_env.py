@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import functools
 import math
+import time
 import warnings
 from collections import Counter
 from pathlib import Path
@@ -45,7 +46,11 @@ class MergeEnv(ParallelEnv):
     """MARL-HSS at the 1420 m on-ramp. ``possible_agents`` is a fixed pool as large as the scenario's largest
     CAV count; each episode's CAVs are its first ``agents``. Crashed or departed agents are removed for good."""
 
-    metadata = {"name": "marl_hss_sumo_merge_v0", "render_modes": [], "is_parallelizable": True}
+    metadata = {
+        "name": "marl_hss_sumo_merge_v0",
+        "render_modes": ["human", "rgb_array"],
+        "is_parallelizable": True,
+    }
 
     def __init__(
         self,
@@ -55,7 +60,17 @@ class MergeEnv(ParallelEnv):
         *,
         backend: str | None = None,
         gui: bool = False,
+        render_mode: str | None = None,
+        follow: str | None = None,
     ) -> None:
+        """``render_mode``: ``"human"``, live sumo-gui playing at real time, following the CAV ``follow`` (default:
+        the first) with the cars coloured by their state (:data:`~marl_hss_sumo.env.render.STATE_COLOURS`);
+        ``"rgb_array"``, :meth:`render` returns top-down frames (no display needed). ``gui=True``: sumo-gui
+        without either (it waits for Play)."""
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise ValueError(
+                f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}"
+            )
         if shield not in get_args(ShieldMode):
             raise ValueError(f"shield must be one of {', '.join(get_args(ShieldMode))}, got {shield!r}")
         self.scenario = cfg = load_scenario(scenario) if isinstance(scenario, str) else scenario
@@ -68,7 +83,18 @@ class MergeEnv(ParallelEnv):
         self.state_space = obs_mod.state_space(cfg.observation, len(self.possible_agents))
         self.shield = HybridSafetyShield(cfg.shield) if shield == "hss" else None
         self._solve = self.shield.solve if self.shield and cfg.shield.solver != "closed_form" else None
-        self.sim = Simulation(cfg, backend=backend, gui=gui)
+        self.render_mode, self.follow = render_mode, follow
+        live = (
+            render_mode == "human"
+        )  # sumo-gui that runs at once (render() paces it) and closes with the env
+        live_args = ["--start", "--quit-on-end"] if live else []
+        self.sim = Simulation(cfg, backend=backend, gui=gui or live, extra_args=live_args)
+        self.metadata = {
+            **self.metadata,
+            "render_fps": 1.0 / (cfg.step_length * cfg.simulation.policy_period),
+        }
+        self._renderer = None
+        self._recorder = None
         self._target_speeds = np.asarray(cfg.motion.target_speeds, dtype=float)
         self._seed_rng = np.random.default_rng(seed)
         self._reward = reward_constants(cfg.reward)
@@ -85,15 +111,18 @@ class MergeEnv(ParallelEnv):
         return self._act_space
 
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None):
-        """``options``: ``spawns`` (a list of :class:`~marl_hss_sumo.scenario.Spawn`, instead of drawing them) and
-        ``fcd_file`` (write SUMO's floating car data there, for ``sumo-gui`` replay). Other keys are ignored, with
+        """``options``: ``spawns`` (a list of :class:`~marl_hss_sumo.scenario.Spawn`, instead of drawing them),
+        ``fcd_file`` (write SUMO's floating car data there, for ``sumo-gui`` replay), ``video_file`` (.gif or .mp4
+        of the top-down frames) and ``telemetry_file`` (CSV: every agent's position, speed, time headway and
+        shield events per policy step), the last two written when the episode ends. Other keys are ignored, with
         a warning (PettingZoo's API test passes some)."""
         options = dict(options or {})
-        unknown = set(options) - {"spawns", "fcd_file"}
+        unknown = set(options) - {"spawns", "fcd_file", "video_file", "telemetry_file"}
         if unknown:
             warnings.warn(f"reset: ignoring unknown option(s) {', '.join(sorted(unknown))}", stacklevel=2)
         if seed is None:
             seed = int(self._seed_rng.integers(0, 2**31 - 1))
+        self._finish_recording()  # an episode cut short still leaves its files
         self._allocate()
         spawns = options.get("spawns") or draw_spawns(self.scenario.traffic, seed)
         if len(spawns) > len(self.possible_agents):
@@ -122,6 +151,14 @@ class MergeEnv(ParallelEnv):
         )
         self._n_cars = len(spawns)  # the most cars alive at once: cars only leave during an episode
         observations = self._observe(slots)
+        if options.get("video_file") or options.get("telemetry_file"):
+            from marl_hss_sumo.env.render import EpisodeRecorder
+
+            fps = self.metadata["render_fps"]
+            self._recorder = EpisodeRecorder(options.get("video_file"), options.get("telemetry_file"), fps)
+        self._record()
+        if self.render_mode == "human":
+            self.render()
         return {a: observations[i] for i, a in enumerate(self.agents)}, {a: {} for a in self.agents}
 
     def step(self, actions: dict[str, int]):
@@ -140,7 +177,13 @@ class MergeEnv(ParallelEnv):
         terminations, truncations = self._done(acting, crashed, left)
         infos = self._infos(acting, slots, counts, crashed, terms, local)
         self._accumulate(slots, counts)
+        self._last_step = (counts, crashed)
         self.agents = [a for a in acting if not (terminations[a] or truncations[a])]
+        self._record()
+        if not self.agents:
+            self._finish_recording()
+        if self.render_mode == "human":
+            self.render()
         obs = {agent: observations[i] for i, agent in enumerate(acting)}
         rewards = dict(zip(acting, regional.tolist(), strict=True))
         return obs, rewards, terminations, truncations, infos
@@ -157,7 +200,85 @@ class MergeEnv(ParallelEnv):
         return state
 
     def close(self) -> None:
+        self._finish_recording()
         self.sim.close()
+
+    def render(self) -> np.ndarray | None:
+        """``rgb_array``: the current frame (H×W×3 uint8). ``human``: colour the cars in sumo-gui and follow one."""
+        if self.render_mode == "rgb_array":
+            return self._top_down()
+        if self.render_mode == "human":
+            from marl_hss_sumo.env.render import STATE_COLOURS
+
+            frame = self.frame_state()
+            for name, state in zip(frame.labels, frame.state.tolist(), strict=True):
+                if name in self.sim.names:
+                    self.sim.api.vehicle.setColor(self.sim._sumo_id[name], (*STATE_COLOURS[state], 255))
+            follow = self.follow or (self.agents[0] if self.agents else None)
+            if follow in self.sim.names:
+                self.sim.api.gui.trackVehicle("View #0", self.sim._sumo_id[follow])
+            if self._policy_steps == 0:
+                self.sim.api.gui.setZoom("View #0", 600.0)  # about 200 m of road around the followed car
+                self._wall_start = time.perf_counter()
+            # real time: the policy step's SUMO time has passed on the wall clock too
+            ahead = self._wall_start + frame.time - time.perf_counter()
+            if ahead > 0:
+                time.sleep(ahead)
+        return None
+
+    def _top_down(self) -> np.ndarray:
+        if self._renderer is None:
+            from marl_hss_sumo.env.render import TopDown
+
+            self._renderer = TopDown(self.sim.geometry.ramp_x, self.sim.geometry.ramp_y)
+        return self._renderer.render(self.frame_state())
+
+    def _record(self) -> None:
+        """This step's frame and telemetry rows into the episode's recorder, if one was asked for."""
+        if self._recorder is None:
+            return
+        frame = self.frame_state()
+        counts, crashed = self._last_step
+        lane_names = {MAIN: "main", ACCEL: "acceleration", RAMP: "ramp"}
+        rows = []
+        for i, (name, slot) in enumerate(zip(frame.labels, frame.slots.tolist(), strict=True)):
+            count = counts[slot]
+            rows.append((
+                frame.time, name, float(frame.x[i]), float(frame.y[i]), lane_names[int(self._cars["lane"][slot])],
+                float(self._cars["speed"][slot]), float(count["min_th"]) if self._policy_steps else math.nan,
+                int(count["intervened"]), int(count["infeasible"]), int(count["aborted"]), int(count["refused"]),
+                not math.isnan(self._lane_changes["goal"][slot]), self._crash_kind[slot] if name in crashed else "",
+            ))  # fmt: skip
+        self._recorder.add(self._top_down() if self._recorder.video else None, rows)
+
+    def _finish_recording(self) -> None:
+        if getattr(self, "_recorder", None) is not None:
+            self._recorder.finish()
+        self._recorder = None
+
+    def frame_state(self):
+        """What the renderers show now: every car of the episode still on the road or crashed in the last step,
+        in world coordinates, with its state (:mod:`marl_hss_sumo.env.render`)."""
+        from marl_hss_sumo.env import render
+
+        counts, crashed = self._last_step
+        cars, changes = self._cars, self._lane_changes
+        slots = [self._slot[a] for a in self.possible_agents if cars["alive"][self._slot[a]] or a in crashed]
+        slots = np.array(slots, dtype=np.int64)
+        state = np.full(len(slots), render.NORMAL)
+        state[counts["intervened"][slots] > 0] = render.INTERVENED
+        state[changes["goal"][slots] == changes["goal"][slots]] = render.CHANGING
+        state[(counts["refused"][slots] + counts["aborted"][slots]) > 0] = render.REFUSED
+        state[np.isin(slots, [self._slot[a] for a in crashed])] = render.CRASHED
+        x, lane = cars["x"][slots], cars["lane"][slots]
+        alive = cars["alive"][slots]
+        return render.FrameState(
+            time=self._policy_steps * self.scenario.simulation.policy_period * self.dt,
+            x=x, y=self.sim.geometry.world_lateral(x, cars["y"][slots], lane), heading=cars["heading"][slots],
+            length=cars["length"][slots], state=state, labels=[self.possible_agents[s] for s in slots], slots=slots,
+            mean_speed=float(cars["speed"][slots][alive].mean()) if alive.any() else 0.0,
+            min_time_headway=self._min_th, interventions=int(self._totals["intervened"]),
+        )  # fmt: skip
 
     def merge_possible(self, agent: str) -> bool:
         """Whether LANE_LEFT would request a lane change now: only from the acceleration lane into the main lane,
@@ -226,9 +347,15 @@ class MergeEnv(ParallelEnv):
                 )
                 self._cars["target_speed"][slot] = speeds[min(max(index, 0), last)]
             elif action == LANE_LEFT and self.merge_possible(agent):
-                # the goal stays: a car steering back after an abort occupies both lanes until the rule decides
-                self._lane_changes["target"][slot] = road.MAIN_LANE_Y
-                self._lane_changes["origin"][slot] = road.ACCEL_LANE_Y
+                changes = self._lane_changes
+                if not math.isnan(
+                    changes["goal"][slot]
+                ):  # steering back after an abort: resume towards the main
+                    changes["goal"][slot] = (
+                        road.MAIN_LANE_Y
+                    )  # lane, both lanes still occupied; the lateral rule
+                    # confirms or aborts it again in the very next SUMO step, before anything is actuated
+                changes["target"][slot], changes["origin"][slot] = road.MAIN_LANE_Y, road.ACCEL_LANE_Y
 
     def _simulate(self, counts: np.ndarray) -> tuple[list[str], list[str]]:
         """The policy step's SUMO steps; each: read the cars, certify their commands, actuate, advance SUMO.
@@ -349,6 +476,7 @@ class MergeEnv(ParallelEnv):
         self._policy_steps = self._vehicle_steps = self._solver_fallbacks = self._n_cars = 0
         self._speed_sum, self._min_th = 0.0, math.inf
         self._kinematics_cache: tuple[np.ndarray, np.ndarray] | None = None
+        self._last_step: tuple[np.ndarray, list[str]] = (np.zeros(n, COUNTS), [])
 
     def _index(self, names: list[str]) -> np.ndarray:
         """Slots of ``names`` (cached while the cars stay the same: do not modify the array)."""

@@ -167,6 +167,14 @@ class RoadGeometry:
             y[on_ramp] -= centre - road.ACCEL_LANE_Y
         return y
 
+    def world_lateral(self, x: np.ndarray, y: np.ndarray, lane: np.ndarray) -> np.ndarray:
+        """The road-frame lateral coordinate -> world y (a new array): :meth:`road_lateral` undone."""
+        y = np.array(y, dtype=float)
+        on_ramp = lane == RAMP
+        if on_ramp.any():
+            y[on_ramp] += np.interp(x[on_ramp], self.ramp_x, self.ramp_y) - road.ACCEL_LANE_Y
+        return y
+
 
 @functools.cache
 def _road_geometry(net_file: str) -> RoadGeometry:

@@ -1,0 +1,201 @@
+"""Watching episodes: a top-down frame renderer that needs no display, and the colours both views share.
+
+:class:`TopDown` draws the road (main lane, acceleration lane, the converging ramp) and the cars in world
+coordinates with Pillow: x at ``px_per_m``, y exaggerated ``y_stretch`` times so that a 4 m lane is legible on a
+road 1420 m long, and an overlay with the time, mean speed, min time headway and the interventions so far.
+``MergeEnv(render_mode="rgb_array").render()`` returns its frames; ``"human"`` shows the same states live in
+sumo-gui with :data:`STATE_COLOURS`.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from PIL import Image, ImageDraw
+
+from marl_hss_sumo.sumo import network as road
+
+# a car's state in one policy step, most important first (a crashed car that also intervened is drawn crashed)
+CRASHED, REFUSED, CHANGING, INTERVENED, NORMAL = range(5)
+STATE_NAMES = ("crashed", "refused/aborted", "changing lanes", "shield intervening", "free")
+STATE_COLOURS = ((220, 30, 30), (200, 0, 200), (40, 110, 240), (255, 150, 0), (30, 170, 70))  # RGB
+ASPHALT, MARKING, GRASS, TEXT = (70, 70, 76), (235, 235, 235), (226, 236, 220), (20, 20, 20)
+
+
+@dataclass(frozen=True)
+class FrameState:
+    """What one frame shows (arrays: one entry per car drawn; world coordinates of the front bumper)."""
+
+    time: float
+    x: np.ndarray
+    y: np.ndarray
+    heading: np.ndarray
+    length: np.ndarray
+    state: np.ndarray
+    labels: list[str]
+    """The cars' names."""
+    slots: np.ndarray
+    mean_speed: float
+    min_time_headway: float
+    interventions: int
+
+
+class TopDown:
+    """Renders :class:`FrameState` as ``H×W×3 uint8`` frames of the road between ``x_range`` (world x, m)."""
+
+    def __init__(
+        self,
+        ramp_x: np.ndarray,
+        ramp_y: np.ndarray,
+        x_range: tuple[float, float] = (0.0, 720.0),
+        px_per_m: float = 2.0,
+        y_stretch: float = 2.5,
+        car_width: float = 2.0,
+    ) -> None:
+        self.x0, self.x1 = x_range
+        self.sx, self.sy = px_per_m, px_per_m * y_stretch
+        self.car_width = car_width
+        self.y_top, y_bottom = 2.0, -16.0  # world y shown: the main road's edge to below the ramp
+        self.overlay = 22
+        self.width = int(round((self.x1 - self.x0) * self.sx))
+        self.height = int(round((self.y_top - y_bottom) * self.sy)) + self.overlay
+        self._background = self._draw_road(np.asarray(ramp_x), np.asarray(ramp_y))
+
+    def _px(self, x, y):
+        return (np.asarray(x) - self.x0) * self.sx, self.overlay + (self.y_top - np.asarray(y)) * self.sy
+
+    def _band(self, draw: ImageDraw.ImageDraw, x0: float, x1: float, y_low: float, y_high: float) -> None:
+        (a, b), (top, bottom) = self._px([x0, x1], [y_high, y_low])
+        draw.rectangle([a, top, b, bottom], fill=ASPHALT)
+
+    def _draw_road(self, ramp_x: np.ndarray, ramp_y: np.ndarray) -> Image.Image:
+        image = Image.new("RGB", (self.width, self.height), GRASS)
+        draw = ImageDraw.Draw(image)
+        half = road.LANE_WIDTH / 2
+        self._band(draw, 0.0, road.ROAD_END_X, road.MAIN_LANE_Y - half, road.MAIN_LANE_Y + half)
+        self._band(
+            draw, road.MERGE_START_X, road.MERGE_END_X, road.ACCEL_LANE_Y - half, road.ACCEL_LANE_Y + half
+        )
+        self._band(draw, 0.0, road.RAMP_STRAIGHT_END_X, ramp_y[0] - half, ramp_y[0] + half)
+        # the converging ramp: its centre line widened to a lane on both sides, as one polygon
+        direction = np.gradient(np.stack([ramp_x, ramp_y]), axis=1)
+        normal = np.stack([-direction[1], direction[0]]) / np.hypot(*direction)
+        left, right = np.stack([ramp_x, ramp_y]) + half * normal, np.stack([ramp_x, ramp_y]) - half * normal
+        outline = np.concatenate([left, right[:, ::-1]], axis=1)
+        px, py = self._px(outline[0], outline[1])
+        draw.polygon(list(zip(px.tolist(), py.tolist(), strict=True)), fill=ASPHALT)
+        # the lane border between the acceleration lane and the main road, dashed; the dead end, solid
+        start, border = self._px(road.MERGE_START_X, road.MAIN_LANE_Y - half)
+        end, _ = self._px(road.MERGE_END_X, 0.0)
+        for dash in np.arange(float(start), float(end), 12.0):
+            draw.line(
+                [dash, float(border), min(dash + 6.0, float(end)), float(border)], fill=MARKING, width=1
+            )
+        _, top = self._px(0.0, road.ACCEL_LANE_Y + half)
+        _, bottom = self._px(0.0, road.ACCEL_LANE_Y - half)
+        draw.line([float(end), float(top), float(end), float(bottom)], fill=STATE_COLOURS[CRASHED], width=2)
+        return image
+
+    def render(self, frame: FrameState) -> np.ndarray:
+        image = self._background.copy()
+        draw = ImageDraw.Draw(image)
+        # a car is a rectangle from its rear to its front bumper, turned by its heading (exaggerated in y)
+        half_w = self.car_width / 2
+        for x, y, heading, length, state, label in zip(
+            frame.x.tolist(), frame.y.tolist(), frame.heading.tolist(), frame.length.tolist(),
+            frame.state.tolist(), frame.labels, strict=True,
+        ):  # fmt: skip
+            along = np.array([np.cos(heading), np.sin(heading)])
+            side = np.array([-along[1], along[0]])
+            front = np.array([x, y])
+            corners = [front + side * half_w, front - side * half_w]
+            corners += [front - along * length - side * half_w, front - along * length + side * half_w]
+            px, py = self._px([c[0] for c in corners], [c[1] for c in corners])
+            draw.polygon(
+                list(zip(px.tolist(), py.tolist(), strict=True)), fill=STATE_COLOURS[state], outline=TEXT
+            )
+            if self.sx >= 1.0 and label:
+                draw.text((float(px[0]) - 8, float(py.min()) - 11), label.rsplit("_", 1)[-1], fill=TEXT)
+        th = "-" if not np.isfinite(frame.min_time_headway) else f"{frame.min_time_headway:.2f} s"
+        draw.rectangle([0, 0, self.width, self.overlay - 2], fill=(255, 255, 255))
+        draw.text(
+            (6, 5),
+            f"t = {frame.time:5.1f} s   mean speed {frame.mean_speed:5.1f} m/s   min TH {th}   "
+            f"interventions {frame.interventions}",
+            fill=TEXT,
+        )
+        legend_x = self.width - 6
+        for state in (NORMAL, INTERVENED, CHANGING, REFUSED, CRASHED):
+            name = STATE_NAMES[state]
+            legend_x -= 12 + draw.textlength(name) + 13
+            draw.rectangle([legend_x, 6, legend_x + 10, 15], fill=STATE_COLOURS[state])
+            draw.text((legend_x + 13, 5), name, fill=TEXT)
+        return np.asarray(image, dtype=np.uint8)
+
+
+TELEMETRY_COLUMNS = ("time", "agent", "x", "y", "lane", "speed", "time_headway", "intervened", "infeasible",
+                     "lane_change_aborted", "lane_change_refused", "changing_lanes", "crash")  # fmt: skip
+
+
+class EpisodeRecorder:
+    """One episode's frames (``video``: .gif, or .mp4 with the ``video`` extra) and per-step telemetry (``telemetry``:
+    CSV, one row per agent and policy step), each written atomically when the episode ends."""
+
+    def __init__(self, video: str | Path | None, telemetry: str | Path | None, fps: float) -> None:
+        self.video = Path(video) if video else None
+        self.telemetry = Path(telemetry) if telemetry else None
+        self.fps = fps
+        if self.video is not None and self.video.suffix.lower() not in (".gif", ".mp4"):
+            raise ValueError(f"video file {self.video}: use a .gif or .mp4 name")
+        self.frames: list[np.ndarray] = []
+        self.rows: list[tuple] = []
+
+    def add(self, frame: np.ndarray | None, rows: list[tuple]) -> None:
+        if self.video is not None and frame is not None:
+            self.frames.append(frame)
+        self.rows += rows
+
+    def finish(self) -> None:
+        if self.video is not None and self.frames:
+            write_video(self.frames, self.video, self.fps)
+        if self.telemetry is not None:
+            import pandas as pd
+
+            text = pd.DataFrame(self.rows, columns=list(TELEMETRY_COLUMNS)).to_csv(index=False)
+            _atomic(self.telemetry, lambda tmp: tmp.write_text(text))
+        self.frames, self.rows, self.video, self.telemetry = [], [], None, None
+
+
+def write_video(frames: list[np.ndarray], path: Path, fps: float) -> None:
+    """Frames as a GIF (Pillow) or MP4 (ffmpeg, the ``video`` extra), atomically."""
+    import imageio.v3 as iio
+
+    if path.suffix.lower() == ".mp4":
+        try:
+            import imageio_ffmpeg  # noqa: F401
+        except ImportError:
+            raise ValueError(
+                f"{path}: MP4 needs ffmpeg: pip install 'marl-hss-sumo[video]', or write a .gif"
+            ) from None
+        _atomic(
+            path, lambda tmp: iio.imwrite(tmp, np.stack(frames), fps=fps, codec="libx264", extension=".mp4")
+        )
+    else:
+        _atomic(
+            path,
+            lambda tmp: iio.imwrite(tmp, np.stack(frames), duration=1000.0 / fps, loop=0, extension=".gif"),
+        )
+
+
+def _atomic(path: Path, write) -> None:
+    """``write(tmp)`` into a temporary file beside ``path``, then rename it: readers never see half a file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)

@@ -1,0 +1,58 @@
+"""The README's two GIFs: a shielded merge and an unsafe-baseline crash, cropped to the merge area.
+
+    python scripts/readme_gifs.py [--out docs/img] [--steps 100]
+
+The same episodes as `marl-hss-sumo stress --scenario moderate --policy aggressive --episodes 1 --video 1` with
+`--barrier braking --seed 3` and with `--shield none --seed 7`, drawn by the env's own top-down renderer over
+x = 180-620 m at a larger scale; the crash's last frame is held for a second.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from marl_hss_sumo.audit import make_policy
+from marl_hss_sumo.env import MergeEnv
+from marl_hss_sumo.env.render import TopDown, write_video
+from marl_hss_sumo.scenario import load_scenario
+
+EPISODES = (  # (file, overrides, shield, seed)
+    ("shielded_merge.gif", ["shield.barrier=braking"], "hss", 3),
+    ("unsafe_crash.gif", [], "none", 7),
+)
+
+
+def frames_of(overrides: list[str], shield: str, seed: int, steps: int) -> tuple[list[np.ndarray], float]:
+    env = MergeEnv(load_scenario("moderate", overrides), shield=shield)
+    try:
+        env.reset(seed=seed)
+        view = TopDown(env.sim.geometry.ramp_x, env.sim.geometry.ramp_y, x_range=(180.0, 620.0), px_per_m=1.8)
+        act, rng = make_policy("aggressive"), np.random.default_rng([seed])
+        frames = [view.render(env.frame_state())]
+        while env.agents and len(frames) <= steps:
+            env.step(act(env, rng))
+            frames.append(view.render(env.frame_state()))
+        return frames, env.metadata["render_fps"]
+    finally:
+        env.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=Path("docs/img"))
+    parser.add_argument("--steps", type=int, default=100, help="at most this many policy steps per episode")
+    args = parser.parse_args(argv)
+    for name, overrides, shield, seed in EPISODES:
+        frames, fps = frames_of(overrides, shield, seed, args.steps)
+        frames += [frames[-1]] * int(fps)  # hold the last frame (the crash) for a second
+        path = args.out / name
+        write_video(frames, path, fps)
+        print(f"{path}: {len(frames)} frames, {path.stat().st_size / 1e3:.0f} kB")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
