@@ -267,9 +267,8 @@ def test_after_an_abort_the_car_may_ask_again_at_once_and_the_rule_decides(make)
             env._apply_actions(["cav_0"], {"cav_0": LANE_LEFT})
             change = env._lane_changes[0]
             assert {change["origin"], change["goal"]} == {-6.0, -2.0} and change["target"] == -2.0
-            topo = kernels.neighbours(
-                env.road_constants, env._cars, env._lane_changes, np.array([0, 1]), True
-            )
+            topo = np.empty(2, kernels.TOPOLOGY)
+            kernels.neighbours(env.road_constants, env._cars, env._lane_changes, np.array([0, 1]), True, topo)
             assert topo["leader"][1] == 0  # the main-lane car behind still has it as its leader
     assert len(aborts) >= 2 and aborts[1] == aborts[0] + 1  # asked at once, turned down midway by the rule
     assert env.episode_metrics()["crashes"] == 0

@@ -28,7 +28,9 @@ def search(x, y, lane_changes=(), followers=True):
     changes = np.full(n, np.nan, kernels.LANE_CHANGE)
     for car, target, goal, origin in lane_changes:
         changes[car] = (target, goal, origin)
-    return kernels.neighbours(ROAD, cars, changes, np.arange(n), followers)
+    out = np.empty(n, kernels.TOPOLOGY)
+    kernels.neighbours(ROAD, cars, changes, np.arange(n), followers, out)
+    return out
 
 
 def test_a_platoon_leads_and_follows_bumper_to_bumper():

@@ -87,10 +87,10 @@ def committed(change, y):
 
 
 @jit
-def neighbours(road, cars, lane_changes, idx, followers):
-    """The one neighbour search: a ``TOPOLOGY`` array for the cars in slots ``idx`` (indices into ``idx``)."""
+def neighbours(road, cars, lane_changes, idx, followers, out):
+    """The one neighbour search: fills ``out``, a ``TOPOLOGY`` array, for the cars in slots ``idx`` (indices into
+    ``idx``). The caller allocates it (numba would rebuild the record dtype to return one, ≈ 40 µs)."""
     n, hw, m, inf = idx.shape[0], road.half_width, LATERAL_MARGIN, math.inf
-    out = np.empty(n, TOPOLOGY)
     x, rear, neg = np.empty(n), np.empty(n), np.empty(n)
     blo, bhi, olo, ohi = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
     moving, changing = np.zeros(n, np.bool_), np.zeros(n, np.bool_)
@@ -149,7 +149,6 @@ def neighbours(road, cars, lane_changes, idx, followers):
             sees_wall = True
         if sees_wall and x[i] <= road.wall_x:
             o.wall_gap = road.wall_x - x[i]
-    return out
 
 
 def snapshot_neighbours(road, kinematics) -> np.ndarray:
@@ -158,7 +157,9 @@ def snapshot_neighbours(road, kinematics) -> np.ndarray:
     cars = np.zeros(n, CAR)
     cars["x"], cars["y"], cars["length"] = kinematics.x, kinematics.y, kinematics.length
     lane_changes = np.full(n, np.nan, LANE_CHANGE)
-    return neighbours(road, cars, lane_changes, np.arange(n), False)
+    out = np.empty(n, TOPOLOGY)
+    neighbours(road, cars, lane_changes, np.arange(n), False, out)
+    return out
 
 
 @jit
@@ -185,8 +186,9 @@ def prepare(road, cars, lane_changes, counts, idx, columns, lane, length, cos_he
     motion layer and build the shield's rows. Returns :func:`~marl_hss_sumo.shield.barriers.certify_rows`'
     arguments (v, c, v_ll, owner, gap, lead_v, tl_gap, tl_v, tr_gap, tr_v, changing)."""
     remember(road, cars, lane_changes, idx, columns, lane, length)
-    topo = neighbours(road, cars, lane_changes, idx, False)
     n = idx.shape[0]
+    topo = np.empty(n, TOPOLOGY)
+    neighbours(road, cars, lane_changes, idx, False, topo)
     v, c, v_ll = columns[2].copy(), np.ones(n), np.empty(n)
     tl_gap, tl_v, tr_gap, tr_v = np.empty(n), np.zeros(n), np.empty(n), np.zeros(n)
     changing = np.zeros(n, np.bool_)
@@ -224,12 +226,10 @@ def prepare(road, cars, lane_changes, counts, idx, columns, lane, length, cos_he
 
 
 @jit
-def unshielded(v_ll):
+def unshielded(v_ll, out):
     """What :func:`certify_rows` would say if it let every request through (the unsafe-MARL baseline)."""
-    out = np.zeros(v_ll.shape[0], RESULT)
     for i in range(v_ll.shape[0]):
-        out[i].v_safe, out[i].lc_allowed = v_ll[i], True
-    return out
+        out[i].v_safe, out[i].lc_allowed, out[i].intervened, out[i].infeasible = v_ll[i], True, False, False
 
 
 @jit
@@ -269,8 +269,23 @@ def substep(road, shield, shielded, cars, lane_changes, counts, idx, columns, la
     """:func:`prepare`, the closed-form shield (``shielded``) or none, and :func:`decide` in one compiled call
     (a solver such as cvxpy runs between the three from Python instead). Returns :func:`decide`'s commands."""
     rows = prepare(road, cars, lane_changes, counts, idx, columns, lane, length, cos_heading)
-    result = certify_rows(shield, *rows, CLOSED_FORM) if shielded else unshielded(rows[2])
+    result = np.empty(idx.shape[0], RESULT)
+    if shielded:
+        certify_rows(shield, *rows, CLOSED_FORM, result)
+    else:
+        unshielded(rows[2], result)
     return decide(cars, lane_changes, counts, idx, result)
+
+
+@jit
+def count_rows(counts, slots):
+    """The ``COUNTS`` of the cars in ``slots`` as one float array, a row per field in ``COUNTS`` order."""
+    out = np.empty((6, slots.shape[0]))
+    for i in range(slots.shape[0]):
+        c = counts[slots[i]]
+        out[0, i], out[1, i], out[2, i] = c.intervened, c.infeasible, c.aborted
+        out[3, i], out[4, i], out[5, i] = c.refused, c.committed_despite_check, c.min_th
+    return out
 
 
 @jit
@@ -278,8 +293,9 @@ def regional_neighbours(road, cars, lane_changes, idx):
     """After a policy step, for the cars in slots ``idx``: the headway gaps, and the regional reward's
     neighbours (own-path leader and follower; the nearest cars ahead and behind in the other lane family, main
     road against ramp and acceleration lane, within the perception range) into the cars' records."""
-    topo = neighbours(road, cars, lane_changes, idx, True)
     n = idx.shape[0]
+    topo = np.empty(n, TOPOLOGY)
+    neighbours(road, cars, lane_changes, idx, True, topo)
     for i in range(n):
         car = cars[idx[i]]
         car.headway_gap = topo[i].physical_gap

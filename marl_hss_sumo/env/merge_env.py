@@ -29,7 +29,7 @@ from marl_hss_sumo.env import observation as obs_mod
 from marl_hss_sumo.env.kernels import CAR, COUNTS, LANE_CHANGE, NONE, REWARD, ROAD
 from marl_hss_sumo.jit import record
 from marl_hss_sumo.scenario import RewardConfig, Scenario, ShieldMode, draw_spawns, load_scenario
-from marl_hss_sumo.shield.barriers import certify_rows
+from marl_hss_sumo.shield.barriers import RESULT, certify_rows
 from marl_hss_sumo.shield.shield import HybridSafetyShield
 from marl_hss_sumo.sumo import network as road
 from marl_hss_sumo.sumo.simulation import ACCEL, MAIN, RAMP, Simulation
@@ -165,18 +165,22 @@ class MergeEnv(ParallelEnv):
         acting = list(self.agents)
         slots = np.array([self._slot[a] for a in acting], dtype=np.int64)
         self._apply_actions(acting, actions)
-        counts = np.zeros(len(self.possible_agents), COUNTS)
-        counts["min_th"] = np.inf
+        counts = self._no_counts.copy()
         self._kinematics_cache = None  # the cars move
         crashed, left = self._simulate(counts)
         self._policy_steps += 1
         self._after_step(crashed)
-        self._cars["alive"][[self._slot[n] for n in crashed + left]] = False
+        if crashed or left:
+            self._cars["alive"][[self._slot[n] for n in crashed + left]] = False
         observations = self._observe(slots)
-        terms, local, regional = self._rewards(slots, np.array([a in crashed for a in acting], dtype=bool))
+        crashed_mask = (
+            np.array([a in crashed for a in acting], dtype=bool) if crashed else np.zeros(len(acting), bool)
+        )
+        terms, local, regional = self._rewards(slots, crashed_mask)
         terminations, truncations = self._done(acting, crashed, left)
-        infos = self._infos(acting, slots, counts, crashed, terms, local)
-        self._accumulate(slots, counts)
+        rows = kernels.count_rows(counts, slots)
+        infos = self._infos(acting, slots, rows, crashed, terms, local)
+        self._accumulate(slots, rows)
         self._last_step = (counts, crashed)
         self.agents = [a for a in acting if not (terminations[a] or truncations[a])]
         self._record()
@@ -325,7 +329,7 @@ class MergeEnv(ParallelEnv):
         """Behavioural targets: a target speed one grid step up or down, or a lane change requested (it starts
         once the lateral rule allows it). LANE_RIGHT is a no-op: the main road may not change into the
         acceleration lane (reference). A missing action keeps the targets (as IDLE)."""
-        speeds = self._target_speeds
+        speeds, speed_now, target_speed = self._target_speeds, self._cars["speed"], self._cars["target_speed"]
         lowest, spacing, last = (
             float(speeds[0]),
             float((speeds[-1] - speeds[0]) / (len(speeds) - 1)),
@@ -342,10 +346,8 @@ class MergeEnv(ParallelEnv):
             slot = self._slot[agent]
             if action in (FASTER, SLOWER):
                 # the nearest grid speed to the current speed (ties to even, as np.round), one up or down
-                index = round((float(self._cars["speed"][slot]) - lowest) / spacing) + (
-                    1 if action == FASTER else -1
-                )
-                self._cars["target_speed"][slot] = speeds[min(max(index, 0), last)]
+                index = round((float(speed_now[slot]) - lowest) / spacing) + (1 if action == FASTER else -1)
+                target_speed[slot] = speeds[min(max(index, 0), last)]
             elif action == LANE_LEFT and self.merge_possible(agent):
                 changes = self._lane_changes
                 if not math.isnan(
@@ -382,7 +384,8 @@ class MergeEnv(ParallelEnv):
                 self._solver_fallbacks += (
                     fallback  # Clarabel gave no answer: the closed form did (never silent)
                 )
-                result = certify_rows(self._shield_constants, *rows, solved)
+                result = np.empty(len(idx), RESULT)
+                certify_rows(self._shield_constants, *rows, solved, result)
                 commands = kernels.decide(self._cars, self._lane_changes, counts, idx, result)
             self._actuate(snap.names, *commands)
             events = sim.step(snap)
@@ -444,18 +447,18 @@ class MergeEnv(ParallelEnv):
 
     def _infos(self, acting, slots, counts, crashed, terms, local) -> dict[str, dict[str, Any]]:
         speed = self._cars["speed"][slots].tolist()
-        per_slot = {name: counts[name][slots].tolist() for name in COUNTS.names}
+        intervened, infeasible, aborted, refused, committed, min_th = counts.tolist()
         term_lists = {f"reward_{key}": values.tolist() for key, values in terms.items()}
         infos = {}
         for i, agent in enumerate(acting):
             info = {
                 "speed": speed[i],
-                "time_headway": per_slot["min_th"][i],
-                "intervened": per_slot["intervened"][i],
-                "infeasible": per_slot["infeasible"][i],
-                "lane_change_aborted": per_slot["aborted"][i],
-                "lane_change_refused": per_slot["refused"][i],
-                "lane_change_committed_despite_check": per_slot["committed_despite_check"][i],
+                "time_headway": min_th[i],
+                "intervened": int(intervened[i]),
+                "infeasible": int(infeasible[i]),
+                "lane_change_aborted": int(aborted[i]),
+                "lane_change_refused": int(refused[i]),
+                "lane_change_committed_despite_check": int(committed[i]),
                 "crash": self._crash_kind[slots[i]] if agent in crashed else None,
                 "local_reward": float(local[i]),
             }
@@ -476,7 +479,9 @@ class MergeEnv(ParallelEnv):
         self._policy_steps = self._vehicle_steps = self._solver_fallbacks = self._n_cars = 0
         self._speed_sum, self._min_th = 0.0, math.inf
         self._kinematics_cache: tuple[np.ndarray, np.ndarray] | None = None
-        self._last_step: tuple[np.ndarray, list[str]] = (np.zeros(n, COUNTS), [])
+        self._no_counts = np.zeros(n, COUNTS)  # a policy step's counters before it starts
+        self._no_counts["min_th"] = np.inf
+        self._last_step: tuple[np.ndarray, list[str]] = (self._no_counts, [])
 
     def _index(self, names: list[str]) -> np.ndarray:
         """Slots of ``names`` (cached while the cars stay the same: do not modify the array)."""
@@ -496,12 +501,15 @@ class MergeEnv(ParallelEnv):
         return self._kinematics_cache
 
     def _accumulate(self, slots: np.ndarray, counts: np.ndarray) -> None:
+        """Episode totals from the policy step's :func:`kernels.count_rows` of the cars that acted (the only ones
+        with counts)."""
         # np.mean's own sum and division, without its overhead: the same float
         speeds = self._cars["speed"][slots]
         self._speed_sum += float(np.add.reduce(speeds) / len(speeds)) if len(speeds) else 0.0
-        self._min_th = min(self._min_th, float(counts["min_th"].min()))
-        for name in self._totals:
-            self._totals[name] += int(np.add.reduce(counts[name]))
+        if len(slots):
+            self._min_th = min(self._min_th, float(np.minimum.reduce(counts[-1])))
+        for name, total in zip(self._totals, np.add.reduce(counts[:-1], axis=1).tolist(), strict=True):
+            self._totals[name] += int(total)
 
 
 def reward_constants(config: RewardConfig) -> np.record:

@@ -159,13 +159,13 @@ def lane_change(s, v, c, v_safe, tl_gap, tl_v, tr_gap, tr_v):
 
 
 @jit
-def certify_rows(s, v, c, v_ll, owner, gap, lead_v, tl_gap, tl_v, tr_gap, tr_v, changing, solved):
+def certify_rows(s, v, c, v_ll, owner, gap, lead_v, tl_gap, tl_v, tr_gap, tr_v, changing, solved, out):
     """The shield for n cars (``v``, ``c``, ``v_ll``, the target-lane neighbours and ``changing``: length n) and
     their obstacle rows (``owner``, ``gap``, ``lead_v``: row r is an obstacle ahead of car ``owner[r]``). A car
     without a row is unconstrained. ``solved``: per car, a solver's answer to use instead of the closed form
-    (nan: none), or :data:`CLOSED_FORM`. Returns a ``RESULT`` array, the lateral rule evaluated at each car's final v_safe."""
+    (nan: none), or :data:`CLOSED_FORM`. Writes ``out``, a ``RESULT`` array of length n (the caller's: numba
+    would rebuild the record dtype to return one, ≈ 40 µs), the lateral rule evaluated at each car's final v_safe."""
     n = v.shape[0]
-    out = np.empty(n, RESULT)
     for i in range(n):
         row = out[i]
         row.v_barrier = row.h_lead = row.h_lead_next = math.inf
@@ -201,7 +201,6 @@ def certify_rows(s, v, c, v_ll, owner, gap, lead_v, tl_gap, tl_v, tr_gap, tr_v, 
         decay = bound - lhs(s, k, w, row.v_safe)
         row.slack = _max(row.slack, _max(-decay, 0.0))  # the barrier shortfall (1 - eta)·h(t) - h(t+1) [m]
         row.h_lead_next = _min(row.h_lead_next, next_barrier(s, h_now, decay))
-    return out
 
 
 @jit

@@ -18,7 +18,7 @@ import math
 
 import numpy as np
 
-from .barriers import CLOSED_FORM, certify_rows, constants, program_rows
+from .barriers import CLOSED_FORM, RESULT, certify_rows, constants, program_rows
 from .params import ShieldParams
 from .state import NeighbourState, ShieldResult
 
@@ -56,9 +56,10 @@ class HybridSafetyShield:
         s = self.constants(float(dt))
         owner, gap, lead_v = state.rows()
         solved, fallback = self.solve(s, v, state.cos_heading, v_request, owner, gap, lead_v)
-        out = certify_rows(
+        out = np.empty(v.shape[0], RESULT)
+        certify_rows(
             s, v, state.cos_heading, v_request, owner, gap, lead_v, state.tl_gap, state.tl_v, state.tr_gap,
-            state.tr_v, state.lane_change, solved,
+            state.tr_v, state.lane_change, solved, out,
         )  # fmt: skip
         refused = state.lane_change & ~out["lc_allowed"]
         return ShieldResult(

@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import hashlib
+import math
 import os
 import tempfile
 import weakref
@@ -20,6 +21,7 @@ from types import ModuleType
 
 import numpy as np
 
+from marl_hss_sumo.jit import jit
 from marl_hss_sumo.paths import cache_dir
 from marl_hss_sumo.scenario import Scenario, Spawn
 from marl_hss_sumo.sumo import network as road
@@ -160,11 +162,7 @@ class RoadGeometry:
         added to the acceleration lane's centre. So one lane is one band of y along its whole length, and two
         cars in it see each other at any distance (docs/shield.md §5a).
         """
-        on_ramp = lane == RAMP
-        if on_ramp.any():
-            # np.interp clamps: before the bend, the straight ramp's centre (the table's first point)
-            centre = np.interp(x[on_ramp], self.ramp_x, self.ramp_y)
-            y[on_ramp] -= centre - road.ACCEL_LANE_Y
+        _to_road_frame(x, y, lane, self.ramp_x, self.ramp_y)
         return y
 
     def world_lateral(self, x: np.ndarray, y: np.ndarray, lane: np.ndarray) -> np.ndarray:
@@ -174,6 +172,24 @@ class RoadGeometry:
         if on_ramp.any():
             y[on_ramp] += np.interp(x[on_ramp], self.ramp_x, self.ramp_y) - road.ACCEL_LANE_Y
         return y
+
+
+@jit
+def _to_road_frame(x, y, lane, ramp_x, ramp_y):
+    """:meth:`RoadGeometry.road_lateral`, in place. np.interp clamps: before the bend, the straight ramp's centre
+    (the table's first point)."""
+    for i in range(x.shape[0]):
+        if lane[i] == RAMP:
+            y[i] -= np.interp(x[i], ramp_x, ramp_y) - road.ACCEL_LANE_Y
+
+
+@jit
+def _kinematics_columns(cols, lane, ramp_x, ramp_y):
+    """SUMO's (x, y, speed, compass angle) columns, in place, into the road frame's (x, y, speed, heading): SUMO
+    angles are compass degrees (90 = east = +x)."""
+    for i in range(cols.shape[1]):
+        cols[3, i] = math.radians(90.0 - cols[3, i])
+    _to_road_frame(cols[0], cols[1], lane, ramp_x, ramp_y)
 
 
 @functools.cache
@@ -453,8 +469,7 @@ class Simulation:
         else:
             cols = np.empty((4, 0))
         lane = np.array([code(lane_of(v), MAIN) for v in ids], dtype=np.int8)
-        np.radians(90.0 - cols[3], out=cols[3])  # heading; SUMO angles are compass degrees: 90 = east = +x
-        self.geometry.road_lateral(cols[0], cols[1], lane)
+        _kinematics_columns(cols, lane, self.geometry.ramp_x, self.geometry.ramp_y)
         kin = Kinematics(time, list(names), cols[0], cols[1], lane, cols[2], cols[3], self._lengths(n), cols)
         self._kinematics = (self._generation, time, kin)
         return kin
