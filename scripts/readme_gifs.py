@@ -16,7 +16,7 @@ import numpy as np
 
 from marl_hss_sumo.audit import make_policy
 from marl_hss_sumo.env import MergeEnv
-from marl_hss_sumo.env.render import TopDown, write_video
+from marl_hss_sumo.render import TopDown, write_video
 from marl_hss_sumo.scenario import load_scenario
 
 EPISODES = (  # (file, overrides, shield, seed)

@@ -9,8 +9,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from marl_hss_sumo import render
 from marl_hss_sumo.audit import make_policy
-from marl_hss_sumo.env import render
 from marl_hss_sumo.env.merge_env import MergeEnv
 from marl_hss_sumo.scenario import load_scenario
 

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import functools
 import math
-import time
 import warnings
 from collections import Counter
 from pathlib import Path
@@ -64,7 +63,7 @@ class MergeEnv(ParallelEnv):
         follow: str | None = None,
     ) -> None:
         """``render_mode``: ``"human"``, live sumo-gui playing at real time, following the CAV ``follow`` (default:
-        the first) with the cars coloured by their state (:data:`~marl_hss_sumo.env.render.STATE_COLOURS`);
+        the first) with the cars coloured by their state (:data:`~marl_hss_sumo.render.STATE_COLOURS`);
         ``"rgb_array"``, :meth:`render` returns top-down frames (no display needed). ``gui=True``: sumo-gui
         without either (it waits for Play)."""
         if render_mode not in (None, *self.metadata["render_modes"]):
@@ -93,8 +92,7 @@ class MergeEnv(ParallelEnv):
             **self.metadata,
             "render_fps": 1.0 / (cfg.step_length * cfg.simulation.policy_period),
         }
-        self._renderer = None
-        self._recorder = None
+        self._viewer = None  # frames, the live view and recordings (marl_hss_sumo.render), made on first use
         self._target_speeds = np.asarray(cfg.motion.target_speeds, dtype=float)
         self._seed_rng = np.random.default_rng(seed)
         self._reward = reward_constants(cfg.reward)
@@ -122,7 +120,8 @@ class MergeEnv(ParallelEnv):
             warnings.warn(f"reset: ignoring unknown option(s) {', '.join(sorted(unknown))}", stacklevel=2)
         if seed is None:
             seed = int(self._seed_rng.integers(0, 2**31 - 1))
-        self._finish_recording()  # an episode cut short still leaves its files
+        if self._viewer is not None:
+            self._viewer.finish_recording()  # an episode cut short still leaves its files
         self._allocate()
         spawns = options.get("spawns") or draw_spawns(self.scenario.traffic, seed)
         if len(spawns) > len(self.possible_agents):
@@ -152,13 +151,8 @@ class MergeEnv(ParallelEnv):
         self._n_cars = len(spawns)  # the most cars alive at once: cars only leave during an episode
         observations = self._observe(slots)
         if options.get("video_file") or options.get("telemetry_file"):
-            from marl_hss_sumo.env.render import EpisodeRecorder
-
-            fps = self.metadata["render_fps"]
-            self._recorder = EpisodeRecorder(options.get("video_file"), options.get("telemetry_file"), fps)
-        self._record()
-        if self.render_mode == "human":
-            self.render()
+            self._view().start_recording(options.get("video_file"), options.get("telemetry_file"))
+        self._after_view_step()
         return {a: observations[i] for i, a in enumerate(self.agents)}, {a: {} for a in self.agents}
 
     def step(self, actions: dict[str, int]):
@@ -183,11 +177,7 @@ class MergeEnv(ParallelEnv):
         self._accumulate(slots, rows)
         self._last_step = (counts, crashed)
         self.agents = [a for a in acting if not (terminations[a] or truncations[a])]
-        self._record()
-        if not self.agents:
-            self._finish_recording()
-        if self.render_mode == "human":
-            self.render()
+        self._after_view_step()
         obs = {agent: observations[i] for i, agent in enumerate(acting)}
         rewards = dict(zip(acting, regional.tolist(), strict=True))
         return obs, rewards, terminations, truncations, infos
@@ -204,85 +194,36 @@ class MergeEnv(ParallelEnv):
         return state
 
     def close(self) -> None:
-        self._finish_recording()
+        if self._viewer is not None:
+            self._viewer.finish_recording()
         self.sim.close()
 
     def render(self) -> np.ndarray | None:
-        """``rgb_array``: the current frame (H×W×3 uint8). ``human``: colour the cars in sumo-gui and follow one."""
+        """``rgb_array``: the current frame (H×W×3 uint8). ``human``: colour the cars in sumo-gui and follow one
+        (:class:`marl_hss_sumo.render.Viewer`)."""
         if self.render_mode == "rgb_array":
-            return self._top_down()
+            return self._view().frame()
         if self.render_mode == "human":
-            from marl_hss_sumo.env.render import STATE_COLOURS
-
-            frame = self.frame_state()
-            for name, state in zip(frame.labels, frame.state.tolist(), strict=True):
-                if name in self.sim.names:
-                    self.sim.api.vehicle.setColor(self.sim._sumo_id[name], (*STATE_COLOURS[state], 255))
-            follow = self.follow or (self.agents[0] if self.agents else None)
-            if follow in self.sim.names:
-                self.sim.api.gui.trackVehicle("View #0", self.sim._sumo_id[follow])
-            if self._policy_steps == 0:
-                self.sim.api.gui.setZoom("View #0", 600.0)  # about 200 m of road around the followed car
-                self._wall_start = time.perf_counter()
-            # real time: the policy step's SUMO time has passed on the wall clock too
-            ahead = self._wall_start + frame.time - time.perf_counter()
-            if ahead > 0:
-                time.sleep(ahead)
+            self._view().show_live()
         return None
 
-    def _top_down(self) -> np.ndarray:
-        if self._renderer is None:
-            from marl_hss_sumo.env.render import TopDown
-
-            self._renderer = TopDown(self.sim.geometry.ramp_x, self.sim.geometry.ramp_y)
-        return self._renderer.render(self.frame_state())
-
-    def _record(self) -> None:
-        """This step's frame and telemetry rows into the episode's recorder, if one was asked for."""
-        if self._recorder is None:
-            return
-        frame = self.frame_state()
-        counts, crashed = self._last_step
-        lane_names = {MAIN: "main", ACCEL: "acceleration", RAMP: "ramp"}
-        rows = []
-        for i, (name, slot) in enumerate(zip(frame.labels, frame.slots.tolist(), strict=True)):
-            count = counts[slot]
-            rows.append((
-                frame.time, name, float(frame.x[i]), float(frame.y[i]), lane_names[int(self._cars["lane"][slot])],
-                float(self._cars["speed"][slot]), float(count["min_th"]) if self._policy_steps else math.nan,
-                int(count["intervened"]), int(count["infeasible"]), int(count["aborted"]), int(count["refused"]),
-                not math.isnan(self._lane_changes["goal"][slot]), self._crash_kind[slot] if name in crashed else "",
-            ))  # fmt: skip
-        self._recorder.add(self._top_down() if self._recorder.video else None, rows)
-
-    def _finish_recording(self) -> None:
-        if getattr(self, "_recorder", None) is not None:
-            self._recorder.finish()
-        self._recorder = None
-
     def frame_state(self):
-        """What the renderers show now: every car of the episode still on the road or crashed in the last step,
-        in world coordinates, with its state (:mod:`marl_hss_sumo.env.render`)."""
-        from marl_hss_sumo.env import render
+        """What the renderers show now (:meth:`marl_hss_sumo.render.Viewer.frame_state`)."""
+        return self._view().frame_state()
 
-        counts, crashed = self._last_step
-        cars, changes = self._cars, self._lane_changes
-        slots = [self._slot[a] for a in self.possible_agents if cars["alive"][self._slot[a]] or a in crashed]
-        slots = np.array(slots, dtype=np.int64)
-        state = np.full(len(slots), render.NORMAL)
-        state[counts["intervened"][slots] > 0] = render.INTERVENED
-        state[changes["goal"][slots] == changes["goal"][slots]] = render.CHANGING
-        state[(counts["refused"][slots] + counts["aborted"][slots]) > 0] = render.REFUSED
-        state[np.isin(slots, [self._slot[a] for a in crashed])] = render.CRASHED
-        x, lane = cars["x"][slots], cars["lane"][slots]
-        alive = cars["alive"][slots]
-        return render.FrameState(
-            time=self._policy_steps * self.scenario.simulation.policy_period * self.dt,
-            x=x, y=self.sim.geometry.world_lateral(x, cars["y"][slots], lane), heading=cars["heading"][slots],
-            length=cars["length"][slots], state=state, labels=[self.possible_agents[s] for s in slots], slots=slots,
-            mean_speed=float(cars["speed"][slots][alive].mean()) if alive.any() else 0.0,
-            min_time_headway=self._min_th, interventions=int(self._totals["intervened"]),
-        )  # fmt: skip
+    def _view(self):
+        if self._viewer is None:
+            from marl_hss_sumo.render import Viewer
+
+            self._viewer = Viewer(self)
+        return self._viewer
+
+    def _after_view_step(self) -> None:
+        """The views' part of a reset or step: record it if asked, show it live in ``human`` mode."""
+        if self._viewer is not None:
+            self._viewer.record_step()
+        if self.render_mode == "human":
+            self.render()
 
     def merge_possible(self, agent: str) -> bool:
         """Whether LANE_LEFT would request a lane change now: only from the acceleration lane into the main lane,

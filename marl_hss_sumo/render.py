@@ -1,4 +1,5 @@
-"""Watching episodes: a top-down frame renderer that needs no display, and the colours both views share.
+"""Watching episodes: a top-down frame renderer that needs no display, the live sumo-gui view, episode recordings,
+and the colours they share. :class:`Viewer` is a ``MergeEnv``'s (``render()``, reset option ``video_file``).
 
 :class:`TopDown` draws the road (main lane, acceleration lane, the converging ramp) and the cars in world
 coordinates with Pillow: x at ``px_per_m``, y exaggerated ``y_stretch`` times so that a 4 m lane is legible on a
@@ -9,7 +10,9 @@ sumo-gui with :data:`STATE_COLOURS`.
 
 from __future__ import annotations
 
+import math
 import os
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,6 +25,7 @@ from marl_hss_sumo.sumo import network as road
 CRASHED, REFUSED, CHANGING, INTERVENED, NORMAL = range(5)
 STATE_NAMES = ("crashed", "refused/aborted", "changing lanes", "shield intervening", "free")
 STATE_COLOURS = ((220, 30, 30), (200, 0, 200), (40, 110, 240), (255, 150, 0), (30, 170, 70))  # RGB
+LANE_NAMES = ("main", "acceleration", "ramp")  # by the Simulation's lane codes MAIN, ACCEL, RAMP
 ASPHALT, MARKING, GRASS, TEXT = (70, 70, 76), (235, 235, 235), (226, 236, 220), (20, 20, 20)
 
 
@@ -199,3 +203,90 @@ def _atomic(path: Path, write) -> None:
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+class Viewer:
+    """A ``MergeEnv``'s views: its frames, its live sumo-gui, its recordings. It reads the env's per-slot records;
+    the env calls :meth:`record_step` after each reset and step."""
+
+    def __init__(self, env) -> None:
+        self.env = env
+        self.top_down: TopDown | None = None
+        self.recorder: EpisodeRecorder | None = None
+        self.wall_start = 0.0
+
+    def frame_state(self) -> FrameState:
+        """Every car of the episode still on the road or crashed in the last step, in world coordinates, with its
+        state in the last policy step."""
+        env = self.env
+        counts, crashed = env._last_step
+        cars, changes = env._cars, env._lane_changes
+        slots = np.array(
+            [env._slot[a] for a in env.possible_agents if cars["alive"][env._slot[a]] or a in crashed],
+            dtype=np.int64,
+        )
+        state = np.full(len(slots), NORMAL)
+        state[counts["intervened"][slots] > 0] = INTERVENED
+        state[changes["goal"][slots] == changes["goal"][slots]] = CHANGING
+        state[(counts["refused"][slots] + counts["aborted"][slots]) > 0] = REFUSED
+        state[np.isin(slots, [env._slot[a] for a in crashed])] = CRASHED
+        x, lane, alive = cars["x"][slots], cars["lane"][slots], cars["alive"][slots]
+        return FrameState(
+            time=env._policy_steps * env.scenario.simulation.policy_period * env.dt,
+            x=x, y=env.sim.geometry.world_lateral(x, cars["y"][slots], lane), heading=cars["heading"][slots],
+            length=cars["length"][slots], state=state, labels=[env.possible_agents[s] for s in slots], slots=slots,
+            mean_speed=float(cars["speed"][slots][alive].mean()) if alive.any() else 0.0,
+            min_time_headway=env._min_th, interventions=int(env._totals["intervened"]),
+        )  # fmt: skip
+
+    def frame(self) -> np.ndarray:
+        if self.top_down is None:
+            self.top_down = TopDown(self.env.sim.geometry.ramp_x, self.env.sim.geometry.ramp_y)
+        return self.top_down.render(self.frame_state())
+
+    def show_live(self) -> None:
+        """sumo-gui: colour the cars by state, follow one, and keep to real time."""
+        env, sim = self.env, self.env.sim
+        frame = self.frame_state()
+        for name, state in zip(frame.labels, frame.state.tolist(), strict=True):
+            if name in sim.names:
+                sim.api.vehicle.setColor(sim._sumo_id[name], (*STATE_COLOURS[state], 255))
+        follow = env.follow or (env.agents[0] if env.agents else None)
+        if follow in sim.names:
+            sim.api.gui.trackVehicle("View #0", sim._sumo_id[follow])
+        if env._policy_steps == 0:
+            sim.api.gui.setZoom("View #0", 600.0)  # about 200 m of road around the followed car
+            self.wall_start = time.perf_counter()
+        ahead = (
+            self.wall_start + frame.time - time.perf_counter()
+        )  # the SUMO time has passed on the wall clock
+        if ahead > 0:
+            time.sleep(ahead)
+
+    def start_recording(self, video: str | Path | None, telemetry: str | Path | None) -> None:
+        self.recorder = EpisodeRecorder(video, telemetry, self.env.metadata["render_fps"])
+
+    def record_step(self) -> None:
+        """This step's frame and telemetry rows into the recording, if one was asked for; written at the end."""
+        if self.recorder is None:
+            return
+        env = self.env
+        frame = self.frame_state()
+        counts, crashed = env._last_step
+        rows = []
+        for i, (name, slot) in enumerate(zip(frame.labels, frame.slots.tolist(), strict=True)):
+            count = counts[slot]
+            rows.append((
+                frame.time, name, float(frame.x[i]), float(frame.y[i]), LANE_NAMES[int(env._cars["lane"][slot])],
+                float(env._cars["speed"][slot]), float(count["min_th"]) if env._policy_steps else math.nan,
+                int(count["intervened"]), int(count["infeasible"]), int(count["aborted"]), int(count["refused"]),
+                not math.isnan(env._lane_changes["goal"][slot]), env._crash_kind[slot] if name in crashed else "",
+            ))  # fmt: skip
+        self.recorder.add(self.frame() if self.recorder.video else None, rows)
+        if not env.agents:
+            self.finish_recording()
+
+    def finish_recording(self) -> None:
+        if self.recorder is not None:
+            self.recorder.finish()
+        self.recorder = None
