@@ -66,3 +66,15 @@ def test_trajectory_digest_compares_streams(tmp_path):
         [*script, "--compare", str(tmp_path / "d.json")], capture_output=True, text=True, timeout=300
     )
     assert again.returncode == 0 and "differ: none" in again.stderr  # the same code: the same trajectories
+
+
+@pytest.mark.sumo
+def test_bench_against_times_two_trees():
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "bench_against.py"), "HEAD", "--rounds", "1", "--episodes", "1",
+         "--repeats", "1"],
+        capture_output=True, text=True, check=False, timeout=600,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    rows = [line for line in proc.stdout.splitlines() if line.startswith("| 1 |")]
+    assert len(rows) == 2 and all(float(row.split("|")[3]) > 0 for row in rows)
