@@ -78,3 +78,60 @@ def test_bench_against_times_two_trees():
     assert proc.returncode == 0, proc.stderr
     rows = [line for line in proc.stdout.splitlines() if line.startswith("| 1 |")]
     assert len(rows) == 2 and all(float(row.split("|")[3]) > 0 for row in rows)
+
+
+TINY = {  # every other script on a tiny input: (arguments, what its output must contain)
+    "bench_env.py": (
+        ["--repeats", "1", "--episodes", "1", "--no-cvxpy", "--no-breakdown"],
+        "(c) env, shield on",
+    ),
+    "bench_shield.py": (["--repeats", "3", "--sizes", "1", "8"], "closed"),
+    "bench_sim.py": (["--episodes", "1", "--steps", "20"], "steps"),
+    "bench_train.py": (["--episodes", "4", "--workers", "1", "--scenario", "light"], "episodes"),
+    "check_update_determinism.py": (
+        ["--processes", "2", "--threads", "1", "--updates", "1"],
+        "1 distinct weight",
+    ),
+}
+
+
+@pytest.mark.sumo
+@pytest.mark.parametrize("script", sorted(TINY))
+def test_every_script_runs_on_a_tiny_input(script, tmp_path):
+    arguments, expected = TINY[script]
+    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / script), *arguments], capture_output=True,
+                          text=True, check=False, timeout=600, cwd=tmp_path)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert expected.lower() in proc.stdout.lower(), proc.stdout[-2000:]
+
+
+@pytest.mark.sumo
+def test_learning_check_on_a_tiny_run(tmp_path):
+    script = ROOT / "scripts" / "learning_check.py"
+    proc = subprocess.run([sys.executable, str(script), "--episodes", "4", "--workers", "1", "--out", str(tmp_path)],
+                          capture_output=True, text=True, check=False, timeout=600)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert (tmp_path / "summary.json").is_file()
+
+
+@pytest.mark.sumo
+def test_reproduce_paper_and_compare_shield_on_a_tiny_schedule(tmp_path):
+    paper = [sys.executable, str(ROOT / "scripts" / "reproduce_paper.py"), "--episodes", "2", "--seeds", "0",
+             "--workers", "2", "--out", str(tmp_path / "paper")]  # fmt: skip
+    proc = subprocess.run(paper, capture_output=True, text=True, check=False, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert {"table.md", "table.csv", "training_light.png", "training_moderate.png"} <= {
+        p.name for p in (tmp_path / "paper").iterdir()
+    }
+    compare = [
+        "bash",
+        str(ROOT / "scripts" / "compare_shield.sh"),
+        "light",
+        "2",
+        str(tmp_path / "compare"),
+        "2",
+    ]
+    proc = subprocess.run(compare, capture_output=True, text=True, check=False, timeout=900,
+                          env={**__import__("os").environ, "PATH": f"{Path(sys.executable).parent}:{__import__('os').environ['PATH']}"})  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert (tmp_path / "compare" / "training_light.png").is_file()
