@@ -128,7 +128,7 @@ def plot_episode(episode: pd.DataFrame, out: Path, title: str = "") -> list[Path
         space.annotate(
             agent.rsplit("_", 1)[-1], points[-1], fontsize=7, xytext=(2, 0), textcoords="offset points"
         )
-        headway.plot(car["time"], car["time_headway"].clip(upper=5.0), lw=1, label=agent)
+        headway.plot(car["time"], car["time_headway"].clip(upper=5.0), lw=1, label=agent.rsplit("_", 1)[-1])
     space.autoscale_view()
     space.axhline(420.0, color="grey", ls=":", lw=1)
     space.set_ylabel("x [m]  (▲ lane change, ⋯ end of the acceleration lane)")
@@ -136,10 +136,13 @@ def plot_episode(episode: pd.DataFrame, out: Path, title: str = "") -> list[Path
     headway.axhline(0.5, color="red", ls="--", lw=1, label="0.5 s")
     headway.set_ylabel("time headway [s] (≤ 5 shown)")
     headway.set_ylim(bottom=min(0.0, float(episode["time_headway"].min())))
+    headway.legend(fontsize=6, ncol=8, loc="upper right", title="car", title_fontsize=6)
     per_step = episode.groupby("time")["intervened"].sum(min_count=1)
     if per_step.notna().any():
         shield.bar(per_step.index, per_step.to_numpy(), width=0.15, color="darkorange")
         shield.set_ylabel("interventions\n(SUMO steps)")
+        if not per_step.any():
+            shield.text(0.5, 0.5, "no interventions", ha="center", transform=shield.transAxes)
     else:
         shield.text(
             0.5, 0.5, "no shield telemetry (an FCD file alone)", ha="center", transform=shield.transAxes
