@@ -114,3 +114,12 @@ def test_the_shield_rows_of_a_step_are_each_cars_leader_then_its_other_obstacles
     ]  # fmt: skip
     assert v_ll.tolist() == pytest.approx([20.0 + 6.0 / 15, 25.0 + 5.0 / 15, 10.0 + 6.0 / 15])
     assert counts["min_th"].tolist() == pytest.approx([10.0 / 20.0, math.inf, math.inf])
+
+
+def test_count_rows_puts_every_counter_in_its_named_row():
+    counts = np.zeros(4, kernels.COUNTS)
+    for k, name in enumerate(kernels.COUNTS.names):
+        counts[name] = np.arange(4) * 10 + k
+    rows = kernels.count_rows(counts, np.array([3, 1]))
+    for k, name in enumerate(kernels.COUNT_ROWS):
+        assert rows[k].tolist() == counts[name][[3, 1]].tolist(), name

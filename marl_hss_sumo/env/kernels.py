@@ -277,9 +277,12 @@ def substep(road, shield, shielded, cars, lane_changes, counts, idx, columns, la
     return decide(cars, lane_changes, counts, idx, result)
 
 
+COUNT_ROWS = COUNTS.names  # count_rows' rows (tests/test_topology.py checks every field lands in its row)
+
+
 @jit
 def count_rows(counts, slots):
-    """The ``COUNTS`` of the cars in ``slots`` as one float array, a row per field in ``COUNTS`` order."""
+    """The ``COUNTS`` of the cars in ``slots`` as one float array, row k the field ``COUNT_ROWS[k]``."""
     out = np.empty((6, slots.shape[0]))
     for i in range(slots.shape[0]):
         c = counts[slots[i]]

@@ -388,7 +388,11 @@ class MergeEnv(ParallelEnv):
 
     def _infos(self, acting, slots, counts, crashed, terms, local) -> dict[str, dict[str, Any]]:
         speed = self._cars["speed"][slots].tolist()
-        intervened, infeasible, aborted, refused, committed, min_th = counts.tolist()
+        rows = dict(zip(kernels.COUNT_ROWS, counts.tolist(), strict=True))
+        intervened, infeasible, aborted, refused = (
+            rows[k] for k in ("intervened", "infeasible", "aborted", "refused")
+        )
+        committed, min_th = rows["committed_despite_check"], rows["min_th"]
         term_lists = {f"reward_{key}": values.tolist() for key, values in terms.items()}
         infos = {}
         for i, agent in enumerate(acting):
@@ -448,9 +452,12 @@ class MergeEnv(ParallelEnv):
         speeds = self._cars["speed"][slots]
         self._speed_sum += float(np.add.reduce(speeds) / len(speeds)) if len(speeds) else 0.0
         if len(slots):
-            self._min_th = min(self._min_th, float(np.minimum.reduce(counts[-1])))
-        for name, total in zip(self._totals, np.add.reduce(counts[:-1], axis=1).tolist(), strict=True):
-            self._totals[name] += int(total)
+            self._min_th = min(
+                self._min_th, float(np.minimum.reduce(counts[kernels.COUNT_ROWS.index("min_th")]))
+            )
+        for name, total in zip(kernels.COUNT_ROWS, np.add.reduce(counts, axis=1).tolist(), strict=True):
+            if name in self._totals:
+                self._totals[name] += int(total)
 
 
 def reward_constants(config: RewardConfig) -> np.record:
