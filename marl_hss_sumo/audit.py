@@ -20,6 +20,7 @@ import numpy as np
 from marl_hss_sumo.env.kernels import NONE, snapshot_neighbours
 from marl_hss_sumo.env.merge_env import FASTER, LANE_LEFT, SLOWER, MergeEnv
 from marl_hss_sumo.shield.barriers import leader_constraint
+from marl_hss_sumo.sumo.simulation import LANE_NAMES
 
 Policy = Callable[[MergeEnv, np.random.Generator], dict[str, int]]
 
@@ -105,9 +106,6 @@ class Moment:
     gap: float
 
 
-LANE_NAMES = {0: "main", 1: "acceleration", 2: "ramp"}  # Simulation's MAIN, ACCEL, RAMP codes
-
-
 @dataclass
 class EpisodeRecord:
     seed: int
@@ -186,7 +184,7 @@ def _moment(env: MergeEnv, before, seed: int, step: int, car: str, th: float) ->
     topo = snapshot_neighbours(env.road_constants, kin)
     j = int(topo["physical_leader"][i])
     return Moment(
-        seed, step, car, th, float(kin.x[i]), float(kin.y[i]), LANE_NAMES.get(int(kin.lane[i]), "?"),
+        seed, step, car, th, float(kin.x[i]), float(kin.y[i]), LANE_NAMES[int(kin.lane[i])],
         float(kin.speed[i]), kin.names[j] if j != NONE else "-", float(kin.speed[j]) if j != NONE else math.nan,
         float(topo["physical_gap"][i]),
     )  # fmt: skip

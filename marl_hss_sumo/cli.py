@@ -752,11 +752,6 @@ def plot_episode(
         )
     try:
         frame = episode_from_fcd(source) if source.suffix == ".xml" else pd.read_csv(source)
-        missing = {"time", "agent", "x", "lane", "speed", "time_headway", "intervened"} - set(frame.columns)
-        if missing:
-            raise ValueError(
-                f"{source} lacks the column(s) {', '.join(sorted(missing))}: not a telemetry CSV"
-            )
         written = plot_episode(frame, out or source.with_suffix(""), title=str(source))
     except (SumoError, ValueError, pd.errors.ParserError) as err:
         raise fail(str(err)) from None

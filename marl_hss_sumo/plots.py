@@ -69,19 +69,16 @@ EPISODE_COLUMNS = ("time", "agent", "x", "lane", "speed", "time_headway", "inter
 def episode_from_fcd(fcd: Path) -> pd.DataFrame:
     """An FCD file as the episode table of :func:`plot_episode` (no shield telemetry: ``intervened`` is nan). The
     time headway comes from the env's own neighbour search on each recorded step."""
-    from marl_hss_sumo.env.kernels import ROAD, snapshot_neighbours
-    from marl_hss_sumo.jit import record
+    from marl_hss_sumo.env.kernels import snapshot_neighbours
+    from marl_hss_sumo.env.merge_env import road_constants
+    from marl_hss_sumo.scenario import load_scenario
     from marl_hss_sumo.sumo import network as road
     from marl_hss_sumo.sumo.replay import parse_vehicle, read_fcd
-    from marl_hss_sumo.sumo.simulation import ACCEL, MAIN, RAMP, _road_geometry
+    from marl_hss_sumo.sumo.simulation import LANE_NAMES, MAIN, _road_geometry
 
     geometry = _road_geometry(str(road.build_network().net_file))
-    names = {MAIN: "main", ACCEL: "acceleration", RAMP: "ramp"}
-    constants = record(
-        ROAD, half_width=1.0, wall_x=road.MERGE_END_X, band_hi=road.ACCEL_LANE_Y + road.LANE_WIDTH / 2,
-        accel_y=road.ACCEL_LANE_Y, main_y=road.MAIN_LANE_Y, ramp=RAMP, main=MAIN, accel=ACCEL, gain=0.0, a_min=0.0,
-        a_max=0.0, dt=0.0, min_speed=0.1, settle=0.0, reach=0.0,
-    )  # fmt: skip
+    scenario = load_scenario("moderate")  # the vehicle type and the road are the same in every scenario
+    constants = road_constants(scenario, scenario.step_length)
     rows = []
     for time, vehicles in read_fcd(fcd):
         parsed = [parse_vehicle(v, fcd, time) for v in vehicles]
@@ -95,14 +92,21 @@ def episode_from_fcd(fcd: Path) -> pd.DataFrame:
         gap = snapshot_neighbours(constants, kin.to_records())["physical_gap"]
         th = gap / np.maximum(speed, 0.1)
         rows += [
-            (time, ids[i], x[i], names[int(code[i])], speed[i], th[i], np.nan, False) for i in range(len(ids))
+            (time, ids[i], x[i], LANE_NAMES[int(code[i])], speed[i], th[i], np.nan, False)
+            for i in range(len(ids))
         ]
     return pd.DataFrame(rows, columns=list(EPISODE_COLUMNS))
 
 
 def plot_episode(episode: pd.DataFrame, out: Path, title: str = "") -> list[Path]:
     """The space-time diagram (x against t per car, coloured by speed, lane changes marked), every car's time
-    headway with the 0.5 s line, and the shield's interventions over time; written as PNG and PDF."""
+    headway with the 0.5 s line, and the shield's interventions over time; written as PNG and PDF. ``title``
+    names the source in the figure and in the error for a table that lacks columns."""
+    missing = set(EPISODE_COLUMNS[:-1]) - set(episode.columns)  # all but changing_lanes are drawn
+    if missing:
+        raise ValueError(
+            f"{title or 'the episode'} lacks the column(s) {', '.join(sorted(missing))}: not a telemetry CSV"
+        )
     import matplotlib
 
     matplotlib.use("Agg")

@@ -20,12 +20,12 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 from marl_hss_sumo.sumo import network as road
+from marl_hss_sumo.sumo.simulation import LANE_NAMES
 
 # a car's state in one policy step, most important first (a crashed car that also intervened is drawn crashed)
 CRASHED, REFUSED, CHANGING, INTERVENED, NORMAL = range(5)
 STATE_NAMES = ("crashed", "refused/aborted", "changing lanes", "shield intervening", "free")
 STATE_COLOURS = ((220, 30, 30), (200, 0, 200), (40, 110, 240), (255, 150, 0), (30, 170, 70))  # RGB
-LANE_NAMES = ("main", "acceleration", "ramp")  # by the Simulation's lane codes MAIN, ACCEL, RAMP
 ASPHALT, MARKING, GRASS, TEXT = (70, 70, 76), (235, 235, 235), (226, 236, 220), (20, 20, 20)
 
 

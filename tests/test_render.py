@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import importlib.util
+import os
 import shutil
 
 import imageio.v3 as iio
@@ -16,7 +18,7 @@ from marl_hss_sumo.scenario import load_scenario
 
 pytestmark = pytest.mark.sumo
 HEADLESS_GUI = pytest.mark.skipif(
-    not shutil.which("Xvfb") and not __import__("os").environ.get("DISPLAY"),
+    not shutil.which("Xvfb") and not os.environ.get("DISPLAY"),
     reason="sumo-gui needs a display or Xvfb (apt-get install xvfb)",
 )
 
@@ -69,9 +71,7 @@ def test_the_unshielded_crash_is_drawn_and_logged(tmp_path):
     assert not list(tmp_path.glob(".*tmp*"))  # written atomically: no temporary file left
 
 
-@pytest.mark.skipif(
-    not __import__("importlib").util.find_spec("imageio_ffmpeg"), reason="needs the video extra"
-)
+@pytest.mark.skipif(not importlib.util.find_spec("imageio_ffmpeg"), reason="needs the video extra")
 def test_an_mp4_video_has_one_frame_per_policy_step(tmp_path):
     env = MergeEnv(load_scenario("light"), shield="hss")
     try:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -131,7 +132,8 @@ def test_reproduce_paper_and_compare_shield_on_a_tiny_schedule(tmp_path):
         str(tmp_path / "compare"),
         "2",
     ]
+    path = f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"  # the script calls `python`
     proc = subprocess.run(compare, capture_output=True, text=True, check=False, timeout=900,
-                          env={**__import__("os").environ, "PATH": f"{Path(sys.executable).parent}:{__import__('os').environ['PATH']}"})  # fmt: skip
+                          env={**os.environ, "PATH": path})  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert (tmp_path / "compare" / "training_light.png").is_file()

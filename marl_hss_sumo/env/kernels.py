@@ -116,9 +116,8 @@ def neighbours(road, cars, lane_changes, idx, followers, out):
                 continue
             g = rear[j] - x[i]
             if g > neg[j]:  # j ahead of i
-                if (
-                    g < o.leader_gap and blo[i] < ohm[j] and olo[j] < bhm[i]
-                ):  # j occupies a lane i's body is in
+                # j occupies a lane i's body is in
+                if g < o.leader_gap and blo[i] < ohm[j] and olo[j] < bhm[i]:
                     o.leader, o.leader_gap = j, g
                 if g < o.physical_gap and blo[i] < bhm[j] and blo[j] < bhm[i]:  # bodies overlap
                     o.physical_leader, o.physical_gap = j, g
@@ -199,9 +198,8 @@ def prepare(road, cars, lane_changes, counts, idx, columns, lane, length, cos_he
         counts[idx[i]].min_th = min(counts[idx[i]].min_th, t.physical_gap / max(v[i], road.min_speed))
         a_ll = min(max(road.gain * (car.target_speed - v[i]), road.a_min), road.a_max)
         v_ll[i] = max(0.0, v[i] + a_ll * road.dt)
-        if (
-            lane[i] == road.ramp
-        ):  # SUMO advances a car along its lane by v·dt: only the ramp's direction counts
+        # SUMO advances a car along its lane by v·dt: only the ramp's own direction shortens progress along x
+        if lane[i] == road.ramp:
             c[i] = cos_heading[i]
         owner[i], gap[i], lead_v[i] = i, t.leader_gap, v[t.leader] if t.leader >= 0 else 0.0
         changing[i] = lane_changes[idx[i]].target == lane_changes[idx[i]].target
@@ -210,10 +208,10 @@ def prepare(road, cars, lane_changes, counts, idx, columns, lane, length, cos_he
             tl_v[i] = v[t.target_lead]
         if t.target_rear >= 0:
             tr_v[i] = v[t.target_rear]
+    # more obstacles: the leaders of the lanes a sideways-moving car is between (when not its own leader), then
+    # the dead end; in this order, all cars per kind (cvxpy solves the rows as one batch, whose numerics it sets)
     rows = n
-    for kind in range(
-        3
-    ):  # more obstacles: the leaders of both lanes while moving sideways, then the dead end
+    for kind in range(3):
         for i in range(n):
             t = topo[i]
             j, g = (t.origin_leader, t.origin_gap) if kind == 0 else (t.goal_leader, t.goal_gap)

@@ -29,6 +29,7 @@ from marl_hss_sumo.env.kernels import CAR, COUNTS, LANE_CHANGE, NONE, REWARD, RO
 from marl_hss_sumo.jit import record
 from marl_hss_sumo.scenario import RewardConfig, Scenario, ShieldMode, draw_spawns, load_scenario
 from marl_hss_sumo.shield.barriers import RESULT, certify_rows
+from marl_hss_sumo.shield.barriers import constants as shield_constants
 from marl_hss_sumo.shield.shield import HybridSafetyShield
 from marl_hss_sumo.sumo import network as road
 from marl_hss_sumo.sumo.simulation import ACCEL, MAIN, RAMP, Simulation
@@ -132,14 +133,11 @@ class MergeEnv(ParallelEnv):
         fcd = options.get("fcd_file")
         snap = self.sim.reset(list(zip(self.agents, spawns, strict=True)), seed, Path(fcd) if fcd else None)
         self.dt = dt = self.sim.dt
-        self._shield_constants = (self.shield or HybridSafetyShield(self.scenario.shield)).constants(dt)
-        motion, sh = self.scenario.motion, self.scenario.shield
-        self.road_constants = record(
-            ROAD, half_width=self.scenario.vehicle.width / 2, wall_x=road.MERGE_END_X,
-            band_hi=road.ACCEL_LANE_Y + road.LANE_WIDTH / 2, accel_y=road.ACCEL_LANE_Y, main_y=road.MAIN_LANE_Y,
-            ramp=RAMP, main=MAIN, accel=ACCEL, gain=motion.speed_gain, a_min=sh.a_min, a_max=sh.a_max, dt=dt,
-            min_speed=MIN_SPEED_FOR_HEADWAY, settle=LANE_CHANGE_DONE, reach=self.scenario.observation.perception_range,
-        )  # fmt: skip
+        self._shield_constants = shield_constants(
+            self.scenario.shield, dt
+        )  # unshielded too: the kernel's argument
+        self.road_constants = road_constants(self.scenario, dt)
+        motion = self.scenario.motion
         slots = np.arange(len(spawns))
         cars = self._cars
         cars["alive"][slots] = True
@@ -291,13 +289,10 @@ class MergeEnv(ParallelEnv):
                 target_speed[slot] = speeds[min(max(index, 0), last)]
             elif action == LANE_LEFT and self.merge_possible(agent):
                 changes = self._lane_changes
-                if not math.isnan(
-                    changes["goal"][slot]
-                ):  # steering back after an abort: resume towards the main
-                    changes["goal"][slot] = (
-                        road.MAIN_LANE_Y
-                    )  # lane, both lanes still occupied; the lateral rule
-                    # confirms or aborts it again in the very next SUMO step, before anything is actuated
+                # steering back after an abort: resume towards the main lane, both lanes still occupied; the
+                # lateral rule confirms or aborts it again in the very next SUMO step, before anything is actuated
+                if not math.isnan(changes["goal"][slot]):
+                    changes["goal"][slot] = road.MAIN_LANE_Y
                 changes["target"][slot], changes["origin"][slot] = road.MAIN_LANE_Y, road.ACCEL_LANE_Y
 
     def _simulate(self, counts: np.ndarray) -> tuple[list[str], list[str]]:
@@ -388,22 +383,18 @@ class MergeEnv(ParallelEnv):
 
     def _infos(self, acting, slots, counts, crashed, terms, local) -> dict[str, dict[str, Any]]:
         speed = self._cars["speed"][slots].tolist()
-        rows = dict(zip(kernels.COUNT_ROWS, counts.tolist(), strict=True))
-        intervened, infeasible, aborted, refused = (
-            rows[k] for k in ("intervened", "infeasible", "aborted", "refused")
-        )
-        committed, min_th = rows["committed_despite_check"], rows["min_th"]
+        row = dict(zip(kernels.COUNT_ROWS, counts.tolist(), strict=True))
         term_lists = {f"reward_{key}": values.tolist() for key, values in terms.items()}
         infos = {}
         for i, agent in enumerate(acting):
             info = {
                 "speed": speed[i],
-                "time_headway": min_th[i],
-                "intervened": int(intervened[i]),
-                "infeasible": int(infeasible[i]),
-                "lane_change_aborted": int(aborted[i]),
-                "lane_change_refused": int(refused[i]),
-                "lane_change_committed_despite_check": int(committed[i]),
+                "time_headway": row["min_th"][i],
+                "intervened": int(row["intervened"][i]),
+                "infeasible": int(row["infeasible"][i]),
+                "lane_change_aborted": int(row["aborted"][i]),
+                "lane_change_refused": int(row["refused"][i]),
+                "lane_change_committed_despite_check": int(row["committed_despite_check"][i]),
                 "crash": self._crash_kind[slots[i]] if agent in crashed else None,
                 "local_reward": float(local[i]),
             }
@@ -458,6 +449,17 @@ class MergeEnv(ParallelEnv):
         for name, total in zip(kernels.COUNT_ROWS, np.add.reduce(counts, axis=1).tolist(), strict=True):
             if name in self._totals:
                 self._totals[name] += int(total)
+
+
+def road_constants(scenario: Scenario, dt: float) -> np.void:
+    """The kernels' record of the road and the motion layer of a scenario at step length ``dt``."""
+    motion, shield, band_hi = scenario.motion, scenario.shield, road.ACCEL_LANE_Y + road.LANE_WIDTH / 2
+    return record(
+        ROAD, half_width=scenario.vehicle.width / 2, wall_x=road.MERGE_END_X, band_hi=band_hi,
+        accel_y=road.ACCEL_LANE_Y, main_y=road.MAIN_LANE_Y, ramp=RAMP, main=MAIN, accel=ACCEL, gain=motion.speed_gain,
+        a_min=shield.a_min, a_max=shield.a_max, dt=dt, min_speed=MIN_SPEED_FOR_HEADWAY, settle=LANE_CHANGE_DONE,
+        reach=scenario.observation.perception_range,
+    )  # fmt: skip
 
 
 def reward_constants(config: RewardConfig) -> np.record:

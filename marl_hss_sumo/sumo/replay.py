@@ -129,10 +129,7 @@ def replay_exact(
         if screenshot is not None:
             conn.gui.setBoundary(VIEW, *MERGE_AREA)
         known: set[str] = set()
-        timesteps = list(read_fcd(fcd))
-        last = timesteps[-1][0] if timesteps else 0.0
-        target = last if at is None else min(max(at, 0.0), last)
-        for time, vehicles in timesteps:
+        for time, vehicles in read_fcd(fcd):  # streamed
             present = set()
             for record in vehicles:
                 vid, edge, lane, x, y, angle, speed_now = parse_vehicle(record, fcd, time)
@@ -150,11 +147,13 @@ def replay_exact(
             known &= present
             conn.simulationStep()
             frames += 1
-            if screenshot is not None and time >= target - 1e-9:
-                screenshot.parent.mkdir(parents=True, exist_ok=True)
-                conn.gui.screenshot(VIEW, str(screenshot.resolve()))
-                conn.simulationStep()  # sumo-gui takes the screenshot when it next draws
-                return frames
+            if screenshot is not None and at is not None and time >= at - 1e-9:
+                break
+        if screenshot is not None:  # at ``at``, or at the last frame
+            screenshot.parent.mkdir(parents=True, exist_ok=True)
+            conn.gui.screenshot(VIEW, str(screenshot.resolve()))
+            conn.simulationStep()  # sumo-gui takes the screenshot when it next draws
+            return frames
         if gui and keep_open:  # the last frame stays until the window is closed
             for vid in conn.vehicle.getIDList():
                 conn.vehicle.setSpeed(vid, 0.0)

@@ -29,6 +29,7 @@ from marl_hss_sumo.sumo.locate import SumoError, SumoInstall, find_sumo, import_
 
 # Road lane codes of a snapshot (one code per lane family of the on-ramp).
 MAIN, ACCEL, RAMP = 0, 1, 2
+LANE_NAMES = ("main", "acceleration", "ramp")  # by lane code
 _LIBSUMO_OWNER: weakref.ref | None = None  # the Simulation holding this process's one libsumo instance
 SPAWN_TOLERANCE = 0.1  # [m] how far from its requested position SUMO may insert a car
 LANE_END_TOLERANCE = 0.05  # [m] SUMO stops a car exactly at the dead end; within this it has hit the wall
