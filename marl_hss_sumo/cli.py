@@ -9,6 +9,7 @@ import os
 import re
 import sys
 import time
+from dataclasses import asdict
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -17,7 +18,7 @@ from rich.console import Console
 from rich.table import Table
 
 from marl_hss_sumo.marl.workers import WorkerError
-from marl_hss_sumo.scenario import ScenarioError, ShieldMode, load_scenario
+from marl_hss_sumo.scenario import TRAINING_SECTIONS, ScenarioError, ShieldMode, load_scenario
 from marl_hss_sumo.shield.params import Barrier
 from marl_hss_sumo.sumo.locate import SumoError, backend_available, find_sumo
 
@@ -57,7 +58,11 @@ VideoFormatOpt = Annotated[
 ]
 SetOpt = Annotated[
     list[str] | None,
-    typer.Option("--set", help="Override a scenario key, e.g. --set shield.barrier=braking (repeatable)."),
+    typer.Option(
+        "--set",
+        help="Override a setting: a scenario key (--set shield.barrier=braking), mappo.* (--set "
+        "mappo.lr_actor=3e-4) or train.* (--set train.eval_every=100); repeatable.",
+    ),
 ]
 
 
@@ -68,8 +73,24 @@ def fail(message: str, code: int = 2) -> typer.Exit:
 
 
 def scenario_or_exit(scenario: str, overrides: list[str] | None):
+    """The scenario with its ``--set`` keys; ``mappo.*`` and ``train.*`` are refused: this command does not train."""
+    for item in overrides or []:
+        head = item.split("=", 1)[0].strip().split(".", 1)[0]
+        if head in TRAINING_SECTIONS:
+            raise fail(
+                f"--set {item}: {head}.* keys are settings of training (train, sweep), not of this command"
+            )
     try:
         return load_scenario(scenario, overrides or [])
+    except (ScenarioError, FileNotFoundError) as err:
+        raise fail(str(err)) from None
+
+
+def settings_or_exit(scenario: str, overrides: list[str] | None):
+    from marl_hss_sumo.settings import resolve
+
+    try:
+        return resolve(scenario, overrides or [])
     except (ScenarioError, FileNotFoundError) as err:
         raise fail(str(err)) from None
 
@@ -451,8 +472,9 @@ def train(
         ShieldMode, typer.Option(help="hss: MARL-HSS (shielded); none: the unsafe MARL baseline.")
     ] = "hss",
     seed: Annotated[
-        int, typer.Option(min=0, max=1999, help="Run seed: weights, sampling, training env seeds.")
-    ] = 0,
+        int | None,
+        typer.Option(min=0, max=1999, help="Run seed: weights, sampling, training env seeds (default 0)."),
+    ] = None,
     episodes: Annotated[
         int | None,
         typer.Option(
@@ -467,12 +489,17 @@ def train(
         str | None, typer.Option(help="Run directory name (default: scenario-shield-seed-time).")
     ] = None,
     eval_every: Annotated[
-        int, typer.Option(min=1, help="Evaluate every N training episodes (paper: 200).")
-    ] = 200,
-    eval_episodes: Annotated[int, typer.Option(min=0, help="Episodes per evaluation (paper: 20).")] = 20,
+        int | None, typer.Option(min=1, help="Evaluate every N training episodes (default 200, the paper's).")
+    ] = None,
+    eval_episodes: Annotated[
+        int | None, typer.Option(min=0, help="Episodes per evaluation (default 20, the paper's).")
+    ] = None,
     episodes_per_update: Annotated[
-        int, typer.Option(min=1, help="Episodes per MAPPO update (20 divides the evaluation period of 200).")
-    ] = 20,
+        int | None,
+        typer.Option(
+            min=1, help="Episodes per MAPPO update (default 20, which divides the evaluation period)."
+        ),
+    ] = None,
     resume: Annotated[
         Path | None,
         typer.Option(help="Continue the interrupted run in this directory (other options ignored)."),
@@ -512,24 +539,31 @@ def train(
                     progress=update,
                 )
         else:
-            config = scenario_or_exit(scenario, overrides)
+            settings = settings_or_exit(scenario, overrides)
+            config = settings.scenario
             if name is not None and not _SLUG.fullmatch(name):
                 raise fail(
                     f"--name {name!r}: use letters, digits, '.', '_' and '-' only (a folder inside --out)"
                 )
-            run_name = name or f"{config.name}-{shield}-seed{seed}-{time.strftime('%Y%m%d-%H%M%S')}"
+            flags = {
+                "episodes": episodes, "episodes_per_update": episodes_per_update, "eval_every": eval_every,
+                "eval_episodes": eval_episodes, "seed": seed,
+            }  # fmt: skip
+            schedule = _schedule(flags, settings.train)
+            run_name = name or f"{config.name}-{shield}-seed{schedule.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
             run_dir = out / run_name
-            episodes = episodes or 20_000
             tcfg = tr.TrainConfig(
-                episodes=episodes, episodes_per_update=episodes_per_update, eval_every=eval_every,
-                eval_episodes=eval_episodes, seed=seed, workers=_workers(workers), run_dir=str(run_dir),
-            )  # fmt: skip
-            run_config = {"scenario": config.to_dict(), "shield": shield, "command": sys.argv}
-            bar, update = _progress_printer(episodes)
+                **{**asdict(schedule), "workers": _workers(workers), "run_dir": str(run_dir)}
+            )
+            run_config = {
+                "scenario": config.to_dict(), "shield": shield, "overrides": list(overrides or []),
+                "command": sys.argv,
+            }  # fmt: skip
+            bar, update = _progress_printer(tcfg.episodes)
             console.print(f"run directory: {run_dir}", highlight=False)
             with bar:
                 result = tr.train(
-                    _env_factory(config.to_dict(), shield), None, tcfg, run_config=run_config,
+                    _env_factory(config.to_dict(), shield), settings.mappo, tcfg, run_config=run_config,
                     manifest_extra=_sumo_extra(), progress=update,
                 )  # fmt: skip
     except WorkerError as err:  # the checkpoint of the last update is on disk: say how to go on from it
@@ -556,6 +590,24 @@ def train(
         console.print(f"best evaluation: {_eval_line(result.best_eval)}", highlight=False)
     if result.status != "completed":  # interrupted: scripts must not mistake it for a finished run
         raise typer.Exit(143 if terminated else 130)  # 128 + SIGTERM / SIGINT, as a shell reports them
+
+
+def _schedule(flags: dict, from_set: dict):
+    """The TrainConfig of the command's options and its ``--set train.*`` keys (the same key twice, differently,
+    is an error)."""
+    from marl_hss_sumo.marl.trainer import TrainConfig
+    from marl_hss_sumo.settings import checked
+
+    given = {k: v for k, v in flags.items() if v is not None}
+    for key in sorted(set(given) & set(from_set)):
+        if given[key] != from_set[key]:
+            raise fail(
+                f"--{key.replace('_', '-')} {given[key]} and --set train.{key}={from_set[key]} disagree; give one"
+            )
+    try:
+        return checked(TrainConfig, {**given, **from_set}, "train")
+    except ScenarioError as err:
+        raise fail(str(err)) from None
 
 
 def _read_run(run: Path) -> dict:
@@ -761,18 +813,168 @@ def plot_episode(
 @app.command()
 def plot(
     runs: Annotated[
-        list[Path], typer.Argument(help="Run directories; runs with the same scenario/shield are averaged.")
+        list[Path],
+        typer.Argument(
+            help="A sweep directory (Figs. 5 and 6 per scenario), or run directories (runs with the same "
+            "scenario and method are averaged)."
+        ),
     ],
-    out: Annotated[Path, typer.Option(help="Output image (PNG or PDF).")] = Path("training.png"),
+    out: Annotated[
+        Path | None,
+        typer.Option(help="Sweep: the folder for the figures (default: the sweep). Runs: the image file."),
+    ] = None,
 ) -> None:
-    """Plot evaluation reward and minimum time headway over training (the paper's figures), mean ± s.e. over seeds."""
-    from marl_hss_sumo.plots import plot_training
+    """The paper's training figures: evaluation reward (Fig. 6, 95 % CI over seeds) and minimum time headway
+    (Fig. 5, range over seeds) against training episodes."""
+    from marl_hss_sumo.sweep import SWEEP_FILE
 
     try:
-        plot_training(runs, out)
-    except (FileNotFoundError, ValueError) as err:
+        if len(runs) == 1 and (runs[0] / SWEEP_FILE).is_file():
+            from marl_hss_sumo.paper import plot_sweep
+
+            written = plot_sweep(runs[0], out)
+        else:
+            from marl_hss_sumo.plots import plot_training
+
+            written = [out or Path("training.png")]
+            plot_training(runs, written[0])
+    except (FileNotFoundError, ValueError, KeyError) as err:
         raise fail(str(err)) from None
-    console.print(f"written: {out}", highlight=False)
+    console.print(f"written: {', '.join(map(str, written))}", highlight=False)
+
+
+def _csv_list(text: str, what: str) -> list[str]:
+    values = [v.strip() for v in text.split(",") if v.strip()]
+    if not values:
+        raise fail(f"{what}: give at least one value, comma-separated")
+    return values
+
+
+@app.command()
+def sweep(
+    scenarios: Annotated[str, typer.Option(help="Scenarios, comma-separated (names or .toml paths).")] = (
+        "light,moderate"
+    ),
+    shields: Annotated[str, typer.Option(help="Shield modes, comma-separated: hss, none.")] = "hss,none",
+    seeds: Annotated[str, typer.Option(help="Run seeds, comma-separated, or a range such as 0-2.")] = "0-2",
+    grid: Annotated[
+        list[str] | None,
+        typer.Option(
+            help="A setting to vary, KEY=V1,V2 (any --set key), e.g. shield.barrier=paper,braking; repeatable "
+            "(the unshielded baseline skips shield.* keys)."
+        ),
+    ] = None,
+    episodes: Annotated[
+        int | None, typer.Option(min=1, help="Training episodes per cell (default 20,000, the paper's).")
+    ] = None,
+    heldout: Annotated[
+        int, typer.Option(min=1, help="Held-out evaluation episodes of each cell's best checkpoint.")
+    ] = 100,
+    cpus_per_cell: Annotated[
+        int | None, typer.Option(min=1, help="CPUs (rollout workers) per cell (default: 2, or 1 on one CPU).")
+    ] = None,
+    out: Annotated[
+        Path, typer.Option(help="The sweep directory (started again: finished cells are skipped).")
+    ] = (Path("runs/sweep")),
+    executor: Annotated[
+        Literal["ray", "local"],
+        typer.Option(help="ray: one Ray task per cell; local: cells in parallel here."),
+    ] = "ray",
+    address: Annotated[
+        str | None,
+        typer.Option(help="Join this Ray cluster (e.g. auto, or HOST:6379) instead of a local one."),
+    ] = None,
+    dry_run: Annotated[bool, typer.Option(help="List the cells and exit.")] = False,
+    overrides: SetOpt = None,
+) -> None:
+    """Train and evaluate a grid of runs (scenarios × shields × --grid × seeds) on Ray or here.
+
+    Each cell trains (the full schedule by default), then evaluates its best checkpoint on the held-out seeds.
+    A cell is named by a hash of its resolved settings and the code's version: started again, the sweep skips
+    finished cells and resumes interrupted ones from their checkpoints. Then `marl-hss-sumo table OUT` and
+    `marl-hss-sumo plot OUT`."""
+    from marl_hss_sumo import sweep as sw
+
+    try:
+        seed_list = _seeds(seeds)
+        extra = list(overrides or []) + ([f"train.episodes={episodes}"] if episodes else [])
+        cells = sw.expand(
+            _csv_list(scenarios, "--scenarios"), _csv_list(shields, "--shields"), seed_list,
+            sw.parse_grid(grid or []), extra, heldout,
+        )  # fmt: skip
+    except sw.SweepError as err:
+        raise fail(str(err)) from None
+    bad = sorted(set(_csv_list(shields, "--shields")) - {"hss", "none"})
+    if bad:
+        raise fail(f"--shields: unknown shield mode(s) {', '.join(bad)}; use hss and/or none")
+    cpus = cpus_per_cell or min(2, _usable_cpus())
+    console.print(f"sweep {out}: {len(cells)} cells, {cpus} CPUs each, executor {executor}", highlight=False)
+    for cell in cells:
+        record = sw.cell_record(out / sw.RUNS / cell.name())
+        state = "done" if record and record.get("status") == "done" else "to run"
+        console.print(f"  {cell.name()}  [{state}]", highlight=False)
+    if dry_run:
+        return
+
+    def on_done(record: dict, finished: int, total: int) -> None:
+        if "error" in record:
+            err_console.print(
+                f"[{finished}/{total}] {record['name']}: FAILED: {record['error']}", highlight=False
+            )
+            return
+        h = record["heldout"]
+        console.print(
+            f"[{finished}/{total}] {record['name']}: {record['train_wall_s']:.0f} s training; held-out "
+            f"{h['avg_speed_mean']:.2f} m/s, {h['crash_count']:.0f} crashed, min TH {h['min_time_headway_min']:.3f} s",
+            highlight=False,
+        )
+
+    try:
+        records = sw.run_sweep(cells, out, cpus=cpus, executor=executor, address=address, on_done=on_done,
+                               command=sys.argv)  # fmt: skip
+    except sw.SweepError as err:
+        raise fail(str(err)) from None
+    except KeyboardInterrupt:
+        raise fail(
+            "interrupted; run the same command again to continue (finished cells are kept)", 130
+        ) from None
+    failed = [r for r in records if "error" in r]
+    if failed:
+        raise fail(
+            f"{len(failed)} of {len(records)} cells failed (see {out / sw.LOGS}); run again to retry them"
+        )
+    console.print(f"all {len(records)} cells done: `marl-hss-sumo table {out}` and `marl-hss-sumo plot {out}`",
+                  highlight=False)  # fmt: skip
+
+
+def _seeds(text: str) -> list[int]:
+    seeds: list[int] = []
+    for part in _csv_list(text, "--seeds"):
+        low, _, high = part.partition("-")
+        if not low.isdigit() or (high and not high.isdigit()):
+            raise fail(f"--seeds {text!r}: use integers and ranges, e.g. 0,1,2 or 0-4")
+        seeds += list(range(int(low), int(high or low) + 1))
+    return sorted(set(seeds))
+
+
+@app.command()
+def table(
+    sweep_dir: Annotated[Path, typer.Argument(help="A sweep directory (made by `marl-hss-sumo sweep`).")],
+    out: Annotated[
+        Path | None, typer.Option(help="Folder for table.md / table.csv (default: the sweep).")
+    ] = None,
+) -> None:
+    """The paper's Table I from a sweep: per scenario × method, the mean and 95 % bootstrap CI over seeds of
+    average speed, crashed episodes per 100, min time headway, interventions, merge rate and the best
+    checkpoint's episode, beside the paper's values."""
+    from marl_hss_sumo.paper import write_table
+
+    try:
+        md, csv_path, markdown = write_table(sweep_dir, out)
+    except (FileNotFoundError, KeyError, ValueError) as err:
+        raise fail(str(err)) from None
+    print(markdown)
+    console.print(f"written: {md}, {csv_path}", highlight=False)
 
 
 def run() -> None:

@@ -26,6 +26,10 @@ ShieldMode = Literal["hss", "none"]
 """``hss``: the Hybrid Safety Shield certifies every command; ``none``: the unsafe-MARL baseline."""
 
 
+TRAINING_SECTIONS = ("mappo", "train")
+"""``--set`` prefixes that are not the scenario's: MAPPO's and the schedule's settings (marl_hss_sumo.settings)."""
+
+
 class ScenarioError(ValueError):
     """A scenario file or override is invalid; the message names the key and the allowed values."""
 
@@ -274,7 +278,7 @@ def scenario_path(name_or_path: str | Path) -> Path:
     return path
 
 
-def _parse_value(text: str) -> Any:
+def parse_value(text: str) -> Any:
     try:
         return tomllib.loads(f"value = {text}")["value"]
     except tomllib.TOMLDecodeError:
@@ -306,7 +310,7 @@ def apply_overrides(
             if depth == len(parts) - 1:
                 if model is not None:
                     raise ScenarioError(f"--set {key}: {key} is a section; set one of its keys")
-                node[part] = _parse_value(value.strip())
+                node[part] = parse_value(value.strip())
             else:
                 node = node.setdefault(part, {})
                 if not isinstance(node, dict):

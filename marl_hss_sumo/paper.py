@@ -1,0 +1,224 @@
+"""The paper's Table I and Figs. 5–6 from a sweep directory (``marl-hss-sumo table`` / ``plot SWEEP``).
+
+Every number is a mean over seeds with a 95 % bootstrap confidence interval (scipy's ``bootstrap``, percentile
+method, 9,999 resamples, a fixed generator), per scenario × method; each seed contributes its best checkpoint's
+evaluation on the held-out episodes. With one seed there is no interval. The paper's published values stand in
+their own columns.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from marl_hss_sumo.sweep import RUNS, cell_record
+
+# Table I of the paper (Hegde & Bouroche): average speed [m/s] and crashed episodes per 100.
+PAPER_VALUES = {
+    ("light", "MARL-HSS"): (28.36, 0.0),
+    ("moderate", "MARL-HSS"): (26.54, 0.0),
+    ("light", "unsafe MARL"): (27.70, 6.3),
+    ("moderate", "unsafe MARL"): (27.32, 5.0),
+}
+# (column in the table, how to read it from a cell's held-out summary)
+METRICS = {
+    "avg speed [m/s]": lambda s: s["avg_speed_mean"],
+    "crashed / 100": lambda s: 100.0 * s["crash_count"] / s["episodes"],
+    "min TH [s]": lambda s: s["min_time_headway_min"],
+    "interventions / episode": lambda s: s["shield_interventions_mean"],
+    "merge rate": lambda s: s["merge_rate_mean"],
+    "best checkpoint (episode)": lambda s: s["checkpoint_episode"],
+}
+CRASH_SEMANTICS = (
+    "a crash ends the episode for every agent (no bootstrap), and the crashed cars' penalty enters their "
+    "neighbours' regional reward in that step (the paper's environment)"
+)
+
+
+def method_of(settings: dict) -> tuple[str, str]:
+    """(the method's label, the paper's name for it) of a cell's resolved settings."""
+    if settings["shield"] == "none":
+        return "unsafe MARL", "unsafe MARL"
+    return f"MARL-HSS ({settings['scenario']['shield']['barrier']} barrier)", "MARL-HSS"
+
+
+def load_cells(sweep: Path) -> pd.DataFrame:
+    """One row per finished cell: scenario, method, seed, its run directory, wall times and the metrics."""
+    rows = []
+    for run in sorted((sweep / RUNS).glob("*")):
+        record = cell_record(run)
+        if not record or record.get("status") != "done":
+            continue
+        settings = record["settings"]
+        method, paper_method = method_of(settings)
+        summary = record["heldout"]
+        rows.append(
+            {
+                "scenario": settings["scenario"]["name"], "method": method, "paper_method": paper_method,
+                "seed": record["seed"], "cell": record["name"], "run": str(run),
+                "train_wall_s": record.get("train_wall_s"), "evaluate_wall_s": record.get("evaluate_wall_s"),
+                "cpus": record.get("cpus"), "host": record.get("host"),
+                **{name: float(read(summary)) for name, read in METRICS.items()},
+            }
+        )  # fmt: skip
+    if not rows:
+        raise FileNotFoundError(
+            f"{sweep} holds no finished cell ({sweep / RUNS}/*/cell.json): run `marl-hss-sumo sweep --out {sweep}`"
+        )
+    return pd.DataFrame(rows)
+
+
+def ci95(values: np.ndarray, axis: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """The 95 % percentile-bootstrap interval of the mean along ``axis`` (nan with fewer than 2 values)."""
+    from scipy.stats import bootstrap
+
+    values = np.asarray(values, float)
+    n = values.shape[axis]
+    shape = np.delete(values.shape, axis)
+    if n < 2:
+        return np.full(shape, np.nan), np.full(shape, np.nan)
+    spread = np.ptp(values, axis=axis)
+    with np.errstate(invalid="ignore"):
+        result = bootstrap(
+            (values,), np.mean, axis=axis, confidence_level=0.95, n_resamples=9_999, method="percentile",
+            rng=np.random.default_rng(0),
+        )  # fmt: skip
+    mean = values.mean(axis=axis)
+    # identical values: the interval is the value (scipy reports nan for a degenerate sample)
+    low = np.where(spread == 0, mean, result.confidence_interval.low)
+    high = np.where(spread == 0, mean, result.confidence_interval.high)
+    return low, high
+
+
+def table_i(cells: pd.DataFrame) -> pd.DataFrame:
+    """Per scenario × method: seeds, and mean / CI low / CI high of every metric, and the paper's values."""
+    rows = []
+    for (scenario, method), group in cells.groupby(["scenario", "method"], sort=True):
+        row = {"scenario": scenario, "method": method, "seeds": len(group)}
+        for name in METRICS:
+            low, high = ci95(group[name].to_numpy())
+            row[name], row[f"{name} CI low"], row[f"{name} CI high"] = (
+                group[name].mean(),
+                float(low),
+                float(high),
+            )
+        speed, crashes = PAPER_VALUES.get((scenario, group["paper_method"].iloc[0]), (np.nan, np.nan))
+        row["paper: avg speed [m/s]"], row["paper: crashed / 100"] = speed, crashes
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def _fmt(mean: float, low: float, high: float, digits: int) -> str:
+    if np.isnan(low):
+        return f"{mean:.{digits}f}"
+    return f"{mean:.{digits}f} [{low:.{digits}f}, {high:.{digits}f}]"
+
+
+DIGITS = {"avg speed [m/s]": 2, "crashed / 100": 1, "min TH [s]": 3, "interventions / episode": 1,
+          "merge rate": 3, "best checkpoint (episode)": 0}  # fmt: skip
+
+
+def table_markdown(table: pd.DataFrame, cells: pd.DataFrame) -> str:
+    shown = pd.DataFrame(
+        {
+            "scenario": table["scenario"], "method": table["method"], "seeds": table["seeds"],
+            **{name: [_fmt(r[name], r[f"{name} CI low"], r[f"{name} CI high"], DIGITS[name])
+                      for _, r in table.iterrows()] for name in METRICS},
+            "paper: speed / crashed": [
+                "—" if np.isnan(r["paper: avg speed [m/s]"])
+                else f"{r['paper: avg speed [m/s]']:.2f} / {r['paper: crashed / 100']:g}"
+                for _, r in table.iterrows()
+            ],
+        }
+    )  # fmt: skip
+    settings = [cell_record(Path(run))["settings"] for run in cells["run"]]
+    barriers = sorted({s["scenario"]["shield"]["barrier"] for s in settings if s["shield"] == "hss"})
+    episodes = sorted({s["train"]["episodes"] for s in settings})
+    heldout = sorted({s["heldout_episodes"] for s in settings})
+    caption = (
+        f"**Table I.** Mean over seeds and 95 % bootstrap CI (percentile, 9,999 resamples) of each seed's best "
+        f"checkpoint on {'/'.join(map(str, heldout))} held-out episodes, after "
+        f"{'/'.join(f'{e:,}' for e in episodes)} training episodes. Barriers: {', '.join(barriers) or 'none'} "
+        f"(`paper`: the paper's Eq. 17–18; `braking`: the forward-invariant stopping-distance barrier). Crash "
+        f"semantics: {CRASH_SEMANTICS}. The paper's values are its Table I (MARL-HSS with its own barrier)."
+    )
+    return caption + "\n\n" + shown.to_markdown(index=False) + "\n"
+
+
+def write_table(sweep: Path, out: Path | None = None) -> tuple[Path, Path, str]:
+    """SWEEP/table.md and table.csv (and cells.csv: one row per cell); returns their paths and the Markdown."""
+    cells = load_cells(sweep)
+    table = table_i(cells)
+    out = out or sweep
+    out.mkdir(parents=True, exist_ok=True)
+    markdown = table_markdown(table, cells)
+    (out / "table.md").write_text(markdown)
+    table.to_csv(out / "table.csv", index=False)
+    cells.drop(columns=["run"]).to_csv(out / "cells.csv", index=False)
+    return out / "table.md", out / "table.csv", markdown
+
+
+# ------------------------------------------------------------------------------------------------- figures
+SMOOTHING = 5  # evaluations in Fig. 6's moving average
+
+
+def _curves(cells: pd.DataFrame, column: str, smooth: int) -> tuple[np.ndarray, np.ndarray]:
+    """(training episodes, [seeds × evaluations]) of ``column`` from the cells' evaluations.csv, on the
+    evaluations all of them reached."""
+    frames = []
+    for run in cells["run"]:
+        evaluations = pd.read_csv(Path(run) / "metrics" / "evaluations.csv").set_index("episode")[column]
+        frames.append(evaluations.rolling(smooth, min_periods=1).mean() if smooth > 1 else evaluations)
+    merged = pd.concat(frames, axis=1, join="inner").sort_index()
+    return merged.index.to_numpy(), merged.to_numpy().T
+
+
+def plot_sweep(sweep: Path, out: Path | None = None) -> list[Path]:
+    """Per scenario: Fig. 6 (evaluation reward, smoothed over 5 evaluations, 95 % CI over seeds) and Fig. 5
+    (minimum time headway during training, the range over seeds, the τ line), methods overlaid; PNG and PDF."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cells = load_cells(sweep)
+    out = out or sweep
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    for scenario, by_scenario in cells.groupby("scenario", sort=True):
+        tau = json.loads(Path(by_scenario["run"].iloc[0], "config.json").read_text())["run"]["scenario"]
+        tau = tau["shield"]["tau"]
+        for figure, column in (("fig6_reward", "reward_mean"), ("fig5_min_th", "min_time_headway_min")):
+            fig, ax = plt.subplots(figsize=(7, 4.2), constrained_layout=True)
+            for method, group in by_scenario.groupby("method", sort=True):
+                smooth = SMOOTHING if figure == "fig6_reward" else 1
+                episodes, values = _curves(group, column, smooth)
+                mean = values.mean(axis=0)
+                n = len(group)
+                (line,) = ax.plot(episodes, mean, label=f"{method}, mean of {n} seed{'s' * (n > 1)}")
+                if figure == "fig6_reward" and n > 1:
+                    low, high = ci95(values, axis=0)
+                    ax.fill_between(episodes, low, high, color=line.get_color(), alpha=0.2,
+                                    label=f"{method}, 95 % bootstrap CI over seeds")  # fmt: skip
+                elif n > 1:
+                    ax.fill_between(episodes, values.min(axis=0), values.max(axis=0), color=line.get_color(),
+                                    alpha=0.2, label=f"{method}, range over seeds")  # fmt: skip
+            if figure == "fig6_reward":
+                ax.set(ylabel=f"evaluation reward (moving average of {SMOOTHING} evaluations)",
+                       title=f"Fig. 6: evaluation reward during training, {scenario}")  # fmt: skip
+            else:
+                ax.axhline(tau, color="red", ls="--", lw=1, label=f"τ = {tau:g} s")
+                ax.set(ylabel="minimum time headway in the evaluation [s]",
+                       title=f"Fig. 5: minimum time headway during training, {scenario}")  # fmt: skip
+            ax.set_xlabel("training episodes")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7)
+            for suffix in (".png", ".pdf"):
+                path = out / f"{figure}_{scenario}{suffix}"
+                fig.savefig(path, dpi=130)
+                written.append(path)
+            plt.close(fig)
+    return written

@@ -1,0 +1,92 @@
+"""Every setting of a run resolved in one place: the scenario's keys, ``mappo.*`` and ``train.*``.
+
+``--set KEY=VALUE`` reaches all three: ``--set shield.barrier=braking`` (the scenario file's keys),
+``--set mappo.lr_actor=3e-4`` (:class:`MAPPOConfig`) and ``--set train.eval_every=100`` (:class:`TrainConfig`).
+Values are TOML (``3e-4``, ``true``, ``[64, 64]``) or bare words. An unknown key or a value of the wrong type is a
+:class:`ScenarioError` that names the key and what is allowed; the resolved values are what ``config.json``
+records.
+"""
+
+from __future__ import annotations
+
+import typing
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, fields
+from typing import Any
+
+from marl_hss_sumo.marl.mappo import MAPPOConfig
+from marl_hss_sumo.marl.trainer import TrainConfig
+from marl_hss_sumo.scenario import TRAINING_SECTIONS, Scenario, ScenarioError, load_scenario, parse_value
+
+SECTIONS: dict[str, type] = {"mappo": MAPPOConfig, "train": TrainConfig}
+assert tuple(SECTIONS) == TRAINING_SECTIONS
+# Keys of the schedule that a command sets by its own options, because they change where or how fast a run
+# goes, never what it computes.
+NOT_SETTABLE = {"train.run_dir": "use --out and --name", "train.workers": "use --workers"}
+
+
+@dataclass(frozen=True)
+class Settings:
+    scenario: Scenario
+    mappo: MAPPOConfig
+    train: dict[str, Any]  # TrainConfig fields given by --set train.*; the command adds run_dir and workers
+
+
+def split_overrides(overrides: Sequence[str]) -> tuple[list[str], dict[str, dict[str, Any]]]:
+    """``--set`` items -> (the scenario's items, {"mappo": {...}, "train": {...}} typed values)."""
+    scenario_items: list[str] = []
+    sections: dict[str, dict[str, Any]] = {name: {} for name in SECTIONS}
+    for item in overrides:
+        if "=" not in item:
+            raise ScenarioError(f"--set {item!r}: expected KEY=VALUE, e.g. --set shield.barrier=braking")
+        key, value = (part.strip() for part in item.split("=", 1))
+        head, _, rest = key.partition(".")
+        if head not in SECTIONS:
+            if head not in Scenario.model_fields:
+                known = ", ".join([*Scenario.model_fields, *(f"{s}.*" for s in SECTIONS)])
+                raise ScenarioError(f"--set {key}: unknown key {head!r}; known keys here: {known}")
+            scenario_items.append(f"{key}={value}")
+            continue
+        if key in NOT_SETTABLE:
+            raise ScenarioError(f"--set {key}: not a setting of the computation; {NOT_SETTABLE[key]}")
+        names = [f.name for f in fields(SECTIONS[head]) if f"{head}.{f.name}" not in NOT_SETTABLE]
+        if rest not in names:
+            known = ", ".join(f"{head}.{n}" for n in names)
+            raise ScenarioError(f"--set {key}: unknown key {rest!r}; known keys here: {known}")
+        sections[head][rest] = _typed(SECTIONS[head], rest, parse_value(value), key)
+    return scenario_items, sections
+
+
+def _typed(cls: type, name: str, value: Any, key: str) -> Any:
+    """``value`` as the type of ``cls.name``, or a ScenarioError saying what was expected."""
+    hint = typing.get_type_hints(cls)[name]
+    if hint is bool:
+        ok, want = isinstance(value, bool), "true or false"
+    elif hint is int:
+        ok, want = isinstance(value, int) and not isinstance(value, bool), "an integer"
+    elif hint is float:
+        ok, want = isinstance(value, int | float) and not isinstance(value, bool), "a number"
+        value = float(value) if ok else value
+    elif typing.get_origin(hint) is tuple:  # hidden layer sizes
+        ok = isinstance(value, list) and all(isinstance(v, int) and not isinstance(v, bool) for v in value)
+        want, value = "a list of integers, e.g. [128, 128]", tuple(value) if ok else value
+    else:
+        ok, want = isinstance(value, str), "a word"
+    if not ok:
+        raise ScenarioError(f"--set {key}: expected {want}, got {value!r}")
+    return value
+
+
+def resolve(scenario: str, overrides: Sequence[str] = ()) -> Settings:
+    """The scenario (name or path) with every ``--set`` applied, and the MAPPO and schedule settings."""
+    scenario_items, sections = split_overrides(overrides)
+    config = load_scenario(scenario, scenario_items)
+    return Settings(config, checked(MAPPOConfig, sections["mappo"], "mappo"), sections["train"])
+
+
+def checked(cls: type, values: Mapping[str, Any], section: str):
+    """``cls(**values)`` with its range checks reported as a ScenarioError naming the ``--set`` key."""
+    try:
+        return cls(**values)
+    except ValueError as err:  # "<Class>.<key> is out of range: <value>"
+        raise ScenarioError(f"--set {section}.{str(err).split('.', 1)[-1]}") from None

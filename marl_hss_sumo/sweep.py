@@ -1,0 +1,349 @@
+"""Sweeps: a grid of training runs, each trained and then evaluated on the held-out seeds, on Ray or here.
+
+A **cell** is one run: a scenario, a shield mode, a seed and its ``--set`` keys (the barrier among them). Its
+identity is a hash of its resolved settings (the scenario after every ``--set``, the shield, MAPPO's and the
+schedule's settings, the held-out episode count) and of the code's version, so a sweep started again skips the
+cells it finished and resumes an interrupted one from its checkpoint; a changed setting or a new code version is a
+new cell. The worker count is not part of it: it changes nothing but the wall time.
+
+Each cell runs the commands a user would, in a subprocess (``train`` or ``train --resume``, then ``evaluate``
+on the best checkpoint), so its run directory is an ordinary one. On Ray each cell is one task that asks for
+``cpus`` CPUs (its rollout workers); the sweep directory must be visible to every node (one machine, or a shared
+file system).
+
+Layout::
+
+    SWEEP/sweep.json          the grid, the cells, where they ran (Ray's resources), when
+    SWEEP/runs/<cell>/        the run directory of one cell (see ``train``), plus
+    SWEEP/runs/<cell>/cell.json   its resolved settings, hash, status, wall times and held-out summary
+    SWEEP/logs/<cell>.log     what its commands printed
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import itertools
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from marl_hss_sumo import __version__
+from marl_hss_sumo.scenario import ScenarioError
+
+CELL_FILE = "cell.json"
+SWEEP_FILE = "sweep.json"
+RUNS = "runs"
+LOGS = "logs"
+HELDOUT_EPISODES = 100
+
+
+class SweepError(RuntimeError):
+    """A sweep cannot start (no Ray, a bad grid) or a cell failed; the message says which and how to go on."""
+
+
+@dataclass(frozen=True)
+class Cell:
+    scenario: str  # a scenario name or path, as given
+    shield: str  # "hss" | "none"
+    seed: int
+    overrides: tuple[str, ...]  # --set items, sorted; the barrier is one of them
+    heldout_episodes: int = HELDOUT_EPISODES
+
+    def settings(self) -> dict[str, Any]:
+        """The resolved settings this cell computes with (ScenarioError for a bad key or value)."""
+        from marl_hss_sumo.marl.trainer import TrainConfig
+        from marl_hss_sumo.settings import checked, resolve
+
+        resolved = resolve(self.scenario, self.overrides)
+        train = asdict(checked(TrainConfig, {**resolved.train, "seed": self.seed}, "train"))
+        for key in ("workers", "run_dir"):  # where and how fast, never what
+            train.pop(key)
+        return {
+            "scenario": resolved.scenario.to_dict(),
+            "shield": self.shield,
+            "mappo": asdict(resolved.mappo),
+            "train": train,
+            "heldout_episodes": self.heldout_episodes,
+        }
+
+    def key(self) -> str:
+        blob = json.dumps({"settings": self.settings(), "version": __version__}, sort_keys=True)
+        return hashlib.sha256(blob.encode()).hexdigest()[:10]
+
+    def name(self) -> str:
+        settings = self.settings()
+        method = "none" if self.shield == "none" else f"hss-{settings['scenario']['shield']['barrier']}"
+        return f"{settings['scenario']['name']}-{method}-seed{self.seed}-{self.key()}"
+
+
+def parse_grid(items: Sequence[str]) -> dict[str, list[str]]:
+    """``--grid KEY=v1,v2`` items -> {KEY: [v1, v2]}; commas inside brackets stay (``[64,64],[128,128]``)."""
+    grid: dict[str, list[str]] = {}
+    for item in items:
+        if "=" not in item:
+            raise SweepError(
+                f"--grid {item!r}: expected KEY=V1,V2,..., e.g. --grid shield.barrier=paper,braking"
+            )
+        key, text = (part.strip() for part in item.split("=", 1))
+        values, depth, current = [], 0, ""
+        for char in text:
+            depth += (char in "[{") - (char in "]}")
+            if char == "," and depth == 0:
+                values.append(current.strip())
+                current = ""
+            else:
+                current += char
+        values.append(current.strip())
+        if key in grid or not all(values):
+            raise SweepError(f"--grid {item!r}: give each key once, with non-empty values")
+        grid[key] = values
+    return grid
+
+
+def expand(
+    scenarios: Sequence[str],
+    shields: Sequence[str],
+    seeds: Sequence[int],
+    grid: Mapping[str, Sequence[str]],
+    overrides: Sequence[str] = (),
+    heldout_episodes: int = HELDOUT_EPISODES,
+) -> list[Cell]:
+    """Every combination as a cell, in a stable order. The unshielded baseline takes no shield.* key of the grid
+    (it never calls the shield), so it is one cell per scenario, seed and remaining keys, not one per barrier."""
+    if "train.seed" in grid or any(item.split("=", 1)[0].strip() == "train.seed" for item in overrides):
+        raise SweepError("give the seeds with --seeds, not as train.seed")
+    cells: dict[str, Cell] = {}
+    keys = list(grid)
+    for scenario, shield, combo, seed in itertools.product(
+        scenarios, shields, itertools.product(*(grid[k] for k in keys)), seeds
+    ):
+        chosen = [f"{k}={v}" for k, v in zip(keys, combo, strict=True)]
+        if shield == "none":
+            chosen = [item for item in chosen if not item.startswith("shield.")]
+        cell = Cell(scenario, shield, int(seed), tuple(sorted([*overrides, *chosen])), heldout_episodes)
+        try:
+            cells.setdefault(cell.key(), cell)
+        except (ScenarioError, FileNotFoundError) as err:
+            raise SweepError(
+                f"cell {scenario} / {shield} / seed {seed} / {' '.join(chosen)}: {err}"
+            ) from None
+    return list(cells.values())
+
+
+# ------------------------------------------------------------------------------------------------- one cell
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(obj, indent=2, default=str) + "\n")
+    os.replace(tmp, path)
+
+
+def cell_record(run_dir: Path) -> dict[str, Any] | None:
+    path = run_dir / CELL_FILE
+    if not path.is_file():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        return None
+
+
+def run_cell(
+    cell: dict[str, Any], run_dir: str, cpus: int, cli: Sequence[str] | None = None
+) -> dict[str, Any]:
+    """Train (or resume) one cell and evaluate its best checkpoint; return its record (also in cell.json).
+
+    ``cell`` is ``asdict(Cell)`` plus its ``key`` and ``name``. Runs the CLI in subprocesses; a KeyboardInterrupt
+    (Ctrl-C, or Ray cancelling the task) stops the training with SIGTERM, which keeps its last checkpoint.
+    """
+    run = Path(run_dir)
+    done = cell_record(run)
+    if done and done.get("status") == "done" and done.get("key") == cell["key"]:
+        return done
+    cli = list(cli or [sys.executable, "-m", "marl_hss_sumo.cli"])
+    run.parent.mkdir(parents=True, exist_ok=True)
+    resumed = (run / "checkpoints" / "last.pt").is_file()
+    if run.exists() and not resumed:  # died before its first checkpoint: nothing to keep
+        shutil.rmtree(run)
+    if resumed:
+        train = [*cli, "train", "--resume", str(run), "--workers", str(cpus)]
+    else:
+        train = [*cli, "train", "--scenario", cell["scenario"], "--shield", cell["shield"], "--seed",
+                 str(cell["seed"]), "--workers", str(cpus), "--out", str(run.parent), "--name", run.name]  # fmt: skip
+        train += [arg for item in cell["overrides"] for arg in ("--set", item)]
+    evaluate = [
+        *cli,
+        "evaluate",
+        str(run),
+        "--episodes",
+        str(cell["heldout_episodes"]),
+        "--workers",
+        str(cpus),
+    ]
+    evaluate += ["--fcd", "1", "--json"]
+    log = run.parent.parent / LOGS / f"{run.name}.log"
+    log.parent.mkdir(exist_ok=True)
+    started = time.time()
+    with open(log, "a") as out:
+        out.write(f"\n# {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(train)}\n")
+        out.flush()
+        _run(train, out, f"cell {cell['name']}: training")
+        trained = time.time()
+        out.write(f"# {' '.join(evaluate)}\n")
+        out.flush()
+        _run(evaluate, out, f"cell {cell['name']}: evaluation")
+    summary = json.loads((run / "evaluation" / "best" / "summary.json").read_text())
+    previous = done or {}
+    record = {
+        **cell,
+        "status": "done",
+        "version": __version__,
+        "settings": Cell(**{k: cell[k] for k in Cell.__dataclass_fields__}).settings(),
+        "resumed": resumed,
+        "train_wall_s": round(previous.get("train_wall_s", 0.0) + trained - started, 1),
+        "evaluate_wall_s": round(time.time() - trained, 1),
+        "cpus": cpus,
+        "host": os.uname().nodename,
+        "heldout": summary,
+    }
+    _write_json(run / CELL_FILE, record)
+    return record
+
+
+def _run(cmd: list[str], out, what: str) -> None:
+    proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
+    try:
+        code = proc.wait()
+    except BaseException:  # Ctrl-C or a cancelled task: let the trainer write its checkpoint, then go
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGTERM)
+        try:
+            proc.wait(120)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+        raise
+    if code != 0:
+        raise SweepError(f"{what} failed (exit code {code}); see {out.name}")
+
+
+# ---------------------------------------------------------------------------------------------- the sweep
+
+CellDone = Callable[[dict[str, Any], int, int], None]  # (record or {"name", "error"}, finished, total)
+
+
+def run_sweep(
+    cells: Sequence[Cell],
+    out: Path,
+    *,
+    cpus: int,
+    executor: str = "ray",
+    address: str | None = None,
+    on_done: CellDone | None = None,
+    command: Sequence[str] = (),
+) -> list[dict[str, Any]]:
+    """Run the cells not finished yet; returns every cell's record (failed ones as {"name", "error"})."""
+    out.mkdir(parents=True, exist_ok=True)
+    jobs = [{**asdict(c), "overrides": list(c.overrides), "key": c.key(), "name": c.name()} for c in cells]
+    pending = [job for job in jobs if not _finished(out, job)]
+    meta = {
+        "command": list(command), "version": __version__, "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        "executor": executor, "cpus_per_cell": cpus, "cells": [job["name"] for job in jobs],
+        "already_done": len(jobs) - len(pending),
+    }  # fmt: skip
+    records: dict[str, dict[str, Any]] = {
+        job["name"]: cell_record(out / RUNS / job["name"]) for job in jobs if job not in pending
+    }
+    finished = len(records)
+
+    def collect(job: dict[str, Any], record: dict[str, Any]) -> None:
+        nonlocal finished
+        finished += 1
+        records[job["name"]] = record
+        if on_done:
+            on_done(record, finished, len(jobs))
+
+    if executor == "ray":
+        meta["resources"] = _run_on_ray(pending, out, cpus, address, collect, meta, out / SWEEP_FILE)
+    elif executor == "local":
+        meta["resources"] = {"CPU": float(_usable_cpus())}
+        _write_json(out / SWEEP_FILE, meta)
+        parallel = max(1, _usable_cpus() // cpus)
+        with ThreadPoolExecutor(parallel) as pool:
+            futures = {
+                pool.submit(run_cell, job, str(out / RUNS / job["name"]), cpus): job for job in pending
+            }
+            for future, job in futures.items():
+                try:
+                    collect(job, future.result())
+                except SweepError as err:
+                    collect(job, {"name": job["name"], "error": str(err)})
+    else:
+        raise SweepError(f"unknown executor {executor!r}: use ray or local")
+    meta["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S")
+    _write_json(out / SWEEP_FILE, meta)
+    return [records[job["name"]] for job in jobs]
+
+
+def _finished(out: Path, job: dict[str, Any]) -> bool:
+    record = cell_record(out / RUNS / job["name"])
+    return bool(record and record.get("status") == "done" and record.get("key") == job["key"])
+
+
+def _usable_cpus() -> int:
+    return max(1, len(os.sched_getaffinity(0)))
+
+
+def _run_on_ray(pending, out, cpus, address, collect, meta, meta_path) -> dict[str, float]:
+    try:
+        import ray
+    except ImportError:
+        raise SweepError(
+            "the sweep runs its cells on Ray, which is not installed: pip install -e '.[ray]' "
+            "(or run them here with --executor local)"
+        ) from None
+    quiet = {"include_dashboard": False, "log_to_driver": False, "configure_logging": False}
+    if address:
+        ray.init(address=address, **quiet)
+    else:
+        ray.init(num_cpus=_usable_cpus(), **quiet)
+    try:
+        resources = {k: float(v) for k, v in ray.cluster_resources().items() if k in ("CPU", "memory")}
+        resources["nodes"] = float(len([n for n in ray.nodes() if n.get("Alive")]))
+        if resources.get("CPU", 0.0) < cpus:
+            raise SweepError(
+                f"each cell asks for {cpus} CPUs, the Ray cluster has {resources.get('CPU', 0):g}: "
+                "lower --cpus-per-cell"
+            )
+        meta["resources"] = resources
+        _write_json(meta_path, meta)
+        task = ray.remote(run_cell).options(num_cpus=cpus, max_retries=0)
+        refs = {task.remote(job, str(out / RUNS / job["name"]), cpus): job for job in pending}
+        try:
+            while refs:
+                ready, _ = ray.wait(list(refs), num_returns=1)
+                job = refs.pop(ready[0])
+                try:
+                    collect(job, ray.get(ready[0]))
+                except ray.exceptions.RayTaskError as err:
+                    cause = err.cause if isinstance(err.cause, Exception) else err
+                    collect(job, {"name": job["name"], "error": str(cause).strip().splitlines()[0]})
+        except KeyboardInterrupt:
+            for ref in refs:
+                ray.cancel(ref)  # raises KeyboardInterrupt in the task: its training checkpoints and stops
+            with contextlib.suppress(Exception):
+                ray.wait(list(refs), num_returns=len(refs), timeout=150)
+            raise
+        return resources
+    finally:
+        ray.shutdown()
