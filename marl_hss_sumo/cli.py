@@ -74,16 +74,20 @@ def fail(message: str, code: int = 2) -> typer.Exit:
 
 def scenario_or_exit(scenario: str, overrides: list[str] | None):
     """The scenario with its ``--set`` keys; ``mappo.*`` and ``train.*`` are refused: this command does not train."""
-    for item in overrides or []:
+    _refuse_training_keys(overrides or [])
+    try:
+        return load_scenario(scenario, overrides or [])
+    except (ScenarioError, FileNotFoundError) as err:
+        raise fail(str(err)) from None
+
+
+def _refuse_training_keys(overrides: list[str]) -> None:
+    for item in overrides:
         head = item.split("=", 1)[0].strip().split(".", 1)[0]
         if head in TRAINING_SECTIONS:
             raise fail(
                 f"--set {item}: {head}.* keys are settings of training (train, sweep), not of this command"
             )
-    try:
-        return load_scenario(scenario, overrides or [])
-    except (ScenarioError, FileNotFoundError) as err:
-        raise fail(str(err)) from None
 
 
 def settings_or_exit(scenario: str, overrides: list[str] | None):
@@ -631,6 +635,21 @@ def _read_run(run: Path) -> dict:
     return run
 
 
+def _changed_scenario(scenario: dict, overrides: list[str], run: Path) -> dict:
+    """A run's scenario with ``--set`` scenario keys applied and validated (mappo.*/train.* refused)."""
+    from pydantic import ValidationError
+
+    from marl_hss_sumo.scenario import Scenario, _format_errors, apply_overrides
+
+    _refuse_training_keys(overrides)
+    try:
+        return Scenario.model_validate(apply_overrides(scenario, overrides)).to_dict()
+    except ScenarioError as err:
+        raise fail(str(err)) from None
+    except ValidationError as err:
+        raise fail(_format_errors(err, f"{run}/config.json with --set {' '.join(overrides)}")) from None
+
+
 def _atomic_write(path: Path, text: str) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(text)
@@ -674,10 +693,19 @@ def evaluate(
     workers: Annotated[int | None, typer.Option(min=1, help="Worker processes (default: CPU cores).")] = None,
     stochastic: Annotated[bool, typer.Option(help="Sample actions instead of the greedy policy.")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as one JSON object.")] = False,
+    overrides: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--set",
+            help="Evaluate on a changed scenario, e.g. --set traffic.spawn_noise=6 (repeatable; written to "
+            "evaluation/<checkpoint>-set-<hash>/).",
+        ),
+    ] = None,
 ) -> None:
     """The paper's policy evaluation: average speed, crashes, min time headway, shield interventions, merges."""
     from marl_hss_sumo.marl import trainer as tr
 
+    _refuse_training_keys(overrides or [])
     cfg = _read_run(run)
     path = _checkpoint_path(run, checkpoint)
     if checkpoint in ("best", "last"):
@@ -685,6 +713,10 @@ def evaluate(
     else:  # a checkpoint from elsewhere must not overwrite this run's own evaluations
         digest = hashlib.sha256(str(path.resolve()).encode()).hexdigest()[:8]
         label = f"ext-{path.parent.parent.name}-{path.stem}-{digest}"
+    env_scenario = cfg["scenario"]
+    if overrides:  # the env changes; provenance still checks the checkpoint against its own run
+        env_scenario = _changed_scenario(cfg["scenario"], overrides, run)
+        label += "-set-" + hashlib.sha256(" ".join(overrides).encode()).hexdigest()[:8]
     out_dir = run / "evaluation" / label
     fcd_dir = out_dir / "fcd"
     if fcd:
@@ -702,14 +734,16 @@ def evaluate(
 
     try:
         frame, summary = tr.evaluate_checkpoint(
-            path, _env_factory(cfg["scenario"], cfg["shield"]), tr.heldout_seeds(episodes),
+            path, _env_factory(env_scenario, cfg["shield"]), tr.heldout_seeds(episodes),
             _workers(workers), deterministic=False if stochastic else None, options=options, run_config=cfg,
         )  # fmt: skip
     except (SumoError, ValueError, WorkerError) as err:
         raise fail(_short(err)) from None
     out_dir.mkdir(parents=True, exist_ok=True)
     _atomic_write(out_dir / "episodes.csv", frame.to_csv(index=False))
-    summary = _json_safe({"checkpoint": str(path), **summary, "episodes": episodes})
+    summary = _json_safe(
+        {"checkpoint": str(path), **summary, "episodes": episodes, "set": list(overrides or [])}
+    )
     _atomic_write(out_dir / "summary.json", json.dumps(summary, indent=2))
     if as_json:
         print(json.dumps(summary))
@@ -912,7 +946,7 @@ def sweep(
     for cell in cells:
         record = sw.cell_record(out / sw.RUNS / cell.name())
         state = "done" if record and record.get("status") == "done" else "to run"
-        console.print(f"  {cell.name()}  [{state}]", highlight=False)
+        console.print(f"  {cell.name()}  [{state}]", highlight=False, markup=False)
     if dry_run:
         return
 

@@ -40,6 +40,8 @@ def plot_training(runs: list[Path], out: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from marl_hss_sumo.paper import ci95
+
     groups = load_evaluations(runs)
     tau = _run_config(runs[0])["scenario"]["shield"]["tau"]
     fig, (ax_reward, ax_headway) = plt.subplots(1, 2, figsize=(11, 4), constrained_layout=True)
@@ -47,10 +49,16 @@ def plot_training(runs: list[Path], out: Path) -> None:
         for ax, column in ((ax_reward, "reward_mean"), (ax_headway, "min_time_headway_min")):
             merged = pd.concat([f.set_index("episode")[column] for f in frames], axis=1).sort_index()
             values = merged.replace([np.inf, -np.inf], np.nan)
+            values = values.dropna()  # the evaluations every run reached
             mean = values.mean(axis=1)
-            se = values.std(axis=1, ddof=1) / np.sqrt(values.count(axis=1)) if len(frames) > 1 else 0 * mean
-            ax.plot(mean.index, mean.values, label=f"{label} ({len(frames)} seed{'s' * (len(frames) > 1)})")
-            ax.fill_between(mean.index, (mean - se).values, (mean + se).values, alpha=0.25)
+            (line,) = ax.plot(
+                mean.index, mean.values, label=f"{label} ({len(frames)} seed{'s' * (len(frames) > 1)})"
+            )
+            if len(frames) > 1:
+                low, high = ci95(values.to_numpy(), axis=1)
+                ax.fill_between(
+                    mean.index, low, high, color=line.get_color(), alpha=0.25, label="95 % bootstrap CI"
+                )
     ax_reward.set(xlabel="training episode", ylabel="evaluation reward", title="Evaluation reward")
     ax_headway.axhline(tau, color="grey", linestyle="--", linewidth=1, label=f"τ = {tau} s")
     ax_headway.set(xlabel="training episode", ylabel="min time headway [s]", title="Minimum time headway")

@@ -316,7 +316,7 @@ def _run_on_ray(pending, out, cpus, address, collect, meta, meta_path) -> dict[s
     if address:
         ray.init(address=address, **quiet)
     else:
-        ray.init(num_cpus=_usable_cpus(), **quiet)
+        ray.init(address="local", num_cpus=_usable_cpus(), **quiet)  # a new cluster, never a running one
     try:
         resources = {k: float(v) for k, v in ray.cluster_resources().items() if k in ("CPU", "memory")}
         resources["nodes"] = float(len([n for n in ray.nodes() if n.get("Alive")]))

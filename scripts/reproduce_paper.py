@@ -15,14 +15,7 @@ import subprocess
 import sys
 
 CLI = [sys.executable, "-m", "marl_hss_sumo.cli"]
-PAPER_GRID = [
-    "--scenarios",
-    "light,moderate",
-    "--shields",
-    "hss,none",
-    "--grid",
-    "shield.barrier=paper,braking",
-]
+PAPER_GRID = ["--scenarios", "light,moderate", "--shields", "hss,none"]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -31,9 +24,20 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--out", default="docs/results/paper", help="the sweep directory")
     parser.add_argument("--seeds", default="0-2", help="run seeds, e.g. 0-2 or 0,1,2,3,4")
+    parser.add_argument("--barriers", default="paper,braking", help="MARL-HSS's barriers, comma-separated")
     args, sweep_options = parser.parse_known_args(argv)
     steps = [
-        ["sweep", *PAPER_GRID, "--seeds", args.seeds, "--out", args.out, *sweep_options],
+        [
+            "sweep",
+            *PAPER_GRID,
+            "--grid",
+            f"shield.barrier={args.barriers}",
+            "--seeds",
+            args.seeds,
+            "--out",
+            args.out,
+            *sweep_options,
+        ],  # fmt: skip
         ["table", args.out],
         ["plot", args.out],
     ]

@@ -116,14 +116,8 @@ def test_learning_check_on_a_tiny_run(tmp_path):
 
 
 @pytest.mark.sumo
-def test_reproduce_paper_and_compare_shield_on_a_tiny_schedule(tmp_path):
-    paper = [sys.executable, str(ROOT / "scripts" / "reproduce_paper.py"), "--episodes", "2", "--seeds", "0",
-             "--workers", "2", "--out", str(tmp_path / "paper")]  # fmt: skip
-    proc = subprocess.run(paper, capture_output=True, text=True, check=False, timeout=900)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    assert {"table.md", "table.csv", "training_light.png", "training_moderate.png"} <= {
-        p.name for p in (tmp_path / "paper").iterdir()
-    }
+def test_compare_shield_on_a_tiny_schedule(tmp_path):
+    # scripts/reproduce_paper.py runs in tests/test_sweep.py (the whole sweep pipeline, with Ray and without)
     compare = [
         "bash",
         str(ROOT / "scripts" / "compare_shield.sh"),
@@ -137,3 +131,14 @@ def test_reproduce_paper_and_compare_shield_on_a_tiny_schedule(tmp_path):
                           env={**os.environ, "PATH": path})  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert (tmp_path / "compare" / "training_light.png").is_file()
+
+
+@pytest.mark.sumo
+def test_bench_copies_on_a_tiny_input():
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "bench_copies.py"), "--copies", "1,2", "--cars", "2", "--steps", "5"],
+        capture_output=True, text=True, check=False, timeout=300,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    rows = [line for line in proc.stdout.splitlines() if line.startswith("| 1 ") or line.startswith("| 2 ")]
+    assert len(rows) == 2 and "| 1.00 |" in rows[0]

@@ -1,0 +1,254 @@
+"""Sweeps, --set for every setting, Table I and Figs. 5-6: the pieces, then the whole pipeline on a tiny schedule,
+with Ray (a local cluster and one started by `ray start --head`) and without it."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from marl_hss_sumo import sweep as sw
+from marl_hss_sumo.paper import PAPER_VALUES, ci95, table_i
+from marl_hss_sumo.scenario import ScenarioError
+from marl_hss_sumo.settings import resolve, split_overrides
+
+ROOT = Path(__file__).resolve().parents[1]
+CLI = [sys.executable, "-m", "marl_hss_sumo.cli"]
+TINY = ["--set", "train.episodes=4", "--set", "train.episodes_per_update=2", "--set", "train.eval_every=2",
+        "--set", "train.eval_episodes=1", "--heldout", "2", "--cpus-per-cell", "1"]  # fmt: skip
+
+
+def cli(*args: str, env: dict | None = None, timeout: int = 900) -> subprocess.CompletedProcess:
+    return subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=timeout, check=False,
+                          env={**os.environ, "COLUMNS": "200", **(env or {})})  # fmt: skip
+
+
+# ------------------------------------------------------------------------------------------------- --set
+
+
+def test_set_reaches_mappo_and_the_schedule_with_types():
+    scenario, sections = split_overrides(
+        ["shield.barrier=braking", "mappo.lr_actor=3e-4", "mappo.actor_hidden=[64, 32]", "train.eval_every=100",
+         "mappo.clip_value_loss=true"]
+    )  # fmt: skip
+    assert scenario == ["shield.barrier=braking"]
+    assert sections["mappo"] == {"lr_actor": 3e-4, "actor_hidden": (64, 32), "clip_value_loss": True}
+    assert sections["train"] == {"eval_every": 100}
+    settings = resolve("light", ["mappo.epochs=3", "shield.barrier=braking"])
+    assert settings.mappo.epochs == 3 and settings.scenario.shield.barrier == "braking"
+
+
+@pytest.mark.parametrize(
+    ("item", "message"),
+    [
+        ("mappo.lr=1", "unknown key 'lr'; known keys here: mappo.actor_hidden"),
+        ("mappo.lr_actor=fast", "expected a number, got 'fast'"),
+        ("mappo.epochs=2.5", "expected an integer, got 2.5"),
+        ("mappo.epochs=0", "--set mappo.epochs is out of range: 0"),
+        ("train.workers=4", "use --workers"),
+        ("train.run_dir=x", "use --out and --name"),
+        ("trian.episodes=4", "unknown key 'trian'; known keys here: name, description, traffic"),
+        ("mappo.gamma", "expected KEY=VALUE"),
+    ],
+)
+def test_a_bad_set_names_the_key_and_what_is_allowed(item, message):
+    with pytest.raises(ScenarioError, match=None) as err:
+        resolve("moderate", [item])
+    assert message in str(err.value)
+
+
+def test_train_records_its_set_values_and_refuses_a_contradiction(tmp_path):
+    proc = cli("train", "--scenario", "light", "--episodes", "2", "--set", "mappo.epochs=1", "--set",
+               "train.episodes_per_update=2", "--set", "train.eval_episodes=0", "--workers", "1", "--out",
+               str(tmp_path), "--name", "run")  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    config = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert config["mappo"]["epochs"] == 1 and config["train"]["episodes_per_update"] == 2
+    assert config["run"]["overrides"] == [
+        "mappo.epochs=1",
+        "train.episodes_per_update=2",
+        "train.eval_episodes=0",
+    ]
+    proc = cli("train", "--episodes", "2", "--set", "train.episodes=3", "--out", str(tmp_path))
+    assert proc.returncode == 2 and "--episodes 2 and --set train.episodes=3 disagree" in proc.stderr
+    proc = cli("evaluate", str(tmp_path / "run"), "--set", "mappo.epochs=2")
+    assert proc.returncode == 2 and "settings of training" in proc.stderr
+
+
+# ------------------------------------------------------------------------------------------------- cells
+
+
+def test_the_grid_expands_once_per_distinct_computation():
+    cells = sw.expand(
+        ["light", "moderate"], ["hss", "none"], [0, 1], sw.parse_grid(["shield.barrier=paper,braking"])
+    )
+    # 2 scenarios x (2 barriers + 1 unshielded baseline, which has no barrier) x 2 seeds
+    assert len(cells) == 12 and len({c.key() for c in cells}) == 12
+    assert sum(c.shield == "none" for c in cells) == 4
+    names = {c.name() for c in cells}
+    assert "light-hss-braking-seed1-" in " ".join(names) and all(
+        "none" not in n or "hss" not in n for n in names
+    )
+
+
+def test_a_cell_is_named_by_its_settings_and_the_code_version(monkeypatch):
+    cell = sw.Cell("moderate", "hss", 0, ("shield.barrier=braking",))
+    key = cell.key()
+    assert sw.Cell("moderate", "hss", 0, ("shield.barrier=braking",)).key() == key
+    assert sw.Cell("moderate", "hss", 1, cell.overrides).key() != key
+    assert sw.Cell("moderate", "hss", 0, ("mappo.epochs=4", *cell.overrides)).key() != key
+    # the scenario default spelled out is the same computation
+    assert (
+        sw.Cell("moderate", "hss", 0, ("shield.barrier=paper",)).key()
+        == sw.Cell("moderate", "hss", 0, ()).key()
+    )
+    monkeypatch.setattr(sw, "__version__", "99.0")
+    assert cell.key() != key
+
+
+def test_parse_grid_keeps_bracketed_lists_and_rejects_repeats():
+    assert sw.parse_grid(["mappo.actor_hidden=[64,64],[128,128]"]) == {
+        "mappo.actor_hidden": ["[64,64]", "[128,128]"]
+    }
+    with pytest.raises(sw.SweepError, match="KEY=V1,V2"):
+        sw.parse_grid(["shield.barrier"])
+    with pytest.raises(sw.SweepError, match="give each key once"):
+        sw.parse_grid(["seed=1", "seed=2"])
+    with pytest.raises(sw.SweepError, match="--seeds"):
+        sw.expand(["light"], ["hss"], [0], {"train.seed": ["1", "2"]})
+
+
+# ------------------------------------------------------------------------------------------------- the table
+
+
+def test_ci95_is_the_value_for_identical_seeds_and_undefined_for_one():
+    low, high = ci95(np.array([2.0, 2.0, 2.0]))
+    assert low == high == 2.0
+    low, high = ci95(np.array([1.0]))
+    assert np.isnan(low) and np.isnan(high)
+    low, high = ci95(np.array([1.0, 2.0, 3.0, 4.0, 5.0]))
+    assert 1.0 <= low < 3.0 < high <= 5.0
+    lows, highs = ci95(np.array([[1.0, 5.0], [3.0, 5.0]]), axis=0)  # one interval per column
+    assert lows[1] == highs[1] == 5.0 and lows[0] < highs[0]
+
+
+def test_table_i_groups_seeds_and_sets_the_papers_values_beside():
+    cells = pd.DataFrame(
+        [{"scenario": "moderate", "method": "unsafe MARL", "paper_method": "unsafe MARL", "seed": s,
+          "avg speed [m/s]": v, "crashed / 100": c, "min TH [s]": 0.1, "interventions / episode": 0.0,
+          "merge rate": 1.0, "best checkpoint (episode)": 1000.0} for s, v, c in ((0, 27.0, 4.0), (1, 28.0, 6.0))]
+    )  # fmt: skip
+    table = table_i(cells).iloc[0]
+    assert table["seeds"] == 2 and table["avg speed [m/s]"] == 27.5 and table["crashed / 100"] == 5.0
+    assert 27.0 <= table["avg speed [m/s] CI low"] <= 27.5 <= table["avg speed [m/s] CI high"] <= 28.0
+    assert (table["paper: avg speed [m/s]"], table["paper: crashed / 100"]) == PAPER_VALUES[
+        ("moderate", "unsafe MARL")
+    ]
+
+
+# ------------------------------------------------------------------------------------------------- the pipeline
+
+
+def _check_sweep(out: Path, cells: int) -> None:
+    records = [json.loads(p.read_text()) for p in sorted((out / "runs").glob("*/cell.json"))]
+    assert len(records) == cells and all(r["status"] == "done" for r in records)
+    for record in records:
+        run = out / "runs" / record["name"]
+        assert (run / "evaluation" / "best" / "summary.json").is_file()
+        assert record["heldout"]["episodes"] == 2 and record["settings"]["train"]["episodes"] == 4
+    table = (out / "table.md").read_text()
+    assert "95 % bootstrap CI" in table and "crash ends the episode for every agent" in table
+    assert "| moderate   | unsafe MARL" in table and "27.32 / 5" in table
+    for figure in ("fig6_reward", "fig5_min_th"):
+        for scenario in ("light", "moderate"):
+            for suffix in (".png", ".pdf"):
+                assert (out / f"{figure}_{scenario}{suffix}").stat().st_size > 1000
+
+
+@pytest.mark.sumo
+def test_reproduce_paper_without_ray_runs_the_cells_here_and_says_what_to_install(tmp_path):
+    blocker = tmp_path / "no-ray"
+    (blocker / "ray").mkdir(parents=True)
+    (blocker / "ray" / "__init__.py").write_text("raise ImportError(\"No module named 'ray'\")\n")
+    env = {"PYTHONPATH": f"{blocker}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+    proc = cli("sweep", "--scenarios", "light", "--seeds", "0", "--out", str(tmp_path / "x"), *TINY, env=env)
+    assert (
+        proc.returncode == 2 and "pip install -e '.[ray]'" in proc.stderr and "Traceback" not in proc.stderr
+    )
+    assert len(proc.stderr.strip().splitlines()) <= 2
+
+    out = tmp_path / "paper"
+    script = [sys.executable, str(ROOT / "scripts" / "reproduce_paper.py"), "--seeds", "0,1", "--barriers", "paper",
+              "--out", str(out), "--executor", "local", *TINY]  # fmt: skip
+    proc = subprocess.run(script, capture_output=True, text=True, timeout=1200, check=False,
+                          env={**os.environ, **env})  # fmt: skip
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    _check_sweep(out, cells=8)
+    # started again: every cell is skipped, nothing is trained twice
+    before = {p: p.stat().st_mtime_ns for p in (out / "runs").glob("*/cell.json")}
+    proc = cli("sweep", "--scenarios", "light,moderate", "--shields", "hss,none", "--seeds", "0,1", "--out",
+               str(out), "--executor", "local", *TINY, env=env)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert {p: p.stat().st_mtime_ns for p in before} == before and "[done]" in proc.stdout
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.sumo
+def test_reproduce_paper_on_a_local_ray_cluster(tmp_path):
+    pytest.importorskip("ray")
+    out = tmp_path / "paper"
+    script = [sys.executable, str(ROOT / "scripts" / "reproduce_paper.py"), "--seeds", "0,1", "--barriers", "paper",
+              "--out", str(out), *TINY]  # fmt: skip
+    proc = subprocess.run(script, capture_output=True, text=True, timeout=1200, check=False)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    _check_sweep(out, cells=8)
+    meta = json.loads((out / "sweep.json").read_text())
+    assert meta["executor"] == "ray" and meta["resources"]["CPU"] >= 1
+
+
+@pytest.mark.sumo
+def test_a_sweep_joins_a_cluster_started_with_ray_start(tmp_path):
+    pytest.importorskip("ray")
+    ray_cli = Path(sys.executable).with_name("ray")
+    port = _free_port()
+    # a folder of its own (short: Ray's socket paths must fit 107 characters)
+    ray_tmp = tempfile.mkdtemp(prefix="ray-", dir="/tmp")
+    env = {**os.environ, "RAY_TMPDIR": ray_tmp}
+    start = [str(ray_cli), "start", "--head", f"--port={port}", "--num-cpus=2", "--include-dashboard=false",
+             "--disable-usage-stats", "--block"]  # fmt: skip
+    # --block: the cluster lives with this process group, so stopping it cannot touch any other Ray on the machine
+    head = subprocess.Popen(start, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env,
+                            start_new_session=True)  # fmt: skip
+    try:
+        deadline = time.monotonic() + 180
+        while subprocess.run([str(ray_cli), "status"], capture_output=True, timeout=60, check=False,
+                             env=env).returncode != 0:  # fmt: skip
+            assert time.monotonic() < deadline and head.poll() is None, "ray start --head did not come up"
+            time.sleep(2)
+        proc = cli("sweep", "--scenarios", "light", "--shields", "hss", "--seeds", "0", "--address",
+                   f"127.0.0.1:{port}",
+                   "--out", str(tmp_path / "sweep"), *TINY, env=env)  # fmt: skip
+        assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+        record = json.loads(next((tmp_path / "sweep" / "runs").glob("*/cell.json")).read_text())
+        assert record["status"] == "done"
+        assert json.loads((tmp_path / "sweep" / "sweep.json").read_text())["resources"]["CPU"] == 2.0
+    finally:
+        os.killpg(head.pid, signal.SIGTERM)
+        head.wait(90)
+        shutil.rmtree(ray_tmp, ignore_errors=True)
