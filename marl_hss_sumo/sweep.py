@@ -30,6 +30,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -221,20 +222,41 @@ def run_cell(
     return record
 
 
+_RUNNING: set[subprocess.Popen] = (
+    set()
+)  # this process's cell commands (the local executor stops them on Ctrl-C)
+_RUNNING_LOCK = threading.Lock()
+_STOPPING = threading.Event()  # set on Ctrl-C: no cell command starts after it
+
+
 def _run(cmd: list[str], out, what: str) -> None:
-    proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
+    # a session of its own: a terminal's Ctrl-C reaches the sweep, which stops its cells in order
+    with _RUNNING_LOCK:
+        if _STOPPING.is_set():
+            raise SweepError(f"{what}: not started, the sweep was interrupted")
+        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
+        _RUNNING.add(proc)
     try:
         code = proc.wait()
-    except BaseException:  # Ctrl-C or a cancelled task: let the trainer write its checkpoint, then go
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(120)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
+    except BaseException:  # a cancelled Ray task: let the trainer write its checkpoint, then go
+        _stop(proc)
         raise
+    finally:
+        with _RUNNING_LOCK:
+            _RUNNING.discard(proc)
     if code != 0:
         raise SweepError(f"{what} failed (exit code {code}); see {out.name}")
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    """SIGTERM: ``train`` writes its checkpoint and exits; SIGKILL if it has not after 120 s."""
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(proc.pid, signal.SIGTERM)
+    try:
+        proc.wait(120)
+    except subprocess.TimeoutExpired:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
 
 
 # ---------------------------------------------------------------------------------------------- the sweep
@@ -279,15 +301,26 @@ def run_sweep(
         meta["resources"] = {"CPU": float(_usable_cpus())}
         _write_json(out / SWEEP_FILE, meta)
         parallel = max(1, _usable_cpus() // cpus)
-        with ThreadPoolExecutor(parallel) as pool:
-            futures = {
-                pool.submit(run_cell, job, str(out / RUNS / job["name"]), cpus): job for job in pending
-            }
+        pool = ThreadPoolExecutor(parallel)
+        futures = {pool.submit(run_cell, job, str(out / RUNS / job["name"]), cpus): job for job in pending}
+        try:
             for future, job in futures.items():
                 try:
                     collect(job, future.result())
                 except SweepError as err:
                     collect(job, {"name": job["name"], "error": str(err)})
+        except KeyboardInterrupt:  # stop the running cells (they checkpoint), start no other
+            for future in futures:
+                future.cancel()
+            with _RUNNING_LOCK:
+                _STOPPING.set()
+                running = list(_RUNNING)
+            for proc in running:
+                _stop(proc)
+            raise
+        finally:
+            pool.shutdown(wait=True)
+            _STOPPING.clear()
     else:
         raise SweepError(f"unknown executor {executor!r}: use ray or local")
     meta["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S")

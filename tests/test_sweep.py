@@ -252,3 +252,27 @@ def test_a_sweep_joins_a_cluster_started_with_ray_start(tmp_path):
         os.killpg(head.pid, signal.SIGTERM)
         head.wait(90)
         shutil.rmtree(ray_tmp, ignore_errors=True)
+
+
+@pytest.mark.sumo
+def test_an_interrupted_sweep_keeps_the_checkpoint_and_resumes_from_it(tmp_path):
+    out = tmp_path / "sweep"
+    args = ["sweep", "--scenarios", "light", "--shields", "hss", "--seeds", "0", "--out", str(out), "--executor",
+            "local", "--set", "train.episodes=100", "--set", "train.episodes_per_update=2", "--set",
+            "train.eval_every=100", "--set", "train.eval_episodes=1", "--heldout", "1", "--cpus-per-cell", "1"]  # fmt: skip
+    sweep = subprocess.Popen([*CLI, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 300
+    while not list(out.glob("runs/*/checkpoints/last.pt")):
+        assert sweep.poll() is None and time.monotonic() < deadline, "no checkpoint appeared"
+        time.sleep(0.5)
+    sweep.send_signal(signal.SIGINT)
+    _, stderr = sweep.communicate(timeout=180)
+    assert sweep.returncode == 130 and "run the same command again to continue" in stderr
+    run = next(out.glob("runs/*"))
+    assert not (run / "cell.json").exists() and (run / "checkpoints" / "last.pt").is_file()
+    # nothing of the cell is left running
+    assert str(out) not in subprocess.run(["ps", "-eo", "args"], capture_output=True, text=True).stdout
+    proc = cli(*args)
+    assert proc.returncode == 0, proc.stderr
+    record = json.loads((run / "cell.json").read_text())
+    assert record["resumed"] and record["status"] == "done"
