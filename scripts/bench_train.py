@@ -1,19 +1,24 @@
-"""Training throughput on `moderate` with the shield on, for 1 and 2 rollout workers, and the projected wall
-time of the paper's full 20,000-episode schedule (issue 5 target: ≤ 15 minutes on a 2-core machine).
+"""Training throughput and how it scales: episodes/s against the CAV count and the worker count, the cost of the
+cvxpy solver against the closed form, and the slope of the memory over a long run.
 
-    python scripts/bench_train.py [--episodes 400] [--workers 1 2] [--scenario moderate]
+    python scripts/bench_train.py [--episodes 400] [--workers 1 2] [--cavs 2 4 8 12] [--solvers closed_form cvxpy]
+                                  [--rss-episodes 0] [--scenario moderate]
 
 Each measurement is a real `train()` run on the paper's schedule (SUMO, shield, MAPPO updates, an evaluation of
-20 episodes every 200, checkpoints, CSV and TensorBoard logs) in a temporary run directory. Its rate excludes only
-the worker start-up, so the projection is 20,000 / rate. The split into rollouts, updates and evaluations comes
-from the run's own ``perf/*`` TensorBoard scalars. This shared machine's speed drifts by up to 1.5× from minute
-to minute: compare rows of one run, and rerun before reading much into a single figure.
+20 episodes every 200, checkpoints, CSV and TensorBoard logs) in a temporary run directory, with every episode
+holding exactly the given number of CAVs (``traffic.cav_count_draws = [[n, n]]``; no CAV count given: the
+scenario's own draw). Its rate excludes only the worker start-up, so the projection is 20,000 / rate. The split into
+rollouts, updates and evaluations comes from the run's own ``perf/*`` TensorBoard scalars. ``--rss-episodes N``
+adds one run of N episodes that samples the resident memory of the trainer and its workers together after every
+batch, and reports it at 10 % of the run and at the end. This shared machine's speed drifts from minute to minute:
+compare rows of one run.
 """
 
 from __future__ import annotations
 
 import argparse
 import functools
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -34,38 +39,103 @@ def perf_split(run_dir: Path) -> dict[str, float]:
     return {tag: sum(e.value for e in events.Scalars(tag)) for tag in PERF_TAGS}
 
 
-def measure(scenario: str, workers: int, episodes: int) -> tuple[float, dict[str, float]]:
-    config = load_scenario(scenario)
+def tree_rss_mb(pid: int | None = None) -> float:
+    """Resident memory of a process and all its descendants, from /proc (MB)."""
+    pid = pid or os.getpid()
+    total, todo = 0, [pid]
+    while todo:
+        p = todo.pop()
+        try:
+            with open(f"/proc/{p}/status") as f:
+                total += next(int(line.split()[1]) for line in f if line.startswith("VmRSS:"))
+            with open(f"/proc/{p}/task/{p}/children") as f:
+                todo += [int(c) for c in f.read().split()]
+        except (FileNotFoundError, ProcessLookupError, StopIteration):
+            continue
+    return total / 1024
+
+
+def measure(
+    scenario: str, workers: int, episodes: int, cavs: int | None = None, solver: str = "closed_form",
+    rss: list[tuple[int, float]] | None = None,
+) -> tuple[float, dict[str, float]]:  # fmt: skip
+    overrides = [f"shield.solver={solver}"] + (
+        [f"traffic.cav_count_draws=[[{cavs}, {cavs}]]"] if cavs else []
+    )
+    config = load_scenario(scenario, overrides)
     factory = functools.partial(env_from_config, config.to_dict(), "hss")
     last = {}
+
+    def progress(p) -> None:
+        last["rate"] = p.episodes_per_s
+        if rss is not None:
+            rss.append((p.episodes_done, tree_rss_mb()))
+
     with tempfile.TemporaryDirectory() as tmp:
         run_dir = Path(tmp) / "run"
-        tcfg = TrainConfig(episodes=episodes, workers=workers, run_dir=str(run_dir))
-        train(factory, None, tcfg, progress=lambda p: last.update(rate=p.episodes_per_s))
+        train(
+            factory,
+            None,
+            TrainConfig(episodes=episodes, workers=workers, run_dir=str(run_dir)),
+            progress=progress,
+        )
         return last["rate"], perf_split(run_dir)
 
 
-def main() -> None:
+def row(label: str, rate: float, base: float, split: dict[str, float], episodes: int, took: float) -> str:
+    per_2000 = " / ".join(f"{split[tag] * 2000 / episodes:.1f}" for tag in PERF_TAGS)
+    return (f"| {label} | {rate:.2f} | {rate / base:.2f} | {PAPER_EPISODES / rate / 60:.1f} min | {per_2000} | "
+            f"{took:.0f} s |")  # fmt: skip
+
+
+HEADER = ("| {what} | episodes/s | × first row | projected 20k schedule | per 2,000 episodes: rollouts / updates / "
+          "evaluations [s] | run took |\n|---|---|---|---|---|---|")  # fmt: skip
+
+
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--episodes", type=int, default=400, help="training episodes per measurement")
     parser.add_argument("--workers", type=int, nargs="+", default=[1, 2])
-    parser.add_argument("--scenario", default="moderate")
-    args = parser.parse_args()
-    print(
-        f"{args.scenario}, shield hss, {args.episodes} training episodes per measurement, evaluations included"
+    parser.add_argument(
+        "--cavs", type=int, nargs="*", default=[2, 4, 8, 12], help="CAVs per episode (none: drawn)"
     )
-    print(f"{'workers':>7} {'episodes/s':>11} {'× 1 worker':>11} {'projected 20k schedule':>23}   "
-          f"split per 2,000 episodes: rollouts / updates / evaluations")  # fmt: skip
+    parser.add_argument("--solvers", nargs="*", default=["closed_form", "cvxpy"])
+    parser.add_argument("--rss-episodes", type=int, default=0, help="episodes of the memory run (0: none)")
+    parser.add_argument("--scenario", default="moderate")
+    args = parser.parse_args(argv)
+    print(
+        f"{args.scenario}, shield hss, {args.episodes} training episodes per measurement, evaluations included\n"
+    )
+
+    print(HEADER.format(what="CAVs, workers"))
     base = None
-    for workers in args.workers:
-        start = time.perf_counter()
-        rate, split = measure(args.scenario, workers, args.episodes)
-        base = base or rate
-        per_2000 = " / ".join(f"{split[tag] * 2000 / args.episodes:.1f} s" for tag in PERF_TAGS)
-        print(f"{workers:>7} {rate:>11.2f} {rate / base:>10.2f}x {PAPER_EPISODES / rate / 60:>19.1f} min   "
-              f"{per_2000}   (run took {time.perf_counter() - start:.0f} s)")  # fmt: skip
+    for cavs in args.cavs or [None]:
+        for workers in args.workers:
+            start = time.perf_counter()
+            rate, split = measure(args.scenario, workers, args.episodes, cavs)
+            base = base or rate
+            label = f"{cavs or 'drawn'}, {workers}"
+            print(row(label, rate, base, split, args.episodes, time.perf_counter() - start), flush=True)
+
+    if len(args.solvers) > 1 or args.solvers != ["closed_form"]:
+        print("\n" + HEADER.format(what=f"shield.solver ({max(args.workers)} workers)"))
+        base = None
+        for solver in args.solvers:
+            start = time.perf_counter()
+            rate, split = measure(args.scenario, max(args.workers), args.episodes, solver=solver)
+            base = base or rate
+            print(row(solver, rate, base, split, args.episodes, time.perf_counter() - start), flush=True)
+
+    if args.rss_episodes:
+        samples: list[tuple[int, float]] = []
+        measure(args.scenario, max(args.workers), args.rss_episodes, rss=samples)
+        early = next(mb for done, mb in samples if done >= args.rss_episodes // 10)
+        peak_late = max(mb for done, mb in samples if done >= args.rss_episodes // 10)
+        print(f"\nmemory ({max(args.workers)} workers, trainer + workers): {early:.0f} MB at episode "
+              f"{args.rss_episodes // 10:,}, peak {peak_late:.0f} MB after it, {samples[-1][1]:.0f} MB at "
+              f"{samples[-1][0]:,} ({(peak_late / early - 1) * 100:+.1f} %)")  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -88,7 +88,22 @@ TINY = {  # every other script on a tiny input: (arguments, what its output must
     ),
     "bench_shield.py": (["--repeats", "3", "--sizes", "1", "8"], "closed"),
     "bench_sim.py": (["--episodes", "1", "--steps", "20"], "steps"),
-    "bench_train.py": (["--episodes", "4", "--workers", "1", "--scenario", "light"], "episodes"),
+    "bench_train.py": (
+        [
+            "--episodes",
+            "4",
+            "--workers",
+            "1",
+            "--cavs",
+            "2",
+            "--solvers",
+            "closed_form",
+            "cvxpy",
+            "--rss-episodes",
+            "4",
+        ],
+        "memory (1 workers",
+    ),
     "check_update_determinism.py": (
         ["--processes", "2", "--threads", "1", "--updates", "1"],
         "1 distinct weight",
