@@ -234,10 +234,15 @@ def _run(cmd: list[str], out, what: str) -> None:
     with _RUNNING_LOCK:
         if _STOPPING.is_set():
             raise SweepError(f"{what}: not started, the sweep was interrupted")
-        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
+        proc = subprocess.Popen(
+            cmd, stdout=out, stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=_die_with_parent
+        )
         _RUNNING.add(proc)
     try:
-        code = proc.wait()
+        # Polled, not one blocking wait: Ray cancels a running task with an asynchronous KeyboardInterrupt, which
+        # Python delivers between bytecodes only, never inside a blocking waitpid.
+        while (code := proc.poll()) is None:
+            time.sleep(0.5)
     except BaseException:  # a cancelled Ray task: let the trainer write its checkpoint, then go
         _stop(proc)
         raise
@@ -246,6 +251,16 @@ def _run(cmd: list[str], out, what: str) -> None:
             _RUNNING.discard(proc)
     if code != 0:
         raise SweepError(f"{what} failed (exit code {code}); see {out.name}")
+
+
+def _die_with_parent() -> None:
+    """In the child, before exec (Linux): SIGTERM when the process that started it dies, so a killed Ray worker or
+    sweep never leaves a training running on its own (SIGTERM makes it checkpoint and stop)."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        pr_set_pdeathsig = 1
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(pr_set_pdeathsig, signal.SIGTERM)
 
 
 def _stop(proc: subprocess.Popen) -> None:
@@ -364,7 +379,10 @@ def _run_on_ray(pending, out, cpus, address, collect, meta, meta_path) -> dict[s
         refs = {task.remote(job, str(out / RUNS / job["name"]), cpus): job for job in pending}
         try:
             while refs:
-                ready, _ = ray.wait(list(refs), num_returns=1)
+                # with a timeout: a blocking ray.wait never returns to Python, where Ctrl-C is handled
+                ready, _ = ray.wait(list(refs), num_returns=1, timeout=1.0)
+                if not ready:
+                    continue
                 job = refs.pop(ready[0])
                 try:
                     collect(job, ray.get(ready[0]))

@@ -534,6 +534,12 @@ class Trainer:
                 status = "completed"
         except KeyboardInterrupt:
             status = "interrupted"
+        except SystemError as err:
+            # Ctrl-C (or SIGTERM) inside a compiled env kernel: numba's dispatcher reports the KeyboardInterrupt
+            # as its cause
+            if not isinstance(err.__cause__, KeyboardInterrupt):
+                raise
+            status = "interrupted"
         finally:
             if writer is not None:
                 writer.close()
