@@ -17,7 +17,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from marl_hss_sumo.marl.workers import WorkerError
+from marl_hss_sumo.marl.workers import WorkerError, usable_cpus
 from marl_hss_sumo.scenario import TRAINING_SECTIONS, ScenarioError, ShieldMode, load_scenario
 from marl_hss_sumo.shield.params import Barrier
 from marl_hss_sumo.sumo.locate import SumoError, backend_available, find_sumo
@@ -450,14 +450,10 @@ def _short(err: Exception) -> str:
 _SLUG = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")  # a run directory's name: one folder, never a path
 
 
-def _usable_cpus() -> int:
-    return max(1, len(os.sched_getaffinity(0)))
-
-
 def _workers(requested: int | None) -> int:
     """The worker count: the CPUs this process may use by default, and never more (more only oversubscribes;
     the count changes nothing but the wall time)."""
-    usable = _usable_cpus()
+    usable = usable_cpus()
     if requested is None:
         return usable
     if requested > usable:
@@ -636,12 +632,11 @@ def _read_run(run: Path) -> dict:
 
 
 def _changed_scenario(scenario: dict, overrides: list[str], run: Path) -> dict:
-    """A run's scenario with ``--set`` scenario keys applied and validated (mappo.*/train.* refused)."""
+    """A run's scenario with ``--set`` scenario keys applied and validated (the caller refused mappo.*/train.*)."""
     from pydantic import ValidationError
 
     from marl_hss_sumo.scenario import Scenario, _format_errors, apply_overrides
 
-    _refuse_training_keys(overrides)
     try:
         return Scenario.model_validate(apply_overrides(scenario, overrides)).to_dict()
     except ScenarioError as err:
@@ -929,23 +924,22 @@ def sweep(
     `marl-hss-sumo plot OUT`."""
     from marl_hss_sumo import sweep as sw
 
+    shield_list = _csv_list(shields, "--shields")
+    bad = sorted(set(shield_list) - {"hss", "none"})
+    if bad:
+        raise fail(f"--shields: unknown shield mode(s) {', '.join(bad)}; use hss and/or none")
     try:
-        seed_list = _seeds(seeds)
         extra = list(overrides or []) + ([f"train.episodes={episodes}"] if episodes else [])
         cells = sw.expand(
-            _csv_list(scenarios, "--scenarios"), _csv_list(shields, "--shields"), seed_list,
-            sw.parse_grid(grid or []), extra, heldout,
+            _csv_list(scenarios, "--scenarios"), shield_list, _seeds(seeds), sw.parse_grid(grid or []), extra,
+            heldout,
         )  # fmt: skip
     except sw.SweepError as err:
         raise fail(str(err)) from None
-    bad = sorted(set(_csv_list(shields, "--shields")) - {"hss", "none"})
-    if bad:
-        raise fail(f"--shields: unknown shield mode(s) {', '.join(bad)}; use hss and/or none")
-    cpus = cpus_per_cell or min(2, _usable_cpus())
+    cpus = cpus_per_cell or min(2, usable_cpus())
     console.print(f"sweep {out}: {len(cells)} cells, {cpus} CPUs each, executor {executor}", highlight=False)
     for cell in cells:
-        record = sw.cell_record(out / sw.RUNS / cell.name())
-        state = "done" if record and record.get("status") == "done" else "to run"
+        state = "done" if sw.finished_record(out / sw.RUNS / cell.name(), cell.key()) else "to run"
         console.print(f"  {cell.name()}  [{state}]", highlight=False, markup=False)
     if dry_run:
         return

@@ -8,7 +8,6 @@ their own columns.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -61,6 +60,9 @@ def load_cells(sweep: Path) -> pd.DataFrame:
                 "seed": record["seed"], "cell": record["name"], "run": str(run),
                 "train_wall_s": record.get("train_wall_s"), "evaluate_wall_s": record.get("evaluate_wall_s"),
                 "cpus": record.get("cpus"), "host": record.get("host"),
+                "barrier": settings["scenario"]["shield"]["barrier"] if settings["shield"] == "hss" else None,
+                "tau": settings["scenario"]["shield"]["tau"], "train_episodes": settings["train"]["episodes"],
+                "heldout_episodes": settings["heldout_episodes"],
                 **{name: float(read(summary)) for name, read in METRICS.items()},
             }
         )  # fmt: skip
@@ -134,10 +136,9 @@ def table_markdown(table: pd.DataFrame, cells: pd.DataFrame) -> str:
             ],
         }
     )  # fmt: skip
-    settings = [cell_record(Path(run))["settings"] for run in cells["run"]]
-    barriers = sorted({s["scenario"]["shield"]["barrier"] for s in settings if s["shield"] == "hss"})
-    episodes = sorted({s["train"]["episodes"] for s in settings})
-    heldout = sorted({s["heldout_episodes"] for s in settings})
+    barriers = sorted(cells["barrier"].dropna().unique())
+    episodes = sorted(cells["train_episodes"].unique())
+    heldout = sorted(cells["heldout_episodes"].unique())
     caption = (
         f"**Table I.** Mean over seeds and 95 % bootstrap CI (percentile, 9,999 resamples) of each seed's best "
         f"checkpoint on {'/'.join(map(str, heldout))} held-out episodes, after "
@@ -189,8 +190,7 @@ def plot_sweep(sweep: Path, out: Path | None = None) -> list[Path]:
     out.mkdir(parents=True, exist_ok=True)
     written = []
     for scenario, by_scenario in cells.groupby("scenario", sort=True):
-        tau = json.loads(Path(by_scenario["run"].iloc[0], "config.json").read_text())["run"]["scenario"]
-        tau = tau["shield"]["tau"]
+        tau = by_scenario["tau"].iloc[0]
         for figure, column in (("fig6_reward", "reward_mean"), ("fig5_min_th", "min_time_headway_min")):
             fig, ax = plt.subplots(figsize=(7, 4.2), constrained_layout=True)
             for method, group in by_scenario.groupby("method", sort=True):

@@ -22,6 +22,7 @@ Layout::
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import itertools
 import json
@@ -39,6 +40,7 @@ from pathlib import Path
 from typing import Any
 
 from marl_hss_sumo import __version__
+from marl_hss_sumo.marl.workers import usable_cpus
 from marl_hss_sumo.scenario import ScenarioError
 
 CELL_FILE = "cell.json"
@@ -61,7 +63,11 @@ class Cell:
     heldout_episodes: int = HELDOUT_EPISODES
 
     def settings(self) -> dict[str, Any]:
-        """The resolved settings this cell computes with (ScenarioError for a bad key or value)."""
+        """The resolved settings this cell computes with (ScenarioError for a bad key or value); resolved once."""
+        return self._settings
+
+    @functools.cached_property
+    def _settings(self) -> dict[str, Any]:
         from marl_hss_sumo.marl.trainer import TrainConfig
         from marl_hss_sumo.settings import checked, resolve
 
@@ -160,17 +166,24 @@ def cell_record(run_dir: Path) -> dict[str, Any] | None:
         return None
 
 
+def finished_record(run_dir: Path, key: str) -> dict[str, Any] | None:
+    """The cell.json of a cell that finished with these settings (``key``), else None."""
+    record = cell_record(run_dir)
+    return record if record and record.get("status") == "done" and record.get("key") == key else None
+
+
 def run_cell(
     cell: dict[str, Any], run_dir: str, cpus: int, cli: Sequence[str] | None = None
 ) -> dict[str, Any]:
     """Train (or resume) one cell and evaluate its best checkpoint; return its record (also in cell.json).
 
-    ``cell`` is ``asdict(Cell)`` plus its ``key`` and ``name``. Runs the CLI in subprocesses; a KeyboardInterrupt
-    (Ctrl-C, or Ray cancelling the task) stops the training with SIGTERM, which keeps its last checkpoint.
+    ``cell`` is ``asdict(Cell)`` plus its ``key``, ``name`` and resolved ``settings``. Runs the CLI in
+    subprocesses; a KeyboardInterrupt (Ctrl-C, or Ray cancelling the task) stops the training with SIGTERM, which
+    keeps its last checkpoint.
     """
     run = Path(run_dir)
-    done = cell_record(run)
-    if done and done.get("status") == "done" and done.get("key") == cell["key"]:
+    done = finished_record(run, cell["key"])
+    if done:
         return done
     cli = list(cli or [sys.executable, "-m", "marl_hss_sumo.cli"])
     run.parent.mkdir(parents=True, exist_ok=True)
@@ -205,14 +218,13 @@ def run_cell(
         out.flush()
         _run(evaluate, out, f"cell {cell['name']}: evaluation")
     summary = json.loads((run / "evaluation" / "best" / "summary.json").read_text())
-    previous = done or {}
     record = {
         **cell,
         "status": "done",
         "version": __version__,
-        "settings": Cell(**{k: cell[k] for k in Cell.__dataclass_fields__}).settings(),
         "resumed": resumed,
-        "train_wall_s": round(previous.get("train_wall_s", 0.0) + trained - started, 1),
+        # this session's `train` command: a resumed cell's earlier sessions are not in it (``resumed`` says so)
+        "train_wall_s": round(trained - started, 1),
         "evaluate_wall_s": round(time.time() - trained, 1),
         "cpus": cpus,
         "host": os.uname().nodename,
@@ -291,16 +303,26 @@ def run_sweep(
 ) -> list[dict[str, Any]]:
     """Run the cells not finished yet; returns every cell's record (failed ones as {"name", "error"})."""
     out.mkdir(parents=True, exist_ok=True)
-    jobs = [{**asdict(c), "overrides": list(c.overrides), "key": c.key(), "name": c.name()} for c in cells]
-    pending = [job for job in jobs if not _finished(out, job)]
+    jobs = [
+        {
+            **asdict(c),
+            "overrides": list(c.overrides),
+            "key": c.key(),
+            "name": c.name(),
+            "settings": c.settings(),
+        }
+        for c in cells
+    ]
+    records: dict[str, dict[str, Any]] = {}
+    for job in jobs:
+        if record := finished_record(out / RUNS / job["name"], job["key"]):
+            records[job["name"]] = record
+    pending = [job for job in jobs if job["name"] not in records]
     meta = {
         "command": list(command), "version": __version__, "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
         "executor": executor, "cpus_per_cell": cpus, "cells": [job["name"] for job in jobs],
         "already_done": len(jobs) - len(pending),
     }  # fmt: skip
-    records: dict[str, dict[str, Any]] = {
-        job["name"]: cell_record(out / RUNS / job["name"]) for job in jobs if job not in pending
-    }
     finished = len(records)
 
     def collect(job: dict[str, Any], record: dict[str, Any]) -> None:
@@ -313,9 +335,9 @@ def run_sweep(
     if executor == "ray":
         meta["resources"] = _run_on_ray(pending, out, cpus, address, collect, meta, out / SWEEP_FILE)
     elif executor == "local":
-        meta["resources"] = {"CPU": float(_usable_cpus())}
+        meta["resources"] = {"CPU": float(usable_cpus())}
         _write_json(out / SWEEP_FILE, meta)
-        parallel = max(1, _usable_cpus() // cpus)
+        parallel = max(1, usable_cpus() // cpus)
         pool = ThreadPoolExecutor(parallel)
         futures = {pool.submit(run_cell, job, str(out / RUNS / job["name"]), cpus): job for job in pending}
         try:
@@ -343,15 +365,6 @@ def run_sweep(
     return [records[job["name"]] for job in jobs]
 
 
-def _finished(out: Path, job: dict[str, Any]) -> bool:
-    record = cell_record(out / RUNS / job["name"])
-    return bool(record and record.get("status") == "done" and record.get("key") == job["key"])
-
-
-def _usable_cpus() -> int:
-    return max(1, len(os.sched_getaffinity(0)))
-
-
 def _run_on_ray(pending, out, cpus, address, collect, meta, meta_path) -> dict[str, float]:
     try:
         import ray
@@ -364,7 +377,7 @@ def _run_on_ray(pending, out, cpus, address, collect, meta, meta_path) -> dict[s
     if address:
         ray.init(address=address, **quiet)
     else:
-        ray.init(address="local", num_cpus=_usable_cpus(), **quiet)  # a new cluster, never a running one
+        ray.init(address="local", num_cpus=usable_cpus(), **quiet)  # a new cluster, never a running one
     try:
         resources = {k: float(v) for k, v in ray.cluster_resources().items() if k in ("CPU", "memory")}
         resources["nodes"] = float(len([n for n in ray.nodes() if n.get("Alive")]))

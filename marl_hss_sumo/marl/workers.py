@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing as mp
+import os
 import pickle
 import signal
 import threading
@@ -47,6 +48,11 @@ class WorkerError(RuntimeError):
     def __init__(self, message: str, summary: str | None = None) -> None:
         super().__init__(message)
         self.summary = summary or message
+
+
+def usable_cpus() -> int:
+    """The CPUs this process may run on (its affinity, not the machine's count): what workers can use."""
+    return max(1, len(os.sched_getaffinity(0)))
 
 
 TASK_TIMEOUT_S = 300.0  # no result from any busy worker for this long: hung (an episode takes well under 1 s)
