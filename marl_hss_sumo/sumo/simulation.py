@@ -193,6 +193,36 @@ def _kinematics_columns(cols, lane, ramp_x, ramp_y):
     _to_road_frame(cols[0], cols[1], lane, ramp_x, ramp_y)
 
 
+@dataclass(frozen=True)
+class _Calls:
+    """The SUMO calls made every step for every car."""
+
+    position: object
+    speed: object
+    angle: object
+    lane: object
+    set_speed: object
+    id_count: object
+    collisions: object
+    time: object
+
+
+def _per_step_calls(module: ModuleType, api) -> _Calls:
+    """libsumo: its SWIG functions themselves, without the Python wrapper each ``vehicle.getX`` is (half the cost of
+    a call: ≈ 0.25 instead of 0.5 µs, and a step makes 5 per car); traci: the connection's own methods."""
+    raw = getattr(getattr(module, "libsumo", None), "_libsumo", None)
+    if raw is not None and hasattr(raw, "vehicle_getPosition"):
+        return _Calls(
+            raw.vehicle_getPosition, raw.vehicle_getSpeed, raw.vehicle_getAngle, raw.vehicle_getLaneID,
+            raw.vehicle_setSpeed, raw.vehicle_getIDCount, raw.simulation_getCollisions, raw.simulation_getTime,
+        )  # fmt: skip
+    vehicle, simulation = api.vehicle, api.simulation
+    return _Calls(
+        vehicle.getPosition, vehicle.getSpeed, vehicle.getAngle, vehicle.getLaneID, vehicle.setSpeed,
+        vehicle.getIDCount, simulation.getCollisions, simulation.getTime,
+    )  # fmt: skip
+
+
 @functools.cache
 def _road_geometry(net_file: str) -> RoadGeometry:
     sumolib = import_sumolib()
@@ -297,6 +327,7 @@ class Simulation:
         # libsumo's simulationStep wraps its raw step with step listeners and, up to SUMO 1.15, a collection of every
         # domain's subscription results: none are used here, so step it raw (read after start: tracing rebinds it)
         self._advance = getattr(self._module, "_libsumo_step", None) or self.api.simulationStep
+        self._calls = _per_step_calls(self._module, self.api)
         self.dt = float(self.api.simulation.getDeltaT())
         self._sumo_id.clear()
         self._name.clear()
@@ -453,23 +484,22 @@ class Simulation:
         twice between two steps costs nothing; it is shared: do not modify its arrays. It may be the
         :class:`Snapshot` last taken (a superset with the same values).
         """
-        time = float(self.api.simulation.getTime())
+        calls = self._calls
+        time = float(calls.time())
         cached = self._kinematics
         if cached is not None and cached[0] == self._generation and cached[1] == time:
             return cached[2]
         names, ids = self._ids()
         n = len(ids)
-        vehicle = self.api.vehicle
-        position, lane_of, speed_of, angle_of = (
-            vehicle.getPosition, vehicle.getLaneID, vehicle.getSpeed, vehicle.getAngle
+        position, speed_of, angle_of, lane_of, code = (
+            calls.position, calls.speed, calls.angle, calls.lane, self._lane_code.get
         )  # fmt: skip
-        code = self._lane_code.get
-        if n:
-            # (x, y, speed, angle) rows -> 4 contiguous columns
-            cols = np.array(list(zip(*[(*position(v), speed_of(v), angle_of(v)) for v in ids], strict=True)))
-        else:
-            cols = np.empty((4, 0))
-        lane = np.array([code(lane_of(v), MAIN) for v in ids], dtype=np.int8)
+        # one row (x, y, speed, angle, lane code) per car, one conversion; then 4 contiguous columns and the codes
+        table = np.array(
+            [(*position(v), speed_of(v), angle_of(v), code(lane_of(v), MAIN)) for v in ids], dtype=float
+        ).reshape(n, 5)
+        cols = np.ascontiguousarray(table[:, :4].T)
+        lane = table[:, 4].astype(np.int8)
         _kinematics_columns(cols, lane, self.geometry.ramp_x, self.geometry.ramp_y)
         kin = Kinematics(time, list(names), cols[0], cols[1], lane, cols[2], cols[3], self._lengths(n), cols)
         self._kinematics = (self._generation, time, kin)
@@ -484,7 +514,7 @@ class Simulation:
         return cached
 
     def set_speeds(self, names: list[str], speeds: np.ndarray) -> None:
-        set_speed = self.api.vehicle.setSpeed
+        set_speed = self._calls.set_speed
         present, ids = self._ids()
         if names != present:
             ids = [self._sumo_id[name] for name in names]
@@ -516,9 +546,25 @@ class Simulation:
         self._advance()
         self._changed(roster=False)
         events = StepEvents()
-        time = self.time
+        calls = self._calls
+        collisions = calls.collisions()
+        # only our cars are in the simulation: when SUMO still holds as many, none has left (the set is skipped)
+        alive = None if calls.id_count() == len(self._name) else set(self.api.vehicle.getIDList())
+        near_wall = None
+        if before is not None:  # only cars that were on the acceleration lane within a step of its end
+            near_wall = set()
+            lanes = before.lane.tolist()
+            if ACCEL in lanes:
+                limit = road.MERGE_END_X - (self.scenario.vehicle.max_speed * self.dt + 1.0)
+                xs = before.x.tolist()
+                near_wall = {
+                    before.names[i] for i, lane in enumerate(lanes) if lane == ACCEL and xs[i] > limit
+                }
+        if not collisions and alive is None and near_wall is not None and not near_wall:
+            return events  # the common step: nothing to report
+        time = float(calls.time())
         seen: set[str] = set()
-        for collision in self.api.simulation.getCollisions():
+        for collision in collisions:
             pair = tuple(self._name[v] for v in (collision.collider, collision.victim) if v in self._name)
             if not pair or any(p in seen for p in pair):
                 continue
@@ -530,20 +576,6 @@ class Simulation:
                     lateral = abs(before.y[where[pair[0]]] - before.y[where[pair[1]]])
                     kind = "rear-end" if lateral < 0.5 * self.scenario.vehicle.width else "side"
             events.crashes.append(Crash(pair, kind, time))
-        # only our cars are in the simulation: when SUMO still holds as many, none has left (the set is skipped)
-        alive = (
-            None if self.api.vehicle.getIDCount() == len(self._name) else set(self.api.vehicle.getIDList())
-        )
-        near_wall = None
-        if before is not None:  # only cars that were on the acceleration lane within a step of its end
-            near_wall = set()
-            lanes = before.lane.tolist()
-            if ACCEL in lanes:
-                limit = road.MERGE_END_X - (self.scenario.vehicle.max_speed * self.dt + 1.0)
-                xs = before.x.tolist()
-                near_wall = {
-                    before.names[i] for i, lane in enumerate(lanes) if lane == ACCEL and xs[i] > limit
-                }
         for sumo_id, name in list(self._name.items()):
             if name in seen:
                 continue
