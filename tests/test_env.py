@@ -192,6 +192,23 @@ def test_same_seed_same_policy_same_trajectory(make):
     assert _trajectory_hash(env, 6) != first
 
 
+@pytest.mark.parametrize("shield", ["hss", "none"])
+def test_an_evaluation_episode_is_the_recorded_episode_without_its_trajectory(make, shield):
+    """``run_episode(record=False)`` (evaluations) plays the same SUMO episode as a recorded one: same metrics."""
+    from marl_hss_sumo.marl.mappo import MAPPO, MAPPOConfig
+    from marl_hss_sumo.marl.rollout import EnvSpec, NumpyActor, run_episode
+
+    env = make("moderate", shield)
+    spec = EnvSpec.from_env(env)
+    policy = NumpyActor(MAPPO(spec, MAPPOConfig(), seed=3).actor_params())
+    for seed in (2, 7):
+        for deterministic in (True, False):
+            kwargs = {"deterministic": deterministic, "episode_rng_seed": (0, 1, seed), "spec": spec}
+            _, recorded = run_episode(env, policy, seed, **kwargs)
+            traj, unrecorded = run_episode(env, policy, seed, record=False, **kwargs)
+            assert traj is None and unrecorded == recorded
+
+
 def test_rewards_and_metrics_are_reported(make):
     env = make("light", "hss")
     env.reset(seed=1)

@@ -135,6 +135,20 @@ def test_run_episode_metrics_and_shapes():
     assert ((tr.terminated | tr.truncated) & tr.alive).sum() == m["n_agents"]
 
 
+@pytest.mark.parametrize("deterministic", [True, False])
+def test_an_unrecorded_episode_plays_the_same_episode(deterministic):
+    """Evaluations skip the trajectory (``record=False``): the same actions, so the same metrics, to the bit."""
+    env = CueMatchEnv()
+    spec = EnvSpec.from_env(env)
+    policy = NumpyActor(MAPPO(spec, MAPPOConfig(), seed=0).actor_params())
+    for seed in range(6):
+        kwargs = {"deterministic": deterministic, "episode_rng_seed": (0, 1, seed), "spec": spec}
+        recorded, m_recorded = run_episode(env, policy, seed, **kwargs)
+        unrecorded, m_unrecorded = run_episode(env, policy, seed, record=False, **kwargs)
+        assert recorded is not None and unrecorded is None
+        assert m_unrecorded == m_recorded
+
+
 class _SilentLeaverEnv(CueMatchEnv):
     """Drops agent_0 from ``agents`` after its first step without a termination or truncation flag."""
 

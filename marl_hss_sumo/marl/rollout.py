@@ -93,10 +93,13 @@ def run_episode(
     options: dict[str, Any] | None = None,
     spec: EnvSpec | None = None,
     max_steps: int = 100_000,
-) -> tuple[Trajectory, dict[str, float]]:
+    record: bool = True,
+) -> tuple[Trajectory | None, dict[str, float]]:
     """Play one episode; return its trajectory and metrics.
 
     ``episode_rng_seed`` seeds the policy's sampling (``numpy.random.SeedSequence`` entropy, default ``seed``).
+    ``record=False`` (evaluations) returns no trajectory and skips building one: no per-step rows, no
+    ``env.state()``; the actions, and so the metrics, are the same.
     Metrics: ``reward`` (sum over steps of the mean raw reward of the agents that acted), ``length`` (policy steps),
     ``n_agents`` (agents at reset), plus every item of ``env.episode_metrics()`` when the env has that method.
     """
@@ -116,6 +119,8 @@ def run_episode(
             row[[index[a] for a in d]] = np.asarray(list(d.values()), np.float32).reshape(len(d), -1)
         return row
 
+    if not record:
+        return _play_unrecorded(env, policy, rng, deterministic, obs_dict, n_agents_start, max_steps)
     obs_rows = [obs_row(obs_dict)]
     states = [np.asarray(env.state(), np.float32).reshape(-1)]
     actions, logps, rewards, alive, terms, truncs = [], [], [], [], [], []
@@ -169,10 +174,36 @@ def run_episode(
         "length": float(traj.length),
         "n_agents": float(n_agents_start),
     }
+    return traj, _with_env_metrics(env, metrics)
+
+
+def _play_unrecorded(
+    env: Any, policy: NumpyActor, rng: np.random.Generator, deterministic: bool, obs_dict: dict[str, Any],
+    n_agents_start: int, max_steps: int,
+) -> tuple[None, dict[str, float]]:  # fmt: skip
+    """:func:`run_episode`'s loop without the trajectory: the same policy inputs (the acting agents' observations
+    as float32 rows, in ``env.agents`` order) and the same reward arithmetic."""
+    total_reward, steps = 0.0, 0
+    while env.agents:
+        if steps >= max_steps:
+            raise RuntimeError(f"episode did not end within {max_steps} steps")
+        agents = list(env.agents)
+        obs = np.asarray([obs_dict[a] for a in agents], np.float32).reshape(len(agents), -1)
+        act, _ = policy.act(obs, rng, deterministic)
+        obs_dict, rew, _, _, _ = env.step(dict(zip(agents, act.tolist(), strict=True)))
+        acted = np.add.reduce(np.array([rew[a] for a in agents], np.float32))
+        total_reward += float(np.float32(float(acted) / len(agents)))
+        steps += 1
+    metrics = {"reward": total_reward, "length": float(steps), "n_agents": float(n_agents_start)}
+    return None, _with_env_metrics(env, metrics)
+
+
+def _with_env_metrics(env: Any, metrics: dict[str, float]) -> dict[str, float]:
+    """``metrics`` plus every item of ``env.episode_metrics()`` when the env has that method."""
     episode_metrics = getattr(env, "episode_metrics", None)
     if callable(episode_metrics):
         for key, value in episode_metrics().items():
             if key in ("reward", "length", "n_agents"):
                 key = f"env_{key}"  # never let the env overwrite the rollout's own columns
             metrics[key] = float(value)
-    return traj, metrics
+    return metrics

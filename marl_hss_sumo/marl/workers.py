@@ -78,8 +78,9 @@ def _play(env: Any, spec: EnvSpec, policy: NumpyActor, task: EpisodeTask) -> Epi
         episode_rng_seed=task.rng_seed,
         options=task.options,
         spec=spec,
+        record=task.keep_trajectory,
     )
-    return (traj if task.keep_trajectory else None), metrics
+    return traj, metrics
 
 
 def _worker_main(conn: Connection, env_factory: EnvFactory) -> None:
