@@ -1,6 +1,6 @@
 """Digests of seeded trajectories: did a refactor change what the env does?
 
-    python scripts/trajectory_digest.py [--episodes 3] [--out digest.json] [--compare before.json]
+    python scripts/trajectory_digest.py [--episodes 3] [--out digest.json] [--compare before.json] [--set KEY=VALUE]
 
 For each variant (shield paper / braking / none, both lane-change-heavy and random policies) it runs seeded
 episodes and hashes, per variant, three streams separately so that a change can be located:
@@ -11,7 +11,8 @@ episodes and hashes, per variant, three streams separately so that a change can 
   but equally exact exp/log may move the last bit; more than that is a real change);
 - ``observations``: the observations, float32 bytes.
 
-``--compare`` prints which streams differ from a digest recorded earlier (exit 1 if any differs).
+``--compare`` prints which streams differ from a digest recorded earlier (exit 1 if any differs). ``--set`` changes
+a scenario key in every variant: does a setting that should change nothing but the speed change a trajectory?
 """
 
 from __future__ import annotations
@@ -39,9 +40,9 @@ SHIELD_KEYS = ("intervened", "infeasible", "lane_change_aborted", "lane_change_r
 
 
 def digest_variant(
-    barrier: str, solver: str, shield: str, policy: str, episodes: int, seed: int
+    barrier: str, solver: str, shield: str, policy: str, episodes: int, seed: int, extra: tuple[str, ...] = ()
 ) -> dict[str, str]:
-    overrides = [f"shield.barrier={barrier}", f"shield.solver={solver}"]
+    overrides = [f"shield.barrier={barrier}", f"shield.solver={solver}", *extra]
     env = MergeEnv(load_scenario("moderate", overrides), shield=shield)
     streams = {name: hashlib.sha256() for name in ("trajectory", "shield", "rewards", "observations")}
     try:
@@ -71,8 +72,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=4200)
     parser.add_argument("--out", help="write the digest here (JSON)")
     parser.add_argument("--compare", help="a digest written earlier: report the streams that differ")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a scenario override")
     args = parser.parse_args(argv)
-    result = {"/".join(variant): digest_variant(*variant, args.episodes, args.seed) for variant in VARIANTS}
+    result = {"/".join(variant): digest_variant(*variant, args.episodes, args.seed, tuple(args.set))
+              for variant in VARIANTS}  # fmt: skip
     text = json.dumps(result, indent=2, sort_keys=True)
     print(text)
     if args.out:

@@ -104,6 +104,12 @@ TINY = {  # every other script on a tiny input: (arguments, what its output must
         ],
         "memory (1 workers",
     ),
+    "bench_floor.py": (["--episodes", "1", "--rounds", "1"], "floor (SUMO + updates)"),
+    "bench_main_command.py": (["--", "--episodes", "4", "--workers", "1"], "memory (command + workers)"),
+    "trajectory_digest.py": (
+        ["--episodes", "1", "--set", "simulation.lateral_resolution=3.2"],
+        "paper/closed_form",
+    ),
     "check_update_determinism.py": (
         ["--processes", "2", "--threads", "1", "--updates", "1"],
         "1 distinct weight",

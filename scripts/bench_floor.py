@@ -1,0 +1,124 @@
+"""The floor under the 20,000-episode schedule on this machine: what SUMO alone and the MAPPO updates alone cost.
+
+    python scripts/bench_floor.py [--episodes 6] [--rounds 3] [--cores 2]
+
+In one process, alternating over ``--rounds`` (the machine's speed drifts; the best round of each is reported):
+
+  bare SUMO   the SUMO commands of shielded episodes replayed through libsumo with nothing else (bench_env's (a)),
+              µs per SUMO step
+  env         ``MergeEnv`` with the shield, the same episodes with random actions (bench_env's (c))
+  rollout     ``run_episode`` with the untrained actor: env + policy + trajectory, what a worker does
+  update      one MAPPO update on a batch of 20 of those episodes (``episodes_per_update``), with the trainer's
+              2 torch threads, and with 1 (do the 2 threads use both cores?)
+
+on the moderate scenario's own CAV draws. Then the schedule (20,000 training + 2,000 evaluation episodes of at most
+300 SUMO steps; 1,000 updates) at those costs: SUMO alone on ``--cores`` cores, plus the updates, which occupy
+every core (synchronous PPO: the next batch needs the new weights), is the floor of any implementation of this
+algorithm with this SUMO configuration here. Episodes end early on a crash; a learning policy is shielded and
+seldom crashes, so 300 steps per episode is what the schedule costs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+from bench_env import record_commands, run_bare, run_env_episodes
+
+from marl_hss_sumo.env import MergeEnv
+from marl_hss_sumo.marl.mappo import MAPPO, MAPPOConfig
+from marl_hss_sumo.marl.rollout import EnvSpec, NumpyActor, run_episode
+from marl_hss_sumo.marl.trainer import TrainConfig
+from marl_hss_sumo.scenario import load_scenario
+
+TRAIN = TrainConfig()
+SCHEDULE_EPISODES = TRAIN.episodes + TRAIN.episodes // TRAIN.eval_every * TRAIN.eval_episodes
+UPDATES = TRAIN.episodes // TRAIN.episodes_per_update
+STEPS_PER_EPISODE = 300  # 100 policy steps × 3 SUMO steps
+
+
+def rollout_cost(seeds: list[int]) -> tuple[float, int, list]:
+    """Seconds and SUMO steps of ``run_episode`` over ``seeds``, and a batch of trajectories for the update."""
+    env = MergeEnv(load_scenario("moderate"), shield="hss")
+    spec = EnvSpec.from_env(env)
+    policy = NumpyActor(MAPPO(spec, MAPPOConfig(), seed=0).actor_params())
+    run_episode(env, policy, seeds[0], spec=spec)  # warm-up
+    start, trajectories, steps = time.perf_counter(), [], 0
+    for k, seed in enumerate(seeds):
+        traj, metrics = run_episode(env, policy, seed, episode_rng_seed=(0, 0, k), spec=spec)
+        trajectories.append(traj)
+        steps += int(metrics["length"]) * env.scenario.simulation.policy_period
+    seconds = time.perf_counter() - start
+    env.close()
+    return seconds, steps, trajectories
+
+
+def update_cost(spec: EnvSpec, batch: list, threads: int, repeats: int = 3) -> float:
+    torch.set_num_threads(threads)
+    agent = MAPPO(spec, MAPPOConfig(), seed=0)
+    agent.update(batch)  # warm-up
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        agent.update(batch)
+        best = min(best, time.perf_counter() - start)
+    return best
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--episodes", type=int, default=6, help="episodes per measurement of the step costs")
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--cores", type=int, default=2)
+    args = parser.parse_args(argv)
+    scenario = load_scenario("moderate")
+    seeds = list(range(args.episodes))
+    commands = record_commands(scenario, seeds)
+    batch_seeds = list(range(1000, 1000 + TRAIN.episodes_per_update))
+    best = {"bare": float("inf"), "env": float("inf"), "rollout": float("inf")}
+    for _ in range(args.rounds):
+        bare = run_bare(scenario, seeds, commands)
+        best["bare"] = min(best["bare"], bare["step_s"] / bare["sim_steps"])
+        env = MergeEnv(scenario, shield="hss")
+        shielded = run_env_episodes(env, seeds)
+        env.close()
+        best["env"] = min(best["env"], shielded["step_s"] / shielded["sim_steps"])
+        seconds, steps, _ = rollout_cost(seeds)
+        best["rollout"] = min(best["rollout"], seconds / steps)
+    _, _, batch = rollout_cost(batch_seeds)
+    env = MergeEnv(scenario, shield="hss")
+    spec = EnvSpec.from_env(env)
+    env.close()
+    update = {threads: update_cost(spec, batch, threads) for threads in (TRAIN.torch_threads, 1)}
+    samples = sum(int(t.alive.sum()) for t in batch)
+
+    us = {key: value * 1e6 for key, value in best.items()}
+    print(f"moderate, drawn CAV counts, best of {args.rounds} rounds of {args.episodes} episodes\n")
+    print("| part | cost | × bare SUMO |\n|---|---|---|")
+    for key, label in (("bare", "bare SUMO"), ("env", "env with the shield"), ("rollout", "rollout (env + policy + trajectory)")):  # fmt: skip
+        print(f"| {label} | {us[key]:.1f} µs per SUMO step | {us[key] / us['bare']:.2f} |")
+    print(f"| update, {TRAIN.torch_threads} threads | {update[TRAIN.torch_threads] * 1e3:.0f} ms per batch of "
+          f"{TRAIN.episodes_per_update} episodes ({samples:,} samples) | |")  # fmt: skip
+    print(f"| update, 1 thread | {update[1] * 1e3:.0f} ms ({update[1] / update[TRAIN.torch_threads]:.2f}× the "
+          f"{TRAIN.torch_threads}-thread time) | |\n")  # fmt: skip
+
+    sumo_steps = SCHEDULE_EPISODES * STEPS_PER_EPISODE
+    sumo_s = sumo_steps * best["bare"] / args.cores
+    rollout_s = sumo_steps * best["rollout"] / args.cores
+    updates_s = UPDATES * update[TRAIN.torch_threads]
+    print(f"the schedule: {SCHEDULE_EPISODES:,} episodes × {STEPS_PER_EPISODE} SUMO steps = {sumo_steps / 1e6:.1f} M "
+          f"SUMO steps, {UPDATES:,} updates, on {args.cores} cores:")  # fmt: skip
+    print(f"  SUMO alone                {sumo_s:7.0f} s")
+    print(f"  updates alone             {updates_s:7.0f} s")
+    print(
+        f"  floor (SUMO + updates)    {sumo_s + updates_s:7.0f} s  ({(sumo_s + updates_s) / 300:.2f}× the 5-minute target)"
+    )
+    print(f"  at this code's costs      {rollout_s + updates_s:7.0f} s  (rollouts {rollout_s:.0f} s + updates; no "
+          "process start-up, logging or waiting)")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
