@@ -5,7 +5,8 @@
 In one process, alternating over ``--rounds`` (the machine's speed drifts; the best round of each is reported):
 
   bare SUMO   the SUMO commands of shielded episodes replayed through libsumo with nothing else (bench_env's (a)),
-              µs per SUMO step
+              µs per SUMO step; and the same with ``simulation.lateral_resolution`` = the lane width (one sublane
+              per lane), which leaves every trajectory as it is (``scripts/trajectory_digest.py --set``)
   env         ``MergeEnv`` with the shield, the same episodes with random actions (bench_env's (c))
   rollout     ``run_episode`` with the untrained actor: env + policy + trajectory, what a worker does
   update      one MAPPO update on a batch of 20 of those episodes (``episodes_per_update``), with the trainer's
@@ -36,6 +37,7 @@ TRAIN = TrainConfig()
 SCHEDULE_EPISODES = TRAIN.episodes + TRAIN.episodes // TRAIN.eval_every * TRAIN.eval_episodes
 UPDATES = TRAIN.episodes // TRAIN.episodes_per_update
 STEPS_PER_EPISODE = 300  # 100 policy steps × 3 SUMO steps
+LANE_WIDTH_RESOLUTION = "simulation.lateral_resolution=3.2"  # one sublane per lane
 
 
 def rollout_cost(seeds: list[int]) -> tuple[float, int, list]:
@@ -78,10 +80,13 @@ def main(argv: list[str] | None = None) -> None:
     seeds = list(range(args.episodes))
     commands = record_commands(scenario, seeds)
     batch_seeds = list(range(1000, 1000 + TRAIN.episodes_per_update))
-    best = {"bare": float("inf"), "env": float("inf"), "rollout": float("inf")}
+    coarse = load_scenario("moderate", [LANE_WIDTH_RESOLUTION])
+    best = dict.fromkeys(("bare", "bare_coarse", "env", "rollout"), float("inf"))
     for _ in range(args.rounds):
         bare = run_bare(scenario, seeds, commands)
         best["bare"] = min(best["bare"], bare["step_s"] / bare["sim_steps"])
+        bare = run_bare(coarse, seeds, commands)
+        best["bare_coarse"] = min(best["bare_coarse"], bare["step_s"] / bare["sim_steps"])
         env = MergeEnv(scenario, shield="hss")
         shielded = run_env_episodes(env, seeds)
         env.close()
@@ -98,7 +103,9 @@ def main(argv: list[str] | None = None) -> None:
     us = {key: value * 1e6 for key, value in best.items()}
     print(f"moderate, drawn CAV counts, best of {args.rounds} rounds of {args.episodes} episodes\n")
     print("| part | cost | × bare SUMO |\n|---|---|---|")
-    for key, label in (("bare", "bare SUMO"), ("env", "env with the shield"), ("rollout", "rollout (env + policy + trajectory)")):  # fmt: skip
+    rows = (("bare", "bare SUMO"), ("bare_coarse", f"bare SUMO, {LANE_WIDTH_RESOLUTION}"),
+            ("env", "env with the shield"), ("rollout", "rollout (env + policy + trajectory)"))  # fmt: skip
+    for key, label in rows:
         print(f"| {label} | {us[key]:.1f} µs per SUMO step | {us[key] / us['bare']:.2f} |")
     print(f"| update, {TRAIN.torch_threads} threads | {update[TRAIN.torch_threads] * 1e3:.0f} ms per batch of "
           f"{TRAIN.episodes_per_update} episodes ({samples:,} samples) | |")  # fmt: skip
@@ -111,7 +118,8 @@ def main(argv: list[str] | None = None) -> None:
     updates_s = UPDATES * update[TRAIN.torch_threads]
     print(f"the schedule: {SCHEDULE_EPISODES:,} episodes × {STEPS_PER_EPISODE} SUMO steps = {sumo_steps / 1e6:.1f} M "
           f"SUMO steps, {UPDATES:,} updates, on {args.cores} cores:")  # fmt: skip
-    print(f"  SUMO alone                {sumo_s:7.0f} s")
+    coarse_s = sumo_steps * best["bare_coarse"] / args.cores
+    print(f"  SUMO alone                {sumo_s:7.0f} s  ({coarse_s:.0f} s with {LANE_WIDTH_RESOLUTION})")
     print(f"  updates alone             {updates_s:7.0f} s")
     print(
         f"  floor (SUMO + updates)    {sumo_s + updates_s:7.0f} s  ({(sumo_s + updates_s) / 300:.2f}× the 5-minute target)"
