@@ -40,8 +40,9 @@ STEPS_PER_EPISODE = 300  # 100 policy steps × 3 SUMO steps
 LANE_WIDTH_RESOLUTION = "simulation.lateral_resolution=3.2"  # one sublane per lane
 
 
-def rollout_cost(seeds: list[int]) -> tuple[float, int, list]:
-    """Seconds and SUMO steps of ``run_episode`` over ``seeds``, and a batch of trajectories for the update."""
+def rollout_cost(seeds: list[int]) -> tuple[float, int, list, EnvSpec]:
+    """Seconds and SUMO steps of ``run_episode`` over ``seeds``, and their trajectories (a batch for the update)
+    with the env's spec."""
     env = MergeEnv(load_scenario("moderate"), shield="hss")
     spec = EnvSpec.from_env(env)
     policy = NumpyActor(MAPPO(spec, MAPPOConfig(), seed=0).actor_params())
@@ -53,7 +54,7 @@ def rollout_cost(seeds: list[int]) -> tuple[float, int, list]:
         steps += int(metrics["length"]) * env.scenario.simulation.policy_period
     seconds = time.perf_counter() - start
     env.close()
-    return seconds, steps, trajectories
+    return seconds, steps, trajectories, spec
 
 
 def update_cost(spec: EnvSpec, batch: list, threads: int, repeats: int = 3) -> float:
@@ -91,12 +92,9 @@ def main(argv: list[str] | None = None) -> None:
         shielded = run_env_episodes(env, seeds)
         env.close()
         best["env"] = min(best["env"], shielded["step_s"] / shielded["sim_steps"])
-        seconds, steps, _ = rollout_cost(seeds)
+        seconds, steps, _, _ = rollout_cost(seeds)
         best["rollout"] = min(best["rollout"], seconds / steps)
-    _, _, batch = rollout_cost(batch_seeds)
-    env = MergeEnv(scenario, shield="hss")
-    spec = EnvSpec.from_env(env)
-    env.close()
+    _, _, batch, spec = rollout_cost(batch_seeds)
     update = {threads: update_cost(spec, batch, threads) for threads in (TRAIN.torch_threads, 1)}
     samples = sum(int(t.alive.sum()) for t in batch)
 

@@ -146,8 +146,7 @@ def run_episode(
         still_there = set(env.agents)
         # gone without a flag: treat as terminal (no bootstrap from an unknown future)
         term_row[ids] = [bool(term[a]) or (a not in still_there and not trunc[a]) for a in agents]
-        acted = np.add.reduce(r_row[ids])  # np.mean's float32 sum and division, without its overhead
-        total_reward += float(np.float32(float(acted) / len(ids)))
+        total_reward += _mean_reward(r_row[ids])
 
         actions.append(a_row)
         logps.append(lp_row)
@@ -191,11 +190,16 @@ def _play_unrecorded(
         obs = np.asarray([obs_dict[a] for a in agents], np.float32).reshape(len(agents), -1)
         act, _ = policy.act(obs, rng, deterministic)
         obs_dict, rew, _, _, _ = env.step(dict(zip(agents, act.tolist(), strict=True)))
-        acted = np.add.reduce(np.array([rew[a] for a in agents], np.float32))
-        total_reward += float(np.float32(float(acted) / len(agents)))
+        total_reward += _mean_reward(np.array([rew[a] for a in agents], np.float32))
         steps += 1
     metrics = {"reward": total_reward, "length": float(steps), "n_agents": float(n_agents_start)}
     return None, _with_env_metrics(env, metrics)
+
+
+def _mean_reward(acted: np.ndarray) -> float:
+    """The step's mean raw reward over the agents that acted (float32): np.mean's sum and division, without its
+    overhead."""
+    return float(np.float32(float(np.add.reduce(acted)) / len(acted)))
 
 
 def _with_env_metrics(env: Any, metrics: dict[str, float]) -> dict[str, float]:
