@@ -24,8 +24,9 @@ from marl_hss_sumo.sumo.network import NETCONVERT_OPTIONS, network_inputs
 GAP_Y = 100.0  # m between copies: far beyond any car's perception
 
 
-def build_copies(k: int, folder: Path) -> tuple[Path, Path]:
-    """(net.xml, rou.xml) of ``k`` copies of the on-ramp, ids prefixed ``c<i>_``."""
+def build_copies(k: int, folder: Path, gap: float = GAP_Y) -> tuple[Path, Path]:
+    """(net.xml, rou.xml) of ``k`` copies of the on-ramp, ids prefixed ``c<i>_``, copy i shifted by ``gap``·i m
+    sideways (0: all copies on the same coordinates, separate edges and junctions)."""
     parts = {}
     for path in network_inputs():
         kind = path.name.split(".")[1]
@@ -33,7 +34,7 @@ def build_copies(k: int, folder: Path) -> tuple[Path, Path]:
         tag, inner = re.search(r"<(nodes|edges|connections)>(.*)</\1>", text, re.S).groups()
         copies = []
         for i in range(k):
-            dy = -GAP_Y * i
+            dy = -gap * i
             s = re.sub(r'\b(id|from|to)="([a-z_]+)"', lambda m, i=i: f'{m[1]}="c{i}_{m[2]}"', inner)
             s = re.sub(
                 r'shape="([^"]+)"',
@@ -45,9 +46,9 @@ def build_copies(k: int, folder: Path) -> tuple[Path, Path]:
                 s,
             )
             copies.append(re.sub(r'\by="([-0-9.]+)"', lambda m, dy=dy: f'y="{float(m[1]) + dy}"', s))
-        parts[kind] = folder / f"copies{k}.{kind}.xml"
+        parts[kind] = folder / f"copies{k}-{gap:g}.{kind}.xml"
         parts[kind].write_text(f"<{tag}>{''.join(copies)}</{tag}>")
-    net = folder / f"copies{k}.net.xml"
+    net = folder / f"copies{k}-{gap:g}.net.xml"
     netconvert = str(find_sumo().binary("netconvert"))
     cmd = [
         netconvert,
@@ -65,7 +66,7 @@ def build_copies(k: int, folder: Path) -> tuple[Path, Path]:
     routes = "".join(
         f'<route id="c{i}_main" edges="c{i}_main_in c{i}_merge c{i}_main_out"/>' for i in range(k)
     )
-    rou = folder / f"copies{k}.rou.xml"
+    rou = folder / f"copies{k}-{gap:g}.rou.xml"
     rou.write_text(
         '<routes><vType id="cav" length="5" width="2" minGap="2.5" maxSpeed="40" accel="6" decel="12.5" '
         'emergencyDecel="12.5" sigma="0" latAlignment="center"/>' + routes + "</routes>"

@@ -1,6 +1,6 @@
 """The floor under the 20,000-episode schedule on this machine: what SUMO alone and the MAPPO updates alone cost.
 
-    python scripts/bench_floor.py [--episodes 6] [--rounds 3] [--cores 2]
+    python scripts/bench_floor.py [--episodes 6] [--rounds 3] [--cores 2] [--learner 2x5 ...]
 
 In one process, alternating over ``--rounds`` (the machine's speed drifts; the best round of each is reported):
 
@@ -10,7 +10,8 @@ In one process, alternating over ``--rounds`` (the machine's speed drifts; the b
   env         ``MergeEnv`` with the shield, the same episodes with random actions (bench_env's (c))
   rollout     ``run_episode`` with the untrained actor: env + policy + trajectory, what a worker does
   update      one MAPPO update on a batch of 20 of those episodes (``episodes_per_update``), with the trainer's
-              2 torch threads, and with 1 (do the 2 threads use both cores?)
+              2 torch threads, and with 1 (do the 2 threads use both cores?); and with each ``--learner``
+              EPOCHSxMINIBATCHES (a cheaper PPO update: ``--set mappo.epochs=E --set mappo.minibatches=M``)
 
 on the moderate scenario's own CAV draws. Then the schedule (20,000 training + 2,000 evaluation episodes of at most
 300 SUMO steps; 1,000 updates) at those costs: SUMO alone on ``--cores`` cores, plus the updates, which occupy
@@ -57,9 +58,11 @@ def rollout_cost(seeds: list[int]) -> tuple[float, int, list, EnvSpec]:
     return seconds, steps, trajectories, spec
 
 
-def update_cost(spec: EnvSpec, batch: list, threads: int, repeats: int = 3) -> float:
+def update_cost(
+    spec: EnvSpec, batch: list, threads: int, repeats: int = 3, config: MAPPOConfig | None = None
+) -> float:
     torch.set_num_threads(threads)
-    agent = MAPPO(spec, MAPPOConfig(), seed=0)
+    agent = MAPPO(spec, config or MAPPOConfig(), seed=0)
     agent.update(batch)  # warm-up
     best = float("inf")
     for _ in range(repeats):
@@ -76,7 +79,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--episodes", type=int, default=6, help="episodes per measurement of the step costs")
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--cores", type=int, default=2)
+    parser.add_argument(
+        "--learner", nargs="*", default=["2x5"], metavar="ExM",
+        help="cheaper updates to price: epochs x minibatches (default 2x5; none: --learner)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
+    learners = [parse_learner(text) for text in args.learner]
     scenario = load_scenario("moderate")
     seeds = list(range(args.episodes))
     commands = record_commands(scenario, seeds)
@@ -96,6 +104,10 @@ def main(argv: list[str] | None = None) -> None:
         best["rollout"] = min(best["rollout"], seconds / steps)
     _, _, batch, spec = rollout_cost(batch_seeds)
     update = {threads: update_cost(spec, batch, threads) for threads in (TRAIN.torch_threads, 1)}
+    cheaper = [
+        (learner, update_cost(spec, batch, TRAIN.torch_threads, config=MAPPOConfig(**learner)))
+        for learner in learners
+    ]
     samples = sum(int(t.alive.sum()) for t in batch)
 
     us = {key: value * 1e6 for key, value in best.items()}
@@ -108,7 +120,11 @@ def main(argv: list[str] | None = None) -> None:
     print(f"| update, {TRAIN.torch_threads} threads | {update[TRAIN.torch_threads] * 1e3:.0f} ms per batch of "
           f"{TRAIN.episodes_per_update} episodes ({samples:,} samples) | |")  # fmt: skip
     print(f"| update, 1 thread | {update[1] * 1e3:.0f} ms ({update[1] / update[TRAIN.torch_threads]:.2f}× the "
-          f"{TRAIN.torch_threads}-thread time) | |\n")  # fmt: skip
+          f"{TRAIN.torch_threads}-thread time) | |")  # fmt: skip
+    for learner, seconds in cheaper:
+        print(f"| update, {learner_label(learner)} | {seconds * 1e3:.0f} ms "
+              f"({seconds / update[TRAIN.torch_threads]:.2f}× the default's) | |")  # fmt: skip
+    print()
 
     sumo_steps = SCHEDULE_EPISODES * STEPS_PER_EPISODE
     sumo_s = sumo_steps * best["bare"] / args.cores
@@ -124,6 +140,23 @@ def main(argv: list[str] | None = None) -> None:
     )
     print(f"  at this code's costs      {rollout_s + updates_s:7.0f} s  (rollouts {rollout_s:.0f} s + updates; no "
           "process start-up, logging or waiting)")  # fmt: skip
+    for learner, seconds in cheaper:
+        floor = sumo_s + UPDATES * seconds
+        print(f"  floor with {learner_label(learner)}: {floor:.0f} s ({floor / 300:.2f}× the target); at this "
+              f"code's costs {rollout_s + UPDATES * seconds:.0f} s")  # fmt: skip
+
+
+def parse_learner(text: str) -> dict[str, int]:
+    """``"2x5"`` -> ``{"epochs": 2, "minibatches": 5}``."""
+    try:
+        epochs, minibatches = (int(part) for part in text.lower().split("x"))
+    except ValueError:
+        raise SystemExit(f"--learner {text!r}: expected EPOCHSxMINIBATCHES, e.g. 2x5") from None
+    return {"epochs": epochs, "minibatches": minibatches}
+
+
+def learner_label(learner: dict[str, int]) -> str:
+    return f"epochs={learner['epochs']} minibatches={learner['minibatches']}"
 
 
 if __name__ == "__main__":

@@ -114,6 +114,10 @@ TINY = {  # every other script on a tiny input: (arguments, what its output must
         ["--processes", "2", "--threads", "1", "--updates", "1"],
         "1 distinct weight",
     ),
+    "check_copies_independence.py": (
+        ["--copies", "2", "--stagger", "7"],
+        "every quantity: identical in every copy",
+    ),
 }
 
 

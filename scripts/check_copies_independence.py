@@ -1,0 +1,223 @@
+"""Is an episode's SUMO trajectory the same when K copies of the on-ramp share one simulation? (issue 12's
+"several episodes in one SUMO": each episode's trajectory must not depend on K or on its neighbours.)
+
+    python scripts/check_copies_independence.py [--copies 4] [--seeds 0 1 2 3] [--stagger 11] [--gap 0]
+
+Records the SUMO commands (setSpeed, changeSublane, steps) of one shielded episode per seed on the real env
+(``bench_env.record_commands``), then replays them open loop, so that only SUMO can make a difference:
+
+  reference  each seed alone, on copy 0 of a one-copy network (the road with prefixed ids)
+  shared     all seeds at once in one simulation of a ``--copies`` network (``bench_copies.build_copies``: copy
+             i on edges and junctions of its own, shifted ``--gap``·i m sideways; 0 puts the copies on the same
+             coordinates), seed i on copy i, its episode starting ``--stagger``·i steps late (the copies reset
+             at different times, as episodes of different lengths would)
+
+After every SUMO step it reads each car's lane position, lateral lane position, speed, angle and world position
+and compares every shared episode with its reference, bit for bit (else the largest difference). The lane
+position, lateral lane position and speed are SUMO's dynamics: they must be identical. The angle and the world
+position are computed from the lane shapes: a copy shifted sideways may differ there in the last bits (its
+shapes are other decimal numbers); with ``--gap 0`` they must be identical too. Exit status 1 otherwise.
+
+Then the other half of a batched env, the policy: does the rollout's actor (``NumpyActor``, numpy's float32
+matmul) give a row the same logits in a batch of K × 8 rows as in the batch of its own episode? Reported, not
+asserted (it does not today: BLAS picks its kernel by the batch size).
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import tempfile
+from pathlib import Path
+
+import numpy as np
+from bench_copies import GAP_Y, build_copies
+from bench_env import record_commands
+
+from marl_hss_sumo.env import MergeEnv
+from marl_hss_sumo.marl.mappo import MAPPO, MAPPOConfig
+from marl_hss_sumo.marl.rollout import EnvSpec, NumpyActor
+from marl_hss_sumo.scenario import draw_spawns, load_scenario
+from marl_hss_sumo.sumo.locate import import_backend
+from marl_hss_sumo.sumo.simulation import Simulation, _routes_file
+
+QUANTITIES = ("lane position", "lateral lane position", "speed", "angle", "x", "y")
+FROM_SHAPES = ("angle", "x", "y")  # what SUMO computes from the (shifted) lane shapes, not its dynamics
+
+
+def copy_routes(scenario, k: int, folder: Path) -> Path:
+    """The env's own routes file (its vType and routes), with every route repeated for each copy ``c<i>_``."""
+    text = _routes_file(scenario).read_text()
+    vtype = re.search(r"<vType[^>]*/>", text)[0]
+    routes = re.findall(r'<route id="([^"]+)" edges="([^"]+)"/>', text)
+    copies = "".join(
+        f'<route id="c{i}_{rid}" edges="{" ".join(f"c{i}_{e}" for e in edges.split())}"/>'
+        for i in range(k)
+        for rid, edges in routes
+    )
+    path = folder / f"copies{k}.env.rou.xml"
+    path.write_text(f"<routes>{vtype}{copies}</routes>")
+    return path
+
+
+class Episode:
+    """One recorded episode replayed on copy ``copy`` from SUMO step ``start``: insertion as ``Simulation.reset``,
+    then the commands, one ``("step",)`` at a time."""
+
+    def __init__(
+        self, scenario, sim: Simulation, seed: int, log: list, copy: int, start: int, gap: float = 0.0
+    ):
+        self.spawns = [(f"cav_{j}", s) for j, s in enumerate(draw_spawns(scenario.traffic, seed))]
+        self.place, self.half, self.copy, self.start = sim._place, scenario.vehicle.length / 2, copy, start
+        self.ids = {name: f"c{copy}_{name}" for name, _ in self.spawns}
+        self.log, self.cursor, self.trace, self.gap = log, 0, [], gap
+
+    def insert(self, sumo) -> None:
+        for name, spawn in self.spawns:
+            route, lane, pos = self.place(spawn.on_ramp, spawn.x + self.half)
+            vid = self.ids[name]
+            sumo.vehicle.add(vid, f"c{self.copy}_{route}", typeID="cav", depart="now", departLane=str(lane),
+                             departPos=f"{pos:.6f}", departSpeed="0")  # fmt: skip
+            sumo.vehicle.setSpeedMode(vid, 0)
+            sumo.vehicle.setLaneChangeMode(vid, 0)
+            sumo.vehicle.setSpeed(vid, spawn.speed)
+
+    def inserted(self, sumo) -> None:
+        for name, spawn in self.spawns:
+            sumo.vehicle.setPreviousSpeed(self.ids[name], spawn.speed)
+
+    def commands_until_step(self, sumo) -> bool:
+        """Send the commands before the episode's next SUMO step; False once the log is done."""
+        while self.cursor < len(self.log):
+            entry = self.log[self.cursor]
+            self.cursor += 1
+            if entry[0] == "v":
+                for name, v in zip(entry[1], entry[2], strict=True):
+                    sumo.vehicle.setSpeed(self.ids[name], v)
+            elif entry[0] == "y":
+                sumo.vehicle.changeSublane(self.ids[entry[1]], entry[2])
+            elif entry[0] == "step":
+                return True
+        return False
+
+    def read(self, sumo) -> None:
+        row = []
+        present = set(sumo.vehicle.getIDList())
+        for name, _ in self.spawns:
+            vid = self.ids[name]
+            if vid not in present:
+                row.append([np.nan] * len(QUANTITIES))
+                continue
+            x, y = sumo.vehicle.getPosition(vid)
+            row.append([sumo.vehicle.getLanePosition(vid), sumo.vehicle.getLateralLanePosition(vid),
+                        sumo.vehicle.getSpeed(vid), sumo.vehicle.getAngle(vid), x, y + self.gap * self.copy])  # fmt: skip
+        self.trace.append(row)
+
+
+def replay(
+    scenario, sim: Simulation, k: int, episodes: list[Episode], folder: Path, gap: float = 0.0
+) -> None:
+    """All ``episodes`` in one simulation of a ``k``-copy network, each from its own start step."""
+    net, _ = build_copies(k, folder, gap)
+    sumo = import_backend("libsumo")
+    command = sim.command(seed=0)
+    command[command.index("-n") + 1], command[command.index("-r") + 1] = (
+        str(net),
+        str(copy_routes(scenario, k, folder)),
+    )
+    sumo.start(command)
+    try:
+        running, step = [], 0
+        pending = sorted(episodes, key=lambda e: e.start)
+        while pending or running:
+            starting = [e for e in pending if e.start == step]
+            for e in starting:
+                e.insert(sumo)
+                pending.remove(e)
+            running = [e for e in running if e.commands_until_step(sumo)]
+            sumo.simulationStep()
+            for e in starting:
+                e.inserted(sumo)
+            for e in running:
+                e.read(sumo)
+            running += starting
+            step += 1
+    finally:
+        sumo.close()
+
+
+def actor_rows_report(agents: int = 8, batches: tuple[int, ...] = (2, 4, 8, 16)) -> str:
+    """Whether the actor's log-probabilities of an episode's ``agents`` rows change when they are evaluated in one
+    batch with K - 1 other episodes' rows (random weights and inputs of the real sizes)."""
+    env_spec = EnvSpec.from_env(env := MergeEnv(load_scenario("moderate")))
+    env.close()
+    actor = NumpyActor(MAPPO(env_spec, MAPPOConfig(), seed=0).actor_params())
+    rng = np.random.default_rng(0)
+    rows = rng.standard_normal((agents * max(batches), env_spec.obs_dim)).astype(np.float32)
+    alone = np.concatenate([actor.log_probs(rows[i : i + agents]) for i in range(0, len(rows), agents)])
+    cells = []
+    for k in batches:
+        together = actor.log_probs(rows[: agents * k])
+        diff = float(np.abs(together - alone[: agents * k]).max())
+        cells.append(f"K = {k}: " + ("identical" if diff == 0 else f"max |Δ log p| {diff:.1e}"))
+    return f"actor log-probabilities of {agents} rows batched with K - 1 other episodes: " + "; ".join(cells)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--copies", type=int, default=4)
+    parser.add_argument(
+        "--seeds", type=int, nargs="+", default=None, help="one per copy (default 0..copies-1)"
+    )
+    parser.add_argument("--stagger", type=int, default=11, help="SUMO steps between the copies' starts")
+    parser.add_argument(
+        "--gap",
+        type=float,
+        default=0.0,
+        help=f"m between copies (default 0: on top of each other; {GAP_Y:g}: apart)",
+    )
+    args = parser.parse_args(argv)
+    seeds = args.seeds or list(range(args.copies))
+    if len(seeds) != args.copies:
+        raise SystemExit(f"--seeds: give one seed per copy ({args.copies}), not {len(seeds)}")
+    scenario = load_scenario("moderate")
+    commands = record_commands(scenario, seeds)
+    sim = Simulation(scenario)  # for its insertion geometry and SUMO command; never started
+    with tempfile.TemporaryDirectory() as folder:
+        references = []
+        for seed in seeds:
+            reference = Episode(scenario, sim, seed, commands[seed], copy=0, start=0)
+            replay(scenario, sim, 1, [reference], Path(folder))
+            references.append(reference)
+        shared = [
+            Episode(scenario, sim, seed, commands[seed], copy=i, start=args.stagger * i, gap=args.gap)
+            for i, seed in enumerate(seeds)
+        ]
+        replay(scenario, sim, args.copies, shared, Path(folder), args.gap)
+    print(
+        f"{args.copies} copies in one SUMO, starts {args.stagger} steps apart, against each seed alone on copy 0"
+    )
+    print("| copy | seed | cars | SUMO steps | " + " | ".join(QUANTITIES) + " |")
+    print("|---|---|---|---|" + "---|" * len(QUANTITIES))
+    identical = True
+    for i, (seed, ref, got) in enumerate(zip(seeds, references, shared, strict=True)):
+        a, b = np.asarray(ref.trace), np.asarray(got.trace)
+        if a.shape != b.shape:
+            raise SystemExit(f"copy {i}: {b.shape[0]} steps shared against {a.shape[0]} alone")
+        cells = []
+        for q in range(len(QUANTITIES)):
+            same = np.array_equal(a[..., q], b[..., q], equal_nan=True)
+            identical &= same or (args.gap != 0 and QUANTITIES[q] in FROM_SHAPES)
+            cells.append("identical" if same else f"max |Δ| {np.nanmax(np.abs(a[..., q] - b[..., q])):.2e}")
+        print(f"| {i} | {seed} | {a.shape[1]} | {a.shape[0]} | " + " | ".join(cells) + " |")
+    print(actor_rows_report())
+    if not identical:
+        raise SystemExit("the shared episodes differ from the lone ones")
+    print(f"{'every quantity' if args.gap == 0 else 'lane positions, lateral lane positions and speeds'}: "
+          "identical in every copy")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
