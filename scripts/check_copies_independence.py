@@ -2,9 +2,11 @@
 "several episodes in one SUMO": each episode's trajectory must not depend on K or on its neighbours.)
 
     python scripts/check_copies_independence.py [--copies 4] [--seeds 0 1 2 3] [--stagger 11] [--gap 0]
+                                                [--shield hss|none]
 
-Records the SUMO commands (setSpeed, changeSublane, steps) of one shielded episode per seed on the real env
-(``bench_env.record_commands``), then replays them open loop, so that only SUMO can make a difference:
+Records the SUMO commands (setSpeed, changeSublane, steps) of one random-policy episode per seed on the real env
+(shielded, or with ``--shield none`` unshielded, so that episodes end in SUMO's collisions), then replays them open
+loop, so that only SUMO can make a difference:
 
   reference  each seed alone, on copy 0 of a one-copy network (the road with prefixed ids)
   shared     all seeds at once in one simulation of a ``--copies`` network (``bench_copies.build_copies``: copy
@@ -32,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 from bench_copies import GAP_Y, build_copies
-from bench_env import record_commands
+from bench_env import _Recorder, run_env_episodes
 
 from marl_hss_sumo.env import MergeEnv
 from marl_hss_sumo.marl.mappo import MAPPO, MAPPOConfig
@@ -172,6 +174,7 @@ def main(argv: list[str] | None = None) -> None:
         "--seeds", type=int, nargs="+", default=None, help="one per copy (default 0..copies-1)"
     )
     parser.add_argument("--stagger", type=int, default=11, help="SUMO steps between the copies' starts")
+    parser.add_argument("--shield", choices=("hss", "none"), default="hss")
     parser.add_argument(
         "--gap",
         type=float,
@@ -183,7 +186,12 @@ def main(argv: list[str] | None = None) -> None:
     if len(seeds) != args.copies:
         raise SystemExit(f"--seeds: give one seed per copy ({args.copies}), not {len(seeds)}")
     scenario = load_scenario("moderate")
-    commands = record_commands(scenario, seeds)
+    env = MergeEnv(scenario, shield=args.shield)
+    _Recorder(env.sim)
+    commands: dict[int, list] = {}
+    run_env_episodes(env, seeds, record=commands)
+    env.close()
+    crashes = sum(("crash",) in log for log in commands.values())
     sim = Simulation(scenario)  # for its insertion geometry and SUMO command; never started
     with tempfile.TemporaryDirectory() as folder:
         references = []
@@ -196,9 +204,8 @@ def main(argv: list[str] | None = None) -> None:
             for i, seed in enumerate(seeds)
         ]
         replay(scenario, sim, args.copies, shared, Path(folder), args.gap)
-    print(
-        f"{args.copies} copies in one SUMO, starts {args.stagger} steps apart, against each seed alone on copy 0"
-    )
+    print(f"{args.copies} copies {args.gap:g} m apart in one SUMO, starts {args.stagger} steps apart, against each "
+          f"seed alone on copy 0; shield {args.shield}, {crashes} of {len(seeds)} episodes end in a crash")  # fmt: skip
     print("| copy | seed | cars | SUMO steps | " + " | ".join(QUANTITIES) + " |")
     print("|---|---|---|---|" + "---|" * len(QUANTITIES))
     identical = True
