@@ -1,9 +1,10 @@
 """What SUMO's step costs per episode when K copies of the on-ramp share one simulation (issue 12's "several
 episodes in one SUMO").
 
-    python scripts/bench_copies.py [--copies 1,4,8,16] [--cars 8] [--steps 300]
+    python scripts/bench_copies.py [--copies 1,4,8,16] [--cars 8] [--steps 300] [--gap 100]
 
-Builds K copies of networks/onramp.*.xml side by side (100 m apart, ids prefixed) with netconvert, puts ``--cars``
+Builds K copies of networks/onramp.*.xml side by side (``--gap`` m apart, default 100; 0 puts them on the same
+coordinates, each on edges and junctions of its own; ids prefixed) with netconvert, puts ``--cars``
 cars on each copy's main road at 25 m/s (speed mode 0, lane-change mode 0, as the env does), and times
 ``simulationStep`` with one ``setSpeed`` per car per step, and apart from it the env's four getters per car.
 Reported per copy-step (one episode's SUMO step), so K = 1 is today's cost and the others what sharing would cost.
@@ -74,9 +75,9 @@ def build_copies(k: int, folder: Path, gap: float = GAP_Y) -> tuple[Path, Path]:
     return net, rou
 
 
-def measure(k: int, cars: int, steps: int, folder: Path) -> tuple[float, float]:
+def measure(k: int, cars: int, steps: int, folder: Path, gap: float = GAP_Y) -> tuple[float, float]:
     """(µs of SUMO per copy-step, µs of the four getters per copy-step)."""
-    net, rou = build_copies(k, folder)
+    net, rou = build_copies(k, folder, gap)
     sumo = import_backend("libsumo")
     sumo.start(["sumo", "-n", str(net), "-r", str(rou), "--step-length", "0.067", "--lateral-resolution", "0.8",
                 "--collision.mingap-factor", "0", "--collision.action", "remove", "--no-step-log", "true",
@@ -119,12 +120,14 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--copies", default="1,4,8,16")
     parser.add_argument("--cars", type=int, default=8)
     parser.add_argument("--steps", type=int, default=300)
+    parser.add_argument("--gap", type=float, default=GAP_Y, help="m between copies (0: on top of each other)")
     args = parser.parse_args(argv)
     copies = [int(c) for c in args.copies.split(",")]
     with tempfile.TemporaryDirectory() as folder:
-        rows = [(k, *measure(k, args.cars, args.steps, Path(folder))) for k in copies]
+        rows = [(k, *measure(k, args.cars, args.steps, Path(folder), args.gap)) for k in copies]
     base = rows[0][1]
-    print(f"{args.cars} cars per copy, {args.steps} steps; µs per copy-step (one episode's SUMO step)")
+    print(f"{args.cars} cars per copy, copies {args.gap:g} m apart, {args.steps} steps; µs per copy-step (one "
+          "episode's SUMO step)")  # fmt: skip
     print("| copies | SUMO step + setSpeed [µs] | × K = 1 | four getters per car [µs] |")
     print("|---|---|---|---|")
     for k, stepping, reading in rows:

@@ -114,6 +114,7 @@ TINY = {  # every other script on a tiny input: (arguments, what its output must
         ["--processes", "2", "--threads", "1", "--updates", "1"],
         "1 distinct weight",
     ),
+    "bench_actor.py": (["--rows", "1", "8", "--repeats", "10"], "rows independent of the batch"),
     "check_copies_independence.py": (
         ["--copies", "2", "--stagger", "7"],
         "every quantity: identical in every copy",
