@@ -41,7 +41,7 @@ from marl_hss_sumo.marl.mappo import MAPPO, MAPPOConfig
 from marl_hss_sumo.marl.rollout import EnvSpec, NumpyActor
 from marl_hss_sumo.scenario import draw_spawns, load_scenario
 from marl_hss_sumo.sumo.locate import import_backend
-from marl_hss_sumo.sumo.simulation import Simulation, _routes_file
+from marl_hss_sumo.sumo.simulation import VTYPE_ID, Simulation, _routes_file
 
 QUANTITIES = ("lane position", "lateral lane position", "speed", "angle", "x", "y")
 FROM_SHAPES = ("angle", "x", "y")  # what SUMO computes from the (shifted) lane shapes, not its dynamics
@@ -78,7 +78,7 @@ class Episode:
         for name, spawn in self.spawns:
             route, lane, pos = self.place(spawn.on_ramp, spawn.x + self.half)
             vid = self.ids[name]
-            sumo.vehicle.add(vid, f"c{self.copy}_{route}", typeID="cav", depart="now", departLane=str(lane),
+            sumo.vehicle.add(vid, f"c{self.copy}_{route}", typeID=VTYPE_ID, depart="now", departLane=str(lane),
                              departPos=f"{pos:.6f}", departSpeed="0")  # fmt: skip
             sumo.vehicle.setSpeedMode(vid, 0)
             sumo.vehicle.setLaneChangeMode(vid, 0)
