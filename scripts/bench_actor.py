@@ -25,19 +25,25 @@ from marl_hss_sumo.marl.rollout import NumpyActor
 OBS_DIM, HIDDEN, ACTIONS = 30, (128, 128), 5  # the moderate scenario's observation, the default actor
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, fastmath=True)
 def _dense(x, w, b, relu):
-    """x @ w + b (w: [in, out]) row by row, each output's sum over the inputs in index order."""
-    out = np.empty((x.shape[0], w.shape[1]), np.float32)
+    """x @ w + b (w: [in, out]) row by row, each output's sum over the inputs in index order. ``fastmath`` lets
+    LLVM vectorise across the outputs and fuse multiply-adds; it cannot reorder a sum across rows, and every row
+    runs the same machine code, so a row's result never depends on the others."""
+    n_out = w.shape[1]
+    out = np.empty((x.shape[0], n_out), np.float32)
+    acc = np.empty(
+        n_out, np.float32
+    )  # one row's sums, apart from ``out``: no aliasing to stop the vectoriser
     for r in range(x.shape[0]):
-        out[r, :] = b
+        for j in range(n_out):
+            acc[j] = b[j]
         for k in range(w.shape[0]):
-            xk = x[r, k]
-            for j in range(w.shape[1]):
-                out[r, j] += xk * w[k, j]
-        if relu:
-            for j in range(w.shape[1]):
-                out[r, j] = max(out[r, j], np.float32(0.0))
+            xk, wk = x[r, k], w[k]
+            for j in range(n_out):
+                acc[j] += xk * wk[j]
+        for j in range(n_out):
+            out[r, j] = max(acc[j], np.float32(0.0)) if relu else acc[j]
     return out
 
 
