@@ -79,10 +79,10 @@ def best_time(call, repeats: int) -> float:
     return best
 
 
-def rows_independent(forward, actor: NumpyActor, obs: np.ndarray) -> bool:
-    """Is every row's output the same alone as in the batch?"""
+def batch_dependence(forward, actor: NumpyActor, obs: np.ndarray) -> float:
+    """The largest change of a row's output between the row alone and the row in the whole batch (0: none)."""
     alone = np.concatenate([forward(actor, obs[i : i + 1]) for i in range(len(obs))])
-    return bool(np.array_equal(alone, forward(actor, obs)))
+    return float(np.abs(alone - forward(actor, obs)).max())
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -118,9 +118,10 @@ def main(argv: list[str] | None = None) -> None:
             f"{best_time(lambda f=forward, x=obs[:n]: f(actor, x), args.repeats) * 1e6:.1f}"
             for n in args.rows
         ]
-        independent = rows_independent(forward, actor, obs)
+        change = batch_dependence(forward, actor, obs)
         outputs[name] = forward(actor, obs)
-        print(f"| {name} | " + " | ".join(cells) + f" | {'yes' if independent else 'no'} |")
+        independent = "yes" if change == 0 else f"no: a row changes by up to {change:.1e}"
+        print(f"| {name} | " + " | ".join(cells) + f" | {independent} |")
     a, b = outputs.values()
     print(f"largest difference between the two: {float(np.abs(a - b).max()):.1e} (log-probability)")
 

@@ -19,10 +19,7 @@ and compares every shared episode with its reference, bit for bit (else the larg
 position, lateral lane position and speed are SUMO's dynamics: they must be identical. The angle and the world
 position are computed from the lane shapes: a copy shifted sideways may differ there in the last bits (its
 shapes are other decimal numbers); with ``--gap 0`` they must be identical too. Exit status 1 otherwise.
-
-Then the other half of a batched env, the policy: does the rollout's actor (``NumpyActor``, numpy's float32
-matmul) give a row the same logits in a batch of K × 8 rows as in the batch of its own episode? Reported, not
-asserted (it does not today: BLAS picks its kernel by the batch size).
+The other half of a batched env, the policy's forward over several episodes' rows, is ``scripts/bench_actor.py``.
 """
 
 from __future__ import annotations
@@ -37,8 +34,6 @@ from bench_copies import GAP_Y, build_copies
 from bench_env import _Recorder, run_env_episodes
 
 from marl_hss_sumo.env import MergeEnv
-from marl_hss_sumo.marl.mappo import MAPPO, MAPPOConfig
-from marl_hss_sumo.marl.rollout import EnvSpec, NumpyActor
 from marl_hss_sumo.scenario import draw_spawns, load_scenario
 from marl_hss_sumo.sumo.locate import import_backend
 from marl_hss_sumo.sumo.simulation import VTYPE_ID, Simulation, _routes_file
@@ -148,23 +143,6 @@ def replay(
         sumo.close()
 
 
-def actor_rows_report(agents: int = 8, batches: tuple[int, ...] = (2, 4, 8, 16)) -> str:
-    """Whether the actor's log-probabilities of an episode's ``agents`` rows change when they are evaluated in one
-    batch with K - 1 other episodes' rows (random weights and inputs of the real sizes)."""
-    env_spec = EnvSpec.from_env(env := MergeEnv(load_scenario("moderate")))
-    env.close()
-    actor = NumpyActor(MAPPO(env_spec, MAPPOConfig(), seed=0).actor_params())
-    rng = np.random.default_rng(0)
-    rows = rng.standard_normal((agents * max(batches), env_spec.obs_dim)).astype(np.float32)
-    alone = np.concatenate([actor.log_probs(rows[i : i + agents]) for i in range(0, len(rows), agents)])
-    cells = []
-    for k in batches:
-        together = actor.log_probs(rows[: agents * k])
-        diff = float(np.abs(together - alone[: agents * k]).max())
-        cells.append(f"K = {k}: " + ("identical" if diff == 0 else f"max |Δ log p| {diff:.1e}"))
-    return f"actor log-probabilities of {agents} rows batched with K - 1 other episodes: " + "; ".join(cells)
-
-
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -219,7 +197,6 @@ def main(argv: list[str] | None = None) -> None:
             identical &= same or (args.gap != 0 and QUANTITIES[q] in FROM_SHAPES)
             cells.append("identical" if same else f"max |Δ| {np.nanmax(np.abs(a[..., q] - b[..., q])):.2e}")
         print(f"| {i} | {seed} | {a.shape[1]} | {a.shape[0]} | " + " | ".join(cells) + " |")
-    print(actor_rows_report())
     if not identical:
         raise SystemExit("the shared episodes differ from the lone ones")
     print(f"{'every quantity' if args.gap == 0 else 'lane positions, lateral lane positions and speeds'}: "
