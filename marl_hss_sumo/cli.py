@@ -437,7 +437,7 @@ def _env_factory(scenario_dict: dict, shield: str):
 
     from marl_hss_sumo.env.merge_env import env_from_config
 
-    return functools.partial(env_from_config, scenario_dict, shield)
+    return functools.partial(env_from_config, scenario_dict, shield)  # takes copies= (the workers pass it)
 
 
 def _short(err: Exception) -> str:
@@ -448,6 +448,25 @@ def _short(err: Exception) -> str:
 
 
 _SLUG = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")  # a run directory's name: one folder, never a path
+
+
+MAX_AUTO_COPIES = 16  # the most episodes a worker plays side by side unless told (docs/results.md, issue 12)
+
+
+def _copies(requested: int | None, episodes: int, workers: int) -> int:
+    """Episodes each worker plays side by side in one SUMO: by default as many as a batch of ``episodes`` gives
+    each of the ``workers``, at most MAX_AUTO_COPIES; like the worker count it changes nothing but the wall time."""
+    return requested if requested is not None else min(MAX_AUTO_COPIES, -(-episodes // workers))
+
+
+CopiesOpt = Annotated[
+    int | None,
+    typer.Option(
+        min=1,
+        help="Episodes each worker plays side by side in one SUMO, on copies of the road (default: a batch's "
+        f"share of each worker, at most {MAX_AUTO_COPIES}). Changes nothing but the wall time.",
+    ),
+]
 
 
 def _workers(requested: int | None) -> int:
@@ -484,6 +503,7 @@ def train(
     workers: Annotated[
         int | None, typer.Option(min=1, help="Rollout worker processes, one SUMO each (default: CPU cores).")
     ] = None,
+    copies: CopiesOpt = None,
     out: Annotated[Path, typer.Option(help="Folder in which the run directory is created.")] = Path("runs"),
     name: Annotated[
         str | None, typer.Option(help="Run directory name (default: scenario-shield-seed-time).")
@@ -530,10 +550,13 @@ def train(
             total = episodes or int(tr.read_run_config(resume)["train"]["episodes"])
             bar, update = _progress_printer(total)
             with bar:
+                n_workers = _workers(workers)
+                per_update = int(tr.read_run_config(resume)["train"]["episodes_per_update"])
                 result = tr.resume(
                     resume,
                     factory,
-                    workers=_workers(workers),
+                    workers=n_workers,
+                    copies=_copies(copies, per_update, n_workers),
                     episodes=episodes,
                     manifest_extra=_sumo_extra(),
                     progress=update,
@@ -552,9 +575,13 @@ def train(
             schedule = _schedule(flags, settings.train)
             run_name = name or f"{config.name}-{shield}-seed{schedule.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
             run_dir = out / run_name
+            n_workers = _workers(workers)
+            if copies is None and schedule.copies != 1:  # --set train.copies=K
+                copies = schedule.copies
             tcfg = tr.TrainConfig(
-                **{**asdict(schedule), "workers": _workers(workers), "run_dir": str(run_dir)}
-            )
+                **{**asdict(schedule), "workers": n_workers, "run_dir": str(run_dir),
+                   "copies": _copies(copies, schedule.episodes_per_update, n_workers)}
+            )  # fmt: skip
             run_config = {
                 "scenario": config.to_dict(), "shield": shield, "overrides": list(overrides or []),
                 "command": sys.argv,
@@ -686,6 +713,7 @@ def evaluate(
     video: Annotated[int, typer.Option(min=0, help="Record the first K episodes as videos.")] = 0,
     video_format: VideoFormatOpt = "gif",
     workers: Annotated[int | None, typer.Option(min=1, help="Worker processes (default: CPU cores).")] = None,
+    copies: CopiesOpt = None,
     stochastic: Annotated[bool, typer.Option(help="Sample actions instead of the greedy policy.")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as one JSON object.")] = False,
     overrides: Annotated[
@@ -727,10 +755,12 @@ def evaluate(
             chosen["video_file"] = str(out_dir / "video" / f"episode-{i}.{video_format}")
         return chosen or None
 
+    n_workers = _workers(workers)
     try:
         frame, summary = tr.evaluate_checkpoint(
             path, _env_factory(env_scenario, cfg["shield"]), tr.heldout_seeds(episodes),
-            _workers(workers), deterministic=False if stochastic else None, options=options, run_config=cfg,
+            n_workers, copies=_copies(copies, episodes, n_workers), deterministic=False if stochastic else None,
+            options=options, run_config=cfg,
         )  # fmt: skip
     except (SumoError, ValueError, WorkerError) as err:
         raise fail(_short(err)) from None

@@ -1,6 +1,6 @@
 """The floor under the 20,000-episode schedule on this machine: what SUMO alone and the MAPPO updates alone cost.
 
-    python scripts/bench_floor.py [--episodes 6] [--rounds 3] [--cores 2] [--learner 2x5 ...]
+    python scripts/bench_floor.py [--episodes 10] [--rounds 3] [--cores 2] [--learner 2x5 ...] [--copies 10 ...]
 
 In one process, alternating over ``--rounds`` (the machine's speed drifts; the best round of each is reported):
 
@@ -8,7 +8,9 @@ In one process, alternating over ``--rounds`` (the machine's speed drifts; the b
               µs per SUMO step; and the same with ``simulation.lateral_resolution`` = the lane width (one sublane
               per lane), which leaves every trajectory as it is (``scripts/trajectory_digest.py --set``)
   env         ``MergeEnv`` with the shield, the same episodes with random actions (bench_env's (c))
-  rollout     ``run_episode`` with the untrained actor: env + policy + trajectory, what a worker does
+  rollout     ``run_episode`` with the untrained actor: env + policy + trajectory, what a worker does one episode
+              at a time; and with each ``--copies`` K, ``run_batch`` playing K of the episodes side by side in one
+              SUMO (what a worker does with ``train --copies K``)
   update      one MAPPO update on a batch of 20 of those episodes (``episodes_per_update``), with the trainer's
               2 torch threads, and with 1 (do the 2 threads use both cores?); and with each ``--learner``
               EPOCHSxMINIBATCHES (a cheaper PPO update: ``--set mappo.epochs=E --set mappo.minibatches=M``)
@@ -30,7 +32,7 @@ from bench_env import record_commands, run_bare, run_env_episodes
 
 from marl_hss_sumo.env import MergeEnv
 from marl_hss_sumo.marl.mappo import MAPPO, MAPPOConfig
-from marl_hss_sumo.marl.rollout import EnvSpec, NumpyActor, run_episode
+from marl_hss_sumo.marl.rollout import EnvSpec, NumpyActor, run_batch, run_episode
 from marl_hss_sumo.marl.trainer import TrainConfig
 from marl_hss_sumo.scenario import load_scenario
 
@@ -41,21 +43,27 @@ STEPS_PER_EPISODE = 300  # 100 policy steps × 3 SUMO steps
 LANE_WIDTH_RESOLUTION = "simulation.lateral_resolution=3.2"  # one sublane per lane
 
 
-def rollout_cost(seeds: list[int]) -> tuple[float, int, list, EnvSpec]:
-    """Seconds and SUMO steps of ``run_episode`` over ``seeds``, and their trajectories (a batch for the update)
-    with the env's spec."""
-    env = MergeEnv(load_scenario("moderate"), shield="hss")
+def rollout_cost(seeds: list[int], copies: int = 1) -> tuple[float, int, list, EnvSpec]:
+    """Seconds and SUMO steps of ``run_episode`` over ``seeds`` (``copies`` > 1: ``run_batch``, ``copies`` at a
+    time), and their trajectories (a batch for the update) with the env's spec."""
+    env = MergeEnv(load_scenario("moderate"), shield="hss", copies=copies)
     spec = EnvSpec.from_env(env)
     policy = NumpyActor(MAPPO(spec, MAPPOConfig(), seed=0).actor_params())
     run_episode(env, policy, seeds[0], spec=spec)  # warm-up
-    start, trajectories, steps = time.perf_counter(), [], 0
-    for k, seed in enumerate(seeds):
-        traj, metrics = run_episode(env, policy, seed, episode_rng_seed=(0, 0, k), spec=spec)
-        trajectories.append(traj)
-        steps += int(metrics["length"]) * env.scenario.simulation.policy_period
+    if copies > 1:
+        run_batch(env, policy, seeds[:copies], spec=spec)
+    start, results = time.perf_counter(), []
+    for first in range(0, len(seeds), copies):
+        part = seeds[first : first + copies]
+        rng_seeds = [(0, 0, first + k) for k in range(len(part))]
+        if copies == 1:
+            results.append(run_episode(env, policy, part[0], episode_rng_seed=rng_seeds[0], spec=spec))
+        else:
+            results += run_batch(env, policy, part, episode_rng_seeds=rng_seeds, spec=spec)
     seconds = time.perf_counter() - start
+    steps = sum(int(m["length"]) for _, m in results) * env.scenario.simulation.policy_period
     env.close()
-    return seconds, steps, trajectories, spec
+    return seconds, steps, [t for t, _ in results], spec
 
 
 def update_cost(
@@ -76,12 +84,16 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--episodes", type=int, default=6, help="episodes per measurement of the step costs")
+    parser.add_argument("--episodes", type=int, default=10, help="episodes per measurement of the step costs")
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--cores", type=int, default=2)
     parser.add_argument(
         "--learner", nargs="*", default=["2x5"], metavar="ExM",
         help="cheaper updates to price: epochs x minibatches (default 2x5; none: --learner)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--copies", nargs="*", type=int, default=[10], metavar="K",
+        help="episodes side by side to price the rollout at (default 10; none: --copies)",
     )  # fmt: skip
     args = parser.parse_args(argv)
     learners = [parse_learner(text) for text in args.learner]
@@ -90,7 +102,8 @@ def main(argv: list[str] | None = None) -> None:
     commands = record_commands(scenario, seeds)
     batch_seeds = list(range(1000, 1000 + TRAIN.episodes_per_update))
     coarse = load_scenario("moderate", [LANE_WIDTH_RESOLUTION])
-    best = dict.fromkeys(("bare", "bare_coarse", "env", "rollout"), float("inf"))
+    batched = [f"rollout_x{k}" for k in args.copies]
+    best = dict.fromkeys(("bare", "bare_coarse", "env", "rollout", *batched), float("inf"))
     for _ in range(args.rounds):
         bare = run_bare(scenario, seeds, commands)
         best["bare"] = min(best["bare"], bare["step_s"] / bare["sim_steps"])
@@ -102,6 +115,9 @@ def main(argv: list[str] | None = None) -> None:
         best["env"] = min(best["env"], shielded["step_s"] / shielded["sim_steps"])
         seconds, steps, _, _ = rollout_cost(seeds)
         best["rollout"] = min(best["rollout"], seconds / steps)
+        for k, key in zip(args.copies, batched, strict=True):
+            seconds, steps, _, _ = rollout_cost(seeds, k)
+            best[key] = min(best[key], seconds / steps)
     _, _, batch, spec = rollout_cost(batch_seeds)
     update = {threads: update_cost(spec, batch, threads) for threads in (TRAIN.torch_threads, 1)}
     cheaper = [
@@ -114,7 +130,8 @@ def main(argv: list[str] | None = None) -> None:
     print(f"moderate, drawn CAV counts, best of {args.rounds} rounds of {args.episodes} episodes\n")
     print("| part | cost | × bare SUMO |\n|---|---|---|")
     rows = (("bare", "bare SUMO"), ("bare_coarse", f"bare SUMO, {LANE_WIDTH_RESOLUTION}"),
-            ("env", "env with the shield"), ("rollout", "rollout (env + policy + trajectory)"))  # fmt: skip
+            ("env", "env with the shield"), ("rollout", "rollout (env + policy + trajectory)"),
+            *((key, f"rollout, {k} episodes side by side") for k, key in zip(args.copies, batched, strict=True)))  # fmt: skip
     for key, label in rows:
         print(f"| {label} | {us[key]:.1f} µs per SUMO step | {us[key] / us['bare']:.2f} |")
     print(f"| update, {TRAIN.torch_threads} threads | {update[TRAIN.torch_threads] * 1e3:.0f} ms per batch of "
@@ -140,6 +157,11 @@ def main(argv: list[str] | None = None) -> None:
     )
     print(f"  at this code's costs      {rollout_s + updates_s:7.0f} s  (rollouts {rollout_s:.0f} s + updates; no "
           "process start-up, logging or waiting)")  # fmt: skip
+    for k, key in zip(args.copies, batched, strict=True):
+        side_s = sumo_steps * best[key] / args.cores
+        print(
+            f"  with {k} side by side      {side_s + updates_s:7.0f} s  (rollouts {side_s:.0f} s + updates)"
+        )
     for learner, seconds in cheaper:
         floor = sumo_s + UPDATES * seconds
         print(f"  floor with {learner_label(learner)}: {floor:.0f} s ({floor / 300:.2f}× the target); at this "

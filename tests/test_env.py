@@ -281,7 +281,7 @@ def test_after_an_abort_the_car_may_ask_again_at_once_and_the_rule_decides(make)
             aborts.append(k)
         if len(aborts) == 1 and k == aborts[0]:  # returning; a re-request keeps both lanes in its occupancy
             assert env.merge_possible("cav_0")  # it may ask while still returning
-            env._apply_actions(["cav_0"], {"cav_0": LANE_LEFT})
+            env._apply_actions(np.array([env._slot["cav_0"]]), np.array([LANE_LEFT]))
             change = env._lane_changes[0]
             assert {change["origin"], change["goal"]} == {-6.0, -2.0} and change["target"] == -2.0
             topo = np.empty(2, kernels.TOPOLOGY)

@@ -104,7 +104,7 @@ TINY = {  # every other script on a tiny input: (arguments, what its output must
         ],
         "memory (1 workers",
     ),
-    "bench_floor.py": (["--episodes", "1", "--rounds", "1"], "floor (SUMO + updates)"),
+    "bench_floor.py": (["--episodes", "2", "--rounds", "1", "--copies", "2"], "with 2 side by side"),
     "bench_main_command.py": (["--", "--episodes", "4", "--workers", "1"], "memory (command + workers)"),
     "trajectory_digest.py": (
         ["--episodes", "1", "--set", "simulation.lateral_resolution=3.2"],

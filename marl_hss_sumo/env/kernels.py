@@ -5,6 +5,11 @@ State lives in numpy record arrays with named fields, one entry per agent *slot*
 targets, regional neighbours), :data:`LANE_CHANGE` (the lane-change state machine) and :data:`COUNTS` (one
 policy step's counters). Kernels take the slots ``idx`` of the cars in a SUMO snapshot's order.
 
+Several episodes run side by side as *groups* (one per copy of the road in one SUMO): the cars of group g are
+``idx[starts[g]:starts[g + 1]]``, and every kernel that looks from one car to another has a ``*_groups`` form
+that runs it on each group's slice alone, so a car never sees another episode and an episode's numbers do not
+depend on its neighbours.
+
 Lanes are found from lateral positions, not from SUMO's lane ids, because SUMO's neighbour queries do not look
 from the ramp onto the main road (docs/architecture.md §4) and a car in the middle of a lane change is in two
 lanes at once. A car *occupies* the lateral band its body covers, plus both lanes while it moves between them;
@@ -275,6 +280,26 @@ def substep(road, shield, shielded, cars, lane_changes, counts, idx, columns, la
     return decide(cars, lane_changes, counts, idx, result)
 
 
+@jit
+def substep_groups(
+    road, shield, shielded, cars, lane_changes, counts, idx, starts, columns, lane, length, cos_heading
+):
+    """:func:`substep` of each group (the cars ``idx[starts[g]:starts[g + 1]]``) in one compiled call. Returns
+    :func:`decide`'s commands for all cars, in ``idx`` order, and the number of sideways commands."""
+    n = idx.shape[0]
+    v_cmd, lateral, commands = np.empty(n), np.empty(n), 0
+    for g in range(starts.shape[0] - 1):
+        a, b = starts[g], starts[g + 1]
+        if a < b:
+            v, lat, c = substep(
+                road, shield, shielded, cars, lane_changes, counts, idx[a:b], columns[:, a:b], lane[a:b],
+                length[a:b], cos_heading[a:b],
+            )  # fmt: skip
+            v_cmd[a:b], lateral[a:b] = v, lat
+            commands += c
+    return v_cmd, lateral, commands
+
+
 COUNT_ROWS = COUNTS.names  # count_rows' rows (tests/test_topology.py checks every field lands in its row)
 
 
@@ -315,6 +340,25 @@ def regional_neighbours(road, cars, lane_changes, idx):
         car.follower = idx[follower] if follower >= 0 else NONE
         car.ahead = idx[ahead] if ahead >= 0 else NONE
         car.behind = idx[behind] if behind >= 0 else NONE
+
+
+@jit
+def regional_neighbours_groups(road, cars, lane_changes, idx, starts):
+    """:func:`regional_neighbours` of each group's cars ``idx[starts[g]:starts[g + 1]]``."""
+    for g in range(starts.shape[0] - 1):
+        if starts[g] < starts[g + 1]:
+            regional_neighbours(road, cars, lane_changes, idx[starts[g] : starts[g + 1]])
+
+
+@jit
+def observations_groups(kin, x, y, k, reach, starts):
+    """:func:`observations` of each group's rows ``starts[g]:starts[g + 1]`` of the arrays, stacked."""
+    obs = np.zeros((kin.shape[0], (k + 1) * (kin.shape[1] + 1)), np.float32)
+    for g in range(starts.shape[0] - 1):
+        a, b = starts[g], starts[g + 1]
+        if a < b:
+            obs[a:b] = observations(kin[a:b], x[a:b], y[a:b], k, reach)
+    return obs
 
 
 @jit

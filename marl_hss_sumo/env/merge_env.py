@@ -8,6 +8,12 @@ One ``step()`` is one policy step (``policy_period`` SUMO steps), in named stage
 With ``shield="hss"`` the Hybrid Safety Shield certifies the motion layer's commands; with ``shield="none"``
 (the unsafe-MARL baseline) they go to SUMO unfiltered. The physics is :mod:`marl_hss_sumo.env.kernels`, the
 shield :func:`marl_hss_sumo.shield.barriers.certify_rows`: each written once.
+
+``copies=K`` runs up to K episodes side by side in one SUMO (K copies of the road, one group of agent slots each),
+stepped together by :meth:`MergeEnv.reset_batch` and :meth:`MergeEnv.step_batch`: the same stages, each over the
+cars of all the groups in one call, and every kernel that relates two cars confined to one group. An episode's
+numbers do not depend on K or on the episodes beside it (tests/test_batch.py). The PettingZoo API plays one
+episode: a batch of one.
 """
 
 from __future__ import annotations
@@ -16,6 +22,8 @@ import functools
 import math
 import warnings
 from collections import Counter
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, get_args
 
@@ -27,7 +35,7 @@ from marl_hss_sumo.env import kernels
 from marl_hss_sumo.env import observation as obs_mod
 from marl_hss_sumo.env.kernels import CAR, COUNTS, LANE_CHANGE, NONE, REWARD, ROAD
 from marl_hss_sumo.jit import record
-from marl_hss_sumo.scenario import RewardConfig, Scenario, ShieldMode, draw_spawns, load_scenario
+from marl_hss_sumo.scenario import RewardConfig, Scenario, ShieldMode, Spawn, draw_spawns, load_scenario
 from marl_hss_sumo.shield.barriers import RESULT, certify_rows
 from marl_hss_sumo.shield.barriers import constants as shield_constants
 from marl_hss_sumo.shield.shield import HybridSafetyShield
@@ -40,11 +48,46 @@ TERMS = ("collision", "high_speed", "headway", "merging_lane")  # the reward's t
 LANE_CHANGE_DONE = 0.05  # [m] within this of the target lane centre a lane change is complete
 MIN_SPEED_FOR_HEADWAY = 0.1  # [m/s] time headway = gap / max(v, this)
 MIN_GAP_FOR_LOG = 0.1  # [m] the headway log is undefined at contact; clamp so the cost stays finite
+NO_ACTION = -1  # step_batch: an agent that does not act (absent, or keeping its targets)
+
+
+@dataclass
+class _Episode:
+    """One group's episode so far: its agents and its totals."""
+
+    no_counts: np.ndarray
+    agents: list[str] = field(default_factory=list)
+    crash_counter: Counter[str] = field(default_factory=Counter)
+    totals: dict[str, int] = field(default_factory=lambda: dict.fromkeys(COUNTS.names[:-1], 0))
+    policy_steps: int = 0
+    vehicle_steps: int = 0
+    solver_fallbacks: int = 0
+    n_cars: int = 0  # the most cars alive at once: cars only leave during an episode
+    speed_sum: float = 0.0
+    min_th: float = math.inf
+    # (counts, crashed) of the last step, for the views
+    last_step: tuple[np.ndarray, list[str]] = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.last_step = (self.no_counts, [])
+
+
+@dataclass(frozen=True)
+class BatchStep:
+    """:meth:`MergeEnv.step_batch`'s result, (episodes, pool) arrays indexed like ``possible_agents``; rows of
+    agents that did not act are zero (``acted`` False)."""
+
+    observations: np.ndarray  # float32 (B, pool, obs_dim)
+    rewards: np.ndarray  # the regional rewards (B, pool)
+    acted: np.ndarray  # bool (B, pool): the agents of the step
+    terminated: np.ndarray  # bool (B, pool)
+    truncated: np.ndarray  # bool (B, pool)
 
 
 class MergeEnv(ParallelEnv):
     """MARL-HSS at the 1420 m on-ramp. ``possible_agents`` is a fixed pool as large as the scenario's largest
-    CAV count; each episode's CAVs are its first ``agents``. Crashed or departed agents are removed for good."""
+    CAV count; each episode's CAVs are its first ``agents``. Crashed or departed agents are removed for good.
+    ``copies``: the episodes :meth:`reset_batch` may run side by side (module docstring)."""
 
     metadata = {
         "name": "marl_hss_sumo_merge_v0",
@@ -62,6 +105,7 @@ class MergeEnv(ParallelEnv):
         gui: bool = False,
         render_mode: str | None = None,
         follow: str | None = None,
+        copies: int = 1,
     ) -> None:
         """``render_mode``: ``"human"``, live sumo-gui playing at real time, following the CAV ``follow`` (default:
         the first) with the cars coloured by their state (:data:`~marl_hss_sumo.render.STATE_COLOURS`);
@@ -73,11 +117,22 @@ class MergeEnv(ParallelEnv):
             )
         if shield not in get_args(ShieldMode):
             raise ValueError(f"shield must be one of {', '.join(get_args(ShieldMode))}, got {shield!r}")
+        if not isinstance(copies, int) or copies < 1:
+            raise ValueError(f"copies must be an integer >= 1, got {copies!r}")
+        if copies > 1 and (gui or render_mode is not None):
+            raise ValueError("a view shows one episode: use copies=1 with gui or render_mode")
         self.scenario = cfg = load_scenario(scenario) if isinstance(scenario, str) else scenario
         self.shield_mode = shield
+        self.copies = copies
         self.possible_agents = [f"cav_{i}" for i in range(cfg.traffic.max_cavs)]
-        self.agents: list[str] = []
-        self._slot = {name: i for i, name in enumerate(self.possible_agents)}
+        self._pool = pool = len(self.possible_agents)
+        # group g's agents: the pool's names, with "@g" beyond the first group (SUMO needs one id per car)
+        self._group_names = [
+            [a if g == 0 else f"{a}@{g}" for a in self.possible_agents] for g in range(copies)
+        ]
+        self._slot = {
+            name: g * pool + i for g, names in enumerate(self._group_names) for i, name in enumerate(names)
+        }
         self._obs_space = obs_mod.observation_space(cfg.observation)
         self._act_space = spaces.Discrete(len(ACTION_NAMES))
         self.state_space = obs_mod.state_space(cfg.observation, len(self.possible_agents))
@@ -88,7 +143,7 @@ class MergeEnv(ParallelEnv):
             render_mode == "human"
         )  # sumo-gui that runs at once (render() paces it) and closes with the env
         live_args = ["--start", "--quit-on-end"] if live else []
-        self.sim = Simulation(cfg, backend=backend, gui=gui or live, extra_args=live_args)
+        self.sim = Simulation(cfg, backend=backend, gui=gui or live, extra_args=live_args, copies=copies)
         self.metadata = {
             **self.metadata,
             "render_fps": 1.0 / (cfg.step_length * cfg.simulation.policy_period),
@@ -97,7 +152,12 @@ class MergeEnv(ParallelEnv):
         self._target_speeds = np.asarray(cfg.motion.target_speeds, dtype=float)
         self._seed_rng = np.random.default_rng(seed)
         self._reward = reward_constants(cfg.reward)
-        self._idx_cache: tuple[list[str], np.ndarray] = ([], np.zeros(0, dtype=np.int64))
+        self._idx_cache: tuple[list[str], np.ndarray, np.ndarray] = (
+            [],
+            np.zeros(0, np.int64),
+            np.zeros(1, np.int64),
+        )
+        self._batch = 1  # episodes of the batch being played
         self._allocate()
 
     # -- PettingZoo API --------------------------------------------------------------------------------------
@@ -108,6 +168,15 @@ class MergeEnv(ParallelEnv):
     @functools.cache  # noqa: B019
     def action_space(self, agent: str) -> spaces.Discrete:
         return self._act_space
+
+    @property
+    def agents(self) -> list[str]:
+        """The agents of the episode being played (the PettingZoo API's one episode: the batch's first)."""
+        return self._episodes[0].agents
+
+    @agents.setter
+    def agents(self, value: list[str]) -> None:
+        self._episodes[0].agents = list(value)
 
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None):
         """``options``: ``spawns`` (a list of :class:`~marl_hss_sumo.scenario.Spawn`, instead of drawing them),
@@ -121,33 +190,8 @@ class MergeEnv(ParallelEnv):
             warnings.warn(f"reset: ignoring unknown option(s) {', '.join(sorted(unknown))}", stacklevel=2)
         if seed is None:
             seed = int(self._seed_rng.integers(0, 2**31 - 1))
-        if self._viewer is not None:
-            self._viewer.finish_recording()  # an episode cut short still leaves its files
-        self._allocate()
-        spawns = options.get("spawns") or draw_spawns(self.scenario.traffic, seed)
-        if len(spawns) > len(self.possible_agents):
-            raise ValueError(
-                f"{len(spawns)} spawns but the scenario allows at most {len(self.possible_agents)} CAVs"
-            )
-        self.agents = self.possible_agents[: len(spawns)]
         fcd = options.get("fcd_file")
-        snap = self.sim.reset(list(zip(self.agents, spawns, strict=True)), seed, Path(fcd) if fcd else None)
-        self.dt = dt = self.sim.dt
-        self._shield_constants = shield_constants(
-            self.scenario.shield, dt
-        )  # unshielded too: the kernel's argument
-        self.road_constants = road_constants(self.scenario, dt)
-        motion = self.scenario.motion
-        slots = np.arange(len(spawns))
-        cars = self._cars
-        cars["alive"][slots] = True
-        cars["from_ramp"][slots] = [s.on_ramp for s in spawns]
-        cars["target_speed"][slots] = self._target_speeds[motion.initial_target_speed_index]
-        kernels.remember(
-            self.road_constants, cars, self._lane_changes, slots, snap.columns, snap.lane, snap.length
-        )
-        self._n_cars = len(spawns)  # the most cars alive at once: cars only leave during an episode
-        observations = self._observe(slots)
+        _, observations = self._reset_groups([seed], [options.get("spawns")], Path(fcd) if fcd else None)
         if options.get("video_file") or options.get("telemetry_file"):
             self._view().start_recording(options.get("video_file"), options.get("telemetry_file"))
         self._after_view_step()
@@ -155,40 +199,88 @@ class MergeEnv(ParallelEnv):
 
     def step(self, actions: dict[str, int]):
         acting = list(self.agents)
+        chosen = np.full(len(acting), NO_ACTION, np.int64)
+        for i, agent in enumerate(acting):
+            if agent in actions:
+                action = int(actions[agent])
+                if not 0 <= action < len(ACTION_NAMES):
+                    raise ValueError(
+                        f"action {actions[agent]!r} of {agent} is not in Discrete(5) ({ACTION_NAMES})"
+                    )
+                chosen[i] = action
         slots = np.array([self._slot[a] for a in acting], dtype=np.int64)
-        self._apply_actions(acting, actions)
-        counts = self._no_counts.copy()
-        self._kinematics_cache = None  # the cars move
-        crashed, left = self._simulate(counts)
-        self._policy_steps += 1
-        self._after_step(crashed)
-        if crashed or left:
-            self._cars["alive"][[self._slot[n] for n in crashed + left]] = False
-        observations = self._observe(slots)
-        crashed_mask = (
-            np.array([a in crashed for a in acting], dtype=bool) if crashed else np.zeros(len(acting), bool)
+        observations, terms, local, regional, terminated, truncated, rows, crashed = self._step_groups(
+            slots, chosen
         )
-        terms, local, regional = self._rewards(slots, crashed_mask)
-        terminations, truncations = self._done(acting, crashed, left)
-        rows = kernels.count_rows(counts, slots)
         infos = self._infos(acting, slots, rows, crashed, terms, local)
-        self._accumulate(slots, rows)
-        self._last_step = (counts, crashed)
-        self.agents = [a for a in acting if not (terminations[a] or truncations[a])]
         self._after_view_step()
         obs = {agent: observations[i] for i, agent in enumerate(acting)}
         rewards = dict(zip(acting, regional.tolist(), strict=True))
+        terminations = dict(zip(acting, terminated.tolist(), strict=True))
+        truncations = dict(zip(acting, truncated.tolist(), strict=True))
         return obs, rewards, terminations, truncations, infos
+
+    def reset_batch(self, seeds: Sequence[int]) -> np.ndarray:
+        """Start ``len(seeds)`` (at most ``copies``) episodes side by side, episode b as ``reset(seed=seeds[b])``
+        would. Returns their observations, float32 (B, pool, obs_dim), zero rows for agents not in an episode."""
+        if not 1 <= len(seeds) <= self.copies:
+            raise ValueError(f"reset_batch: 1 to {self.copies} seeds (the env's copies), got {len(seeds)}")
+        slots, observations = self._reset_groups([int(s) for s in seeds], [None] * len(seeds))
+        return self._per_agent(slots, observations)
+
+    def step_batch(self, actions: np.ndarray) -> BatchStep:
+        """One policy step of every episode of the batch: ``actions`` (B, pool) ints, read for the agents still
+        in their episodes (:meth:`acting`); ``NO_ACTION`` keeps an agent's targets. An episode that is over
+        stays over (no agents) until the next :meth:`reset_batch`."""
+        actions = np.asarray(actions)
+        if actions.shape != (self._batch, self._pool) or not np.issubdtype(actions.dtype, np.integer):
+            raise ValueError(f"step_batch: actions must be integers of shape {(self._batch, self._pool)}, "
+                             f"got {actions.dtype} {actions.shape}")  # fmt: skip
+        acting = self.acting()
+        slots = np.flatnonzero(acting.reshape(-1))
+        chosen = actions.reshape(-1)[slots].astype(np.int64)
+        bad = (chosen < NO_ACTION) | (chosen >= len(ACTION_NAMES))
+        if bad.any():
+            slot = int(slots[np.argmax(bad)])
+            raise ValueError(
+                f"step_batch: action {int(chosen[np.argmax(bad)])} of {self.possible_agents[slot % self._pool]} "
+                f"in episode {slot // self._pool} is not in Discrete(5) ({ACTION_NAMES}) or NO_ACTION"
+            )
+        observations, _, _, regional, terminated, truncated, _, _ = self._step_groups(slots, chosen)
+        return BatchStep(
+            self._per_agent(slots, observations), self._per_agent(slots, regional), acting,
+            self._per_agent(slots, terminated), self._per_agent(slots, truncated),
+        )  # fmt: skip
+
+    def acting(self) -> np.ndarray:
+        """bool (B, pool): the agents still in each episode of the batch (the next step's actors)."""
+        mask = np.zeros(self._batch * self._pool, bool)
+        mask[[self._slot[a] for episode in self._episodes[: self._batch] for a in episode.agents]] = True
+        return mask.reshape(self._batch, self._pool)
+
+    def _per_agent(self, slots: np.ndarray, values: np.ndarray) -> np.ndarray:
+        """Rows of ``slots`` -> (B, pool, ...), zero where no slot."""
+        out = np.zeros((self._batch * self._pool, *values.shape[1:]), values.dtype)
+        out[slots] = values
+        return out.reshape(self._batch, self._pool, *values.shape[1:])
 
     def state(self) -> np.ndarray:
         """Per slot (present, its kinematics or zeros), then the episode's progress; float32."""
-        kin = self._kinematics()[1]
-        n, alive = len(self.possible_agents), self._cars["alive"]
+        return self._state(0)
+
+    def state_batch(self) -> np.ndarray:
+        """:meth:`state` of every episode of the batch, float32 (B, state_dim)."""
+        return np.stack([self._state(g) for g in range(self._batch)])
+
+    def _state(self, group: int) -> np.ndarray:
+        n = self._pool
+        group_slots = slice(group * n, (group + 1) * n)
+        kin, alive = self._kinematics()[1][group_slots], self._cars["alive"][group_slots]
         state = np.empty(n * (1 + kin.shape[1]) + 1, np.float32)
         rows = state[:-1].reshape(n, -1)
         rows[:, 0] = alive
         np.multiply(kin, alive[:, None], out=rows[:, 1:], casting="same_kind")  # in float64, then cast
-        state[-1] = self._policy_steps / self.scenario.simulation.episode_policy_steps
+        state[-1] = self._episodes[group].policy_steps / self.scenario.simulation.episode_policy_steps
         return state
 
     def close(self) -> None:
@@ -227,7 +319,10 @@ class MergeEnv(ParallelEnv):
         """Whether LANE_LEFT would request a lane change now: only from the acceleration lane into the main lane,
         and none requested yet. A car returning from an aborted change may ask again at once (the reference
         re-targets at the next policy step); the lateral rule decides, as for any request."""
-        slot, cars = self._slot[agent], self._cars
+        return self._merge_possible(self._slot[agent])
+
+    def _merge_possible(self, slot: int) -> bool:
+        cars = self._cars
         return bool(
             cars["lane"][slot] == ACCEL
             and cars["x"][slot] < road.MERGE_END_X
@@ -235,59 +330,123 @@ class MergeEnv(ParallelEnv):
         )
 
     # -- metrics --------------------------------------------------------------------------------------------
-    def episode_metrics(self) -> dict[str, float]:
-        """Summary of the episode so far (the paper's evaluation metrics plus the shield's telemetry)."""
-        n, totals, cars = max(1, self._n_cars), self._totals, self._cars
+    def episode_metrics(self, episode: int = 0) -> dict[str, float]:
+        """Summary of the episode so far (the paper's evaluation metrics plus the shield's telemetry); ``episode``:
+        which of a batch's."""
+        e = self._episodes[episode]
+        n, totals = max(1, e.n_cars), e.totals
+        cars = self._cars[episode * self._pool : (episode + 1) * self._pool]
         ramp = int(cars["from_ramp"].sum())
         merged = int((cars["from_ramp"] & cars["merged"]).sum())
-        crashes = sum(self._crash_counter.values())
+        crashes = sum(e.crash_counter.values())
         return {
-            "cavs": float(self._n_cars),
-            "avg_speed": self._speed_sum / max(1, self._policy_steps),
+            "cavs": float(e.n_cars),
+            "avg_speed": e.speed_sum / max(1, e.policy_steps),
             "crashed": float(crashes > 0),
             "crashes": float(crashes),
-            "crashes_rear_end": float(self._crash_counter["rear-end"]),
-            "crashes_side": float(self._crash_counter["side"]),
-            "crashes_lane_end": float(self._crash_counter["lane-end"]),
-            "min_time_headway": self._min_th,
+            "crashes_rear_end": float(e.crash_counter["rear-end"]),
+            "crashes_side": float(e.crash_counter["side"]),
+            "crashes_lane_end": float(e.crash_counter["lane-end"]),
+            "min_time_headway": e.min_th,
             "shield_interventions": float(totals["intervened"]),
-            "intervention_rate": totals["intervened"] / max(1, self._vehicle_steps),
+            "intervention_rate": totals["intervened"] / max(1, e.vehicle_steps),
             "infeasible_qps": float(totals["infeasible"]),
             "lane_change_aborts": float(totals["aborted"]),
             "lane_change_refusals": float(totals["refused"]),
             "lane_change_commits_despite_check": float(totals["committed_despite_check"]),
-            "solver_fallbacks": float(self._solver_fallbacks),
+            "solver_fallbacks": float(e.solver_fallbacks),
             "merges": float(merged),
             "merge_rate": merged / ramp if ramp else 1.0,
-            "policy_steps": float(self._policy_steps),
-            "vehicle_steps_per_car": self._vehicle_steps / n,
+            "policy_steps": float(e.policy_steps),
+            "vehicle_steps_per_car": e.vehicle_steps / n,
         }
 
     # -- stages ---------------------------------------------------------------------------------------------
-    def _apply_actions(self, acting: list[str], actions: dict[str, int]) -> None:
+    def _reset_groups(
+        self, seeds: list[int], given: list[list[Spawn] | None], fcd_file: Path | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """New episodes, episode g on copy g of the road (its spawns given or drawn from its seed). Returns the
+        agents' slots and their observations."""
+        if self._viewer is not None:
+            self._viewer.finish_recording()  # an episode cut short still leaves its files
+        self._batch = len(seeds)
+        self._allocate()
+        placed, copy_of, slots, from_ramp = [], [], [], []
+        for g, (seed, spawns) in enumerate(zip(seeds, given, strict=True)):
+            spawns = spawns or draw_spawns(self.scenario.traffic, seed)
+            if len(spawns) > self._pool:
+                raise ValueError(f"{len(spawns)} spawns but the scenario allows at most {self._pool} CAVs")
+            episode = self._episodes[g]
+            episode.agents = self._group_names[g][: len(spawns)]
+            episode.n_cars = len(spawns)
+            placed += zip(episode.agents, spawns, strict=True)
+            copy_of += [g] * len(spawns)
+            slots += range(g * self._pool, g * self._pool + len(spawns))
+            from_ramp += [s.on_ramp for s in spawns]
+        snap = self.sim.reset(placed, seeds[0], fcd_file, copy_of=copy_of)
+        self.dt = dt = self.sim.dt
+        self._shield_constants = shield_constants(
+            self.scenario.shield, dt
+        )  # unshielded too: the kernel's argument
+        self.road_constants = road_constants(self.scenario, dt)
+        slot_array, cars = np.array(slots, dtype=np.int64), self._cars
+        cars["alive"][slot_array] = True
+        cars["from_ramp"][slot_array] = from_ramp
+        cars["target_speed"][slot_array] = self._target_speeds[
+            self.scenario.motion.initial_target_speed_index
+        ]
+        kernels.remember(
+            self.road_constants, cars, self._lane_changes, slot_array, snap.columns, snap.lane, snap.length
+        )
+        return slot_array, self._observe(slot_array)
+
+    def _step_groups(self, slots: np.ndarray, chosen: np.ndarray):
+        """One policy step of the batch's episodes: ``slots`` the acting agents (episode by episode), ``chosen``
+        their actions (NO_ACTION: none). Returns (observations, reward terms, local and regional rewards,
+        terminated, truncated, the count rows: all in ``slots`` order; the names that crashed)."""
+        starts = self._starts(slots)
+        active = [g for g in range(self._batch) if starts[g] < starts[g + 1]]
+        self._apply_actions(slots, chosen)
+        counts = self._no_counts.copy()
+        self._kinematics_cache = None  # the cars move
+        crashed, left, ended = self._simulate(counts)
+        for g in active:
+            self._episodes[g].policy_steps += 1
+        self._after_step(crashed, ended)
+        if crashed or left:
+            self._cars["alive"][[self._slot[n] for n in crashed + left]] = False
+        observations = self._observe(slots, starts)
+        crashed_slots = {self._slot[n] for n in crashed}
+        crashed_mask = np.array([s in crashed_slots for s in slots.tolist()], dtype=bool)
+        terms, local, regional = self._rewards(slots, crashed_mask)
+        terminated, truncated = self._done(slots, starts, active, crashed, left)
+        rows = kernels.count_rows(counts, slots)
+        self._accumulate(slots, starts, active, rows)
+        names = [self._name_of(s) for s in slots.tolist()]
+        for g in active:
+            a, b = starts[g], starts[g + 1]
+            episode = self._episodes[g]
+            episode.last_step = (counts, [n for n in crashed if self._slot[n] // self._pool == g])
+            episode.agents = [n for n, t, u in zip(names[a:b], terminated[a:b], truncated[a:b], strict=True)
+                              if not (t or u)]  # fmt: skip
+        return observations, terms, local, regional, terminated, truncated, rows, crashed
+
+    def _apply_actions(self, slots: np.ndarray, chosen: np.ndarray) -> None:
         """Behavioural targets: a target speed one grid step up or down, or a lane change requested (it starts
         once the lateral rule allows it). LANE_RIGHT is a no-op: the main road may not change into the
-        acceleration lane (reference). A missing action keeps the targets (as IDLE)."""
+        acceleration lane (reference). NO_ACTION keeps the targets (as IDLE)."""
         speeds, speed_now, target_speed = self._target_speeds, self._cars["speed"], self._cars["target_speed"]
         lowest, spacing, last = (
             float(speeds[0]),
             float((speeds[-1] - speeds[0]) / (len(speeds) - 1)),
             len(speeds) - 1,
         )
-        for agent in acting:
-            if agent not in actions:
-                continue
-            action = int(actions[agent])
-            if not 0 <= action < len(ACTION_NAMES):
-                raise ValueError(
-                    f"action {actions[agent]!r} of {agent} is not in Discrete(5) ({ACTION_NAMES})"
-                )
-            slot = self._slot[agent]
+        for slot, action in zip(slots.tolist(), chosen.tolist(), strict=True):
             if action in (FASTER, SLOWER):
                 # the nearest grid speed to the current speed (ties to even, as np.round), one up or down
                 index = round((float(speed_now[slot]) - lowest) / spacing) + (1 if action == FASTER else -1)
                 target_speed[slot] = speeds[min(max(index, 0), last)]
-            elif action == LANE_LEFT and self.merge_possible(agent):
+            elif action == LANE_LEFT and self._merge_possible(slot):
                 changes = self._lane_changes
                 # steering back after an abort: resume towards the main lane, both lanes still occupied; the
                 # lateral rule confirms or aborts it again in the very next SUMO step, before anything is actuated
@@ -295,45 +454,80 @@ class MergeEnv(ParallelEnv):
                     changes["goal"][slot] = road.MAIN_LANE_Y
                 changes["target"][slot], changes["origin"][slot] = road.MAIN_LANE_Y, road.ACCEL_LANE_Y
 
-    def _simulate(self, counts: np.ndarray) -> tuple[list[str], list[str]]:
+    def _simulate(self, counts: np.ndarray) -> tuple[list[str], list[str], dict[int, list[int]]]:
         """The policy step's SUMO steps; each: read the cars, certify their commands, actuate, advance SUMO.
-        Stops early when a crash ends the episode. Returns the names that crashed and that left the road."""
-        sim, crashed, left = self.sim, [], []
+        An episode a crash ends stops there: its cars are read and taken out of SUMO. Returns the names that
+        crashed and that left the road, and the slots of the cars of each episode a crash ended."""
+        sim, crashed, left, ended = self.sim, [], [], {}
+        end_on_crash, pool = self.scenario.simulation.end_on_crash, self._pool
         for _ in range(self.scenario.simulation.policy_period):
             snap = sim.kinematics()
             if not len(snap):
                 break
-            idx = self._index(snap.names)
-            self._vehicle_steps += len(idx)
+            idx, starts = self._index(snap.names)
+            for g, n in enumerate(np.diff(starts).tolist()):
+                self._episodes[g].vehicle_steps += n
             cos_heading = np.cos(snap.heading)
-            if self._solve is None:  # closed form or unshielded: one compiled call
-                commands = kernels.substep(
+            if self._solve is None:  # closed form or unshielded: one compiled call for every episode
+                commands = kernels.substep_groups(
                     self.road_constants, self._shield_constants, self.shield is not None, self._cars,
-                    self._lane_changes, counts, idx, snap.columns, snap.lane, snap.length, cos_heading,
+                    self._lane_changes, counts, idx, starts, snap.columns, snap.lane, snap.length, cos_heading,
                 )  # fmt: skip
-            else:  # the same kernels, with the solver between them
-                rows = kernels.prepare(
-                    self.road_constants, self._cars, self._lane_changes, counts, idx, snap.columns, snap.lane,
-                    snap.length, cos_heading,
-                )  # fmt: skip
-                solved, fallback = self._solve(self._shield_constants, *rows[:6])
-                self._solver_fallbacks += (
-                    fallback  # Clarabel gave no answer: the closed form did (never silent)
-                )
-                result = np.empty(len(idx), RESULT)
-                certify_rows(self._shield_constants, *rows, solved, result)
-                commands = kernels.decide(self._cars, self._lane_changes, counts, idx, result)
+            else:  # the same kernels, with the solver between them: one problem per episode
+                commands = self._solved_substep(counts, idx, starts, snap, cos_heading)
             self._actuate(snap.names, *commands)
             events = sim.step(snap)
+            ending = set()
             for crash in events.crashes:
                 crashed += crash.names
-                self._crash_counter[crash.kind] += 1
+                group = self._slot[crash.names[0]] // pool
+                self._episodes[group].crash_counter[crash.kind] += 1
                 for name in crash.names:
                     self._crash_kind[self._slot[name]] = crash.kind
+                ending.add(group)
             left += events.left
-            if crashed and self.scenario.simulation.end_on_crash:
-                break
-        return crashed, left
+            if ending and end_on_crash:
+                ended.update(self._end_by_crash(ending))
+        return crashed, left, ended
+
+    def _solved_substep(self, counts, idx, starts, snap, cos_heading) -> tuple[np.ndarray, np.ndarray, int]:
+        n = len(idx)
+        v_cmd, lateral, sideways = np.empty(n), np.empty(n), 0
+        for g in range(self._batch):
+            a, b = int(starts[g]), int(starts[g + 1])
+            if a == b:
+                continue
+            rows = kernels.prepare(
+                self.road_constants, self._cars, self._lane_changes, counts, idx[a:b], snap.columns[:, a:b],
+                snap.lane[a:b], snap.length[a:b], cos_heading[a:b],
+            )  # fmt: skip
+            solved, fallback = self._solve(self._shield_constants, *rows[:6])
+            self._episodes[g].solver_fallbacks += fallback  # Clarabel gave no answer: the closed form did
+            result = np.empty(b - a, RESULT)
+            certify_rows(self._shield_constants, *rows, solved, result)
+            v_cmd[a:b], lateral[a:b], commands = kernels.decide(
+                self._cars, self._lane_changes, counts, idx[a:b], result
+            )
+            sideways += commands
+        return v_cmd, lateral, sideways
+
+    def _end_by_crash(self, groups: set[int]) -> dict[int, list[int]]:
+        """A crash ended the episodes ``groups``: remember their cars where they are now (as :meth:`_after_step`
+        would), and take them out of SUMO, which goes on stepping the other episodes."""
+        final = self.sim.kinematics()
+        if not len(final):
+            return {g: [] for g in groups}
+        idx, _ = self._index(final.names)
+        mine = np.flatnonzero(np.isin(idx // self._pool, list(groups)))
+        kernels.remember(
+            self.road_constants, self._cars, self._lane_changes, idx[mine], final.columns[:, mine],
+            final.lane[mine], final.length[mine],
+        )  # fmt: skip
+        ended: dict[int, list[int]] = {g: [] for g in groups}
+        for slot in idx[mine].tolist():
+            ended[slot // self._pool].append(slot)
+        self.sim.remove([final.names[i] for i in mine.tolist()])
+        return ended
 
     def _actuate(self, names: list[str], v_cmd: np.ndarray, lateral: np.ndarray, sideways: int) -> None:
         """The one place commands reach SUMO: every car's speed, and the ``sideways`` moves decided."""
@@ -342,44 +536,66 @@ class MergeEnv(ParallelEnv):
             for i in np.flatnonzero(lateral == lateral).tolist():  # not nan
                 self.sim.move_lateral(names[i], float(lateral[i]))
 
-    def _after_step(self, crashed: list[str]) -> None:
-        """Remember the cars still on the road, then find everyone's regional neighbours among them *and* the
-        cars that crashed in this step, at their last positions, so that a crash penalty reaches the
-        neighbours' regional reward (the paper's semantics)."""
+    def _after_step(self, crashed: list[str], ended: dict[int, list[int]]) -> None:
+        """Remember the cars still on the road, then find everyone's regional neighbours among the cars of their
+        episode still on the road *and* those that crashed in this step, at their last positions, so that a crash
+        penalty reaches the neighbours' regional reward (the paper's semantics). ``ended``: the cars of the
+        episodes a crash ended, remembered then."""
         final = self.sim.kinematics()
-        idx = self._index(final.names) if len(final) else np.zeros(0, dtype=np.int64)
+        idx = self._index(final.names)[0] if len(final) else np.zeros(0, dtype=np.int64)
         kernels.remember(
             self.road_constants, self._cars, self._lane_changes, idx, final.columns, final.lane, final.length
         )
-        if crashed:
-            idx = np.concatenate([idx, np.array([self._slot[n] for n in crashed], dtype=np.int64)])
-        kernels.regional_neighbours(self.road_constants, self._cars, self._lane_changes, idx)
+        if crashed or ended:
+            groups: list[list[int]] = [[] for _ in range(self._batch)]
+            for slot in idx.tolist():
+                groups[slot // self._pool].append(slot)
+            for g, slots in ended.items():
+                groups[g] = list(slots)
+            for name in crashed:
+                groups[self._slot[name] // self._pool].append(self._slot[name])
+            idx = np.array([slot for group in groups for slot in group], dtype=np.int64)
+        kernels.regional_neighbours_groups(
+            self.road_constants, self._cars, self._lane_changes, idx, self._starts(idx)
+        )
 
-    def _observe(self, slots: np.ndarray) -> np.ndarray:
+    def _observe(self, slots: np.ndarray, starts: np.ndarray | None = None) -> np.ndarray:
         centre, kin = self._kinematics()
         cfg = self.scenario.observation
-        return kernels.observations(
-            kin[slots], centre[slots], self._cars["y"][slots], cfg.neighbours, cfg.perception_range
-        )
+        return kernels.observations_groups(
+            kin[slots], centre[slots], self._cars["y"][slots], cfg.neighbours, cfg.perception_range,
+            self._starts(slots) if starts is None else starts,
+        )  # fmt: skip
 
     def _rewards(
         self, slots: np.ndarray, crashed: np.ndarray
     ) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+        # no group form: a car's regional neighbours are slots of its own episode (regional_neighbours_groups)
         terms, local, regional = kernels.rewards(
             self._reward, self.road_constants, self._cars, slots, crashed, self._kinematics()[0]
         )
         return dict(zip(TERMS, terms, strict=True)), local, regional
 
     def _done(
-        self, acting: list[str], crashed: list[str], left: list[str]
-    ) -> tuple[dict[str, bool], dict[str, bool]]:
+        self, slots: np.ndarray, starts: np.ndarray, active: list[int], crashed: list[str], left: list[str]
+    ) -> tuple[np.ndarray, np.ndarray]:
         """A crash that ends the episode ends it for everyone: terminated, no bootstrap (the paper's env). A car
         that crashed or left is terminated; the rest are truncated at the time limit."""
-        crash_ends_it = bool(crashed) and self.scenario.simulation.end_on_crash
-        over = self._policy_steps >= self.scenario.simulation.episode_policy_steps or crash_ends_it
-        gone = set(crashed) | set(left)
-        terminations = {a: a in gone or crash_ends_it for a in acting}
-        return terminations, {a: over and not terminations[a] for a in acting}
+        gone = {self._slot[n] for n in crashed} | {self._slot[n] for n in left}
+        terminated = np.array([s in gone for s in slots.tolist()], dtype=bool)
+        truncated = np.zeros(len(slots), dtype=bool)
+        crashed_groups = {self._slot[n] // self._pool for n in crashed}
+        end_on_crash, limit = (
+            self.scenario.simulation.end_on_crash,
+            self.scenario.simulation.episode_policy_steps,
+        )
+        for g in active:
+            a, b = starts[g], starts[g + 1]
+            crash_ends_it = end_on_crash and g in crashed_groups
+            over = self._episodes[g].policy_steps >= limit or crash_ends_it
+            terminated[a:b] |= crash_ends_it
+            truncated[a:b] = over & ~terminated[a:b]
+        return terminated, truncated
 
     def _infos(self, acting, slots, counts, crashed, terms, local) -> dict[str, dict[str, Any]]:
         speed = self._cars["speed"][slots].tolist()
@@ -403,29 +619,42 @@ class MergeEnv(ParallelEnv):
 
     # -- bookkeeping ----------------------------------------------------------------------------------------
     def _allocate(self) -> None:
-        n = len(self.possible_agents)
+        n = self.copies * self._pool
         self._cars = np.zeros(n, CAR)
         self._cars["headway_gap"] = np.inf
         for neighbour in ("leader", "follower", "ahead", "behind"):
             self._cars[neighbour] = NONE
         self._lane_changes = np.full(n, np.nan, LANE_CHANGE)
         self._crash_kind: list[str | None] = [None] * n
-        self._crash_counter: Counter[str] = Counter()
-        self._totals = dict.fromkeys(COUNTS.names[:-1], 0)
-        self._policy_steps = self._vehicle_steps = self._solver_fallbacks = self._n_cars = 0
-        self._speed_sum, self._min_th = 0.0, math.inf
         self._kinematics_cache: tuple[np.ndarray, np.ndarray] | None = None
         self._no_counts = np.zeros(n, COUNTS)  # a policy step's counters before it starts
         self._no_counts["min_th"] = np.inf
-        self._last_step: tuple[np.ndarray, list[str]] = (self._no_counts, [])
+        self._episodes = [_Episode(self._no_counts) for _ in range(self.copies)]
 
-    def _index(self, names: list[str]) -> np.ndarray:
-        """Slots of ``names`` (cached while the cars stay the same: do not modify the array)."""
-        cached_names, cached = self._idx_cache
+    # the first episode's totals, under the names the views read
+    _last_step = property(lambda self: self._episodes[0].last_step)
+    _policy_steps = property(lambda self: self._episodes[0].policy_steps)
+    _min_th = property(lambda self: self._episodes[0].min_th)
+    _totals = property(lambda self: self._episodes[0].totals)
+
+    def _name_of(self, slot: int) -> str:
+        return self._group_names[slot // self._pool][slot % self._pool]
+
+    def _starts(self, slots: np.ndarray) -> np.ndarray:
+        """Where each episode's slots begin in ``slots`` (ordered episode by episode), and their end."""
+        return np.searchsorted(slots // self._pool, np.arange(self._batch + 1)).astype(np.int64)
+
+    def _index(self, names: list[str]) -> tuple[np.ndarray, np.ndarray]:
+        """(slots of ``names``, where each episode's begin), cached while the cars stay the same: do not modify
+        the arrays. SUMO keeps its cars in the order they were inserted, episode by episode."""
+        cached_names, cached, starts = self._idx_cache
         if names != cached_names:
             cached = np.array([self._slot[n] for n in names], dtype=np.int64)
-            self._idx_cache = (list(names), cached)
-        return cached
+            if (np.diff(cached // self._pool) < 0).any():
+                raise RuntimeError("SUMO's cars are not in the order of their episodes")
+            starts = self._starts(cached)
+            self._idx_cache = (list(names), cached, starts)
+        return cached, starts
 
     def _kinematics(self) -> tuple[np.ndarray, np.ndarray]:
         """(x of each slot's centre, normalised kinematics (N, 5)) of every slot, kept until the cars move."""
@@ -436,19 +665,23 @@ class MergeEnv(ParallelEnv):
             self._kinematics_cache = (centre, kin)
         return self._kinematics_cache
 
-    def _accumulate(self, slots: np.ndarray, counts: np.ndarray) -> None:
+    def _accumulate(
+        self, slots: np.ndarray, starts: np.ndarray, active: list[int], counts: np.ndarray
+    ) -> None:
         """Episode totals from the policy step's :func:`kernels.count_rows` of the cars that acted (the only ones
         with counts)."""
-        # np.mean's own sum and division, without its overhead: the same float
-        speeds = self._cars["speed"][slots]
-        self._speed_sum += float(np.add.reduce(speeds) / len(speeds)) if len(speeds) else 0.0
-        if len(slots):
-            self._min_th = min(
-                self._min_th, float(np.minimum.reduce(counts[kernels.COUNT_ROWS.index("min_th")]))
-            )
-        for name, total in zip(kernels.COUNT_ROWS, np.add.reduce(counts, axis=1).tolist(), strict=True):
-            if name in self._totals:
-                self._totals[name] += int(total)
+        min_th_row = kernels.COUNT_ROWS.index("min_th")
+        for g in active:
+            a, b, episode = starts[g], starts[g + 1], self._episodes[g]
+            # np.mean's own sum and division, without its overhead: the same float
+            speeds = self._cars["speed"][slots[a:b]]
+            episode.speed_sum += float(np.add.reduce(speeds) / len(speeds))
+            episode.min_th = min(episode.min_th, float(np.minimum.reduce(counts[min_th_row, a:b])))
+            for name, total in zip(
+                kernels.COUNT_ROWS, np.add.reduce(counts[:, a:b], axis=1).tolist(), strict=True
+            ):
+                if name in episode.totals:
+                    episode.totals[name] += int(total)
 
 
 def road_constants(scenario: Scenario, dt: float) -> np.void:
@@ -472,10 +705,10 @@ def reward_constants(config: RewardConfig) -> np.record:
     )  # fmt: skip
 
 
-def env_from_config(scenario: dict[str, Any], shield: ShieldMode = "hss") -> MergeEnv:
+def env_from_config(scenario: dict[str, Any], shield: ShieldMode = "hss", copies: int = 1) -> MergeEnv:
     """Env factory for worker processes: ``functools.partial(env_from_config, scenario.to_dict(), "hss")`` pickles
     the fully resolved scenario, so every worker builds exactly the env the run directory records."""
-    return MergeEnv(Scenario.model_validate(scenario), shield=shield)
+    return MergeEnv(Scenario.model_validate(scenario), shield=shield, copies=copies)
 
 
 def make_env(
@@ -487,6 +720,8 @@ def make_env(
 
 __all__ = [
     "MergeEnv",
+    "BatchStep",
+    "NO_ACTION",
     "make_env",
     "ACTION_NAMES",
     "LANE_LEFT",

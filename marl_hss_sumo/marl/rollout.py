@@ -176,6 +176,86 @@ def run_episode(
     return traj, _with_env_metrics(env, metrics)
 
 
+def run_batch(
+    env: Any,
+    policy: NumpyActor,
+    seeds: Sequence[int],
+    *,
+    deterministic: bool = False,
+    episode_rng_seeds: Sequence[Sequence[int] | int | None] | None = None,
+    spec: EnvSpec | None = None,
+    max_steps: int = 100_000,
+    record: bool = True,
+) -> list[tuple[Trajectory | None, dict[str, float]]]:
+    """Play ``len(seeds)`` episodes side by side on an env with the batch API (``reset_batch``, ``step_batch``,
+    ``acting``, ``state_batch``, ``episode_metrics(b)``: :class:`~marl_hss_sumo.env.MergeEnv` with ``copies``).
+    Episode b is what ``run_episode(env, policy, seeds[b], episode_rng_seed=episode_rng_seeds[b], ...)`` plays,
+    to the bit: the env keeps the episodes apart, and the policy runs on each episode's rows alone (numpy's
+    matrix product may round a row differently in another batch)."""
+    spec = spec or EnvSpec.from_env(env)
+    n_pool, batch = len(spec.agents), len(seeds)
+    rng_seeds = list(episode_rng_seeds) if episode_rng_seeds is not None else [None] * batch
+    rngs = [np.random.default_rng(np.random.SeedSequence(s if r is None else r))
+            for s, r in zip(seeds, rng_seeds, strict=True)]  # fmt: skip
+    obs = env.reset_batch(seeds)
+    acting = env.acting()
+    n_agents_start = acting.sum(axis=1).tolist()
+    totals, lengths = [0.0] * batch, [0] * batch
+    columns: list[dict[str, list[np.ndarray]]] = [
+        {
+            key: []
+            for key in ("obs", "state", "actions", "logp", "rewards", "alive", "terminated", "truncated")
+        }
+        for _ in range(batch)
+    ]
+    if record:
+        for b, state in enumerate(env.state_batch()):
+            columns[b]["obs"].append(obs[b])
+            columns[b]["state"].append(state)
+    while acting.any():
+        playing = [b for b in range(batch) if acting[b].any()]
+        if max(lengths[b] for b in playing) >= max_steps:
+            raise RuntimeError(f"episode did not end within {max_steps} steps")
+        actions, logp, ids = np.zeros((batch, n_pool), np.int64), np.zeros((batch, n_pool), np.float32), {}
+        for b in playing:
+            ids[b] = np.flatnonzero(acting[b])
+            actions[b, ids[b]], logp[b, ids[b]] = policy.act(obs[b, ids[b]], rngs[b], deterministic)
+        out = env.step_batch(actions)
+        obs, rewards, still_there = out.observations, out.rewards.astype(np.float32), env.acting()
+        # gone without a flag: treat as terminal (no bootstrap from an unknown future)
+        terminated = out.terminated | (acting & ~still_there & ~out.truncated)
+        states = env.state_batch() if record else None
+        for b in playing:
+            totals[b] += _mean_reward(rewards[b, ids[b]])
+            lengths[b] += 1
+            if record:
+                row = columns[b]
+                for key, value in (("obs", obs[b]), ("state", states[b]), ("actions", actions[b]), ("logp", logp[b]),
+                                   ("rewards", rewards[b]), ("alive", acting[b]), ("terminated", terminated[b]),
+                                   ("truncated", out.truncated[b] & acting[b])):  # fmt: skip
+                    row[key].append(value)
+        acting = still_there
+    results: list[tuple[Trajectory | None, dict[str, float]]] = []
+    for b in range(batch):
+        metrics = {"reward": totals[b], "length": float(lengths[b]), "n_agents": float(n_agents_start[b])}
+        traj = None
+        if record:
+            row = columns[b]
+            traj = Trajectory(
+                **{key: np.stack(row[key]) if row[key] else _EMPTY[key](n_pool) for key in row},
+                env_seed=int(seeds[b]),
+            )
+        results.append((traj, _with_env_metrics(env, metrics, b)))
+    return results
+
+
+_EMPTY = {  # the columns of an episode without steps
+    "actions": lambda n: np.zeros((0, n), np.int64), "logp": lambda n: np.zeros((0, n), np.float32),
+    "rewards": lambda n: np.zeros((0, n), np.float32), "alive": lambda n: np.zeros((0, n), bool),
+    "terminated": lambda n: np.zeros((0, n), bool), "truncated": lambda n: np.zeros((0, n), bool),
+}  # fmt: skip
+
+
 def _play_unrecorded(
     env: Any, policy: NumpyActor, rng: np.random.Generator, deterministic: bool, obs_dict: dict[str, Any],
     n_agents_start: int, max_steps: int,
@@ -202,11 +282,12 @@ def _mean_reward(acted: np.ndarray) -> float:
     return float(np.float32(float(np.add.reduce(acted)) / len(acted)))
 
 
-def _with_env_metrics(env: Any, metrics: dict[str, float]) -> dict[str, float]:
-    """``metrics`` plus every item of ``env.episode_metrics()`` when the env has that method."""
+def _with_env_metrics(env: Any, metrics: dict[str, float], episode: int | None = None) -> dict[str, float]:
+    """``metrics`` plus every item of ``env.episode_metrics()`` (of a batch's ``episode``) when the env has that
+    method."""
     episode_metrics = getattr(env, "episode_metrics", None)
     if callable(episode_metrics):
-        for key, value in episode_metrics().items():
+        for key, value in (episode_metrics() if episode is None else episode_metrics(episode)).items():
             if key in ("reward", "length", "n_agents"):
                 key = f"env_{key}"  # never let the env overwrite the rollout's own columns
             metrics[key] = float(value)

@@ -86,6 +86,9 @@ class TrainConfig:
     seed: int = 0
     # rollout worker processes, one env each; 1 = in this process. Results do not depend on it
     workers: int = 1
+    # episodes each worker plays side by side in one SUMO (copies of the road; the env factory must take
+    # copies=, as marl_hss_sumo.env.env_from_config does). Results do not depend on it
+    copies: int = 1
     # threads of the learner's update (fixed, not from the machine, for reproducibility)
     torch_threads: int = 2
     # the run directory; everything this run writes goes here
@@ -99,6 +102,7 @@ class TrainConfig:
             "eval_episodes": 0 <= self.eval_episodes < HELDOUT_SEED_BASE - EVAL_SEED_BASE,
             "seed": 0 <= self.seed < EVAL_SEED_BASE // TRAIN_SEED_STRIDE,
             "workers": self.workers >= 1,
+            "copies": self.copies >= 1,
             "torch_threads": self.torch_threads >= 1,
         }
         for key, ok in checks.items():
@@ -444,6 +448,7 @@ class Trainer:
                 "eval_policy_sampling": f"numpy SeedSequence([{self.cfg.seed}, 1, i]) (unused when greedy)",
             },
             "workers": self.cfg.workers,
+            "copies": self.cfg.copies,
             "torch_threads": self.cfg.torch_threads,
             "env_spec": asdict(spec),
             "extra": self.manifest_extra,
@@ -497,7 +502,7 @@ class Trainer:
         writer = None
         lock = _lock_run_dir(self.run_dir)  # before anything is written: a second train on it is refused
         try:
-            with RolloutWorkers(self.env_factory, cfg.workers) as pool:
+            with RolloutWorkers(self.env_factory, cfg.workers, copies=cfg.copies) as pool:
                 agent = MAPPO(pool.spec, self.mcfg, seed=cfg.seed)
                 if self.resuming:
                     ckpt = load_checkpoint(self.ckpt_dir / "last.pt")
@@ -668,6 +673,7 @@ class Trainer:
                 "at": _now(),
                 "episodes_done": self.episodes_done,
                 "workers": self.cfg.workers,
+                "copies": self.cfg.copies,
                 "git": _git_info(),
                 "extra": self.manifest_extra,
             }
@@ -715,13 +721,15 @@ def resume(
     env_factory: EnvFactory,
     *,
     workers: int | None = None,
+    copies: int | None = None,
     episodes: int | None = None,
     manifest_extra: Mapping[str, Any] | None = None,
     progress: ProgressCallback | None = None,
 ) -> TrainResult:
     """Continue the run in ``run_dir`` from ``checkpoints/last.pt``, exactly where it stopped.
 
-    ``workers`` may differ from the original run (results do not depend on it); ``episodes`` may extend the run.
+    ``workers`` and ``copies`` may differ from the original run (results do not depend on them); ``episodes`` may
+    extend the run.
     The configs come from the checkpoint; ``run_dir`` is taken as given (the directory may have been moved).
     """
     run_dir = Path(run_dir)
@@ -739,6 +747,8 @@ def resume(
     overrides: dict[str, Any] = {"run_dir": str(run_dir)}
     if workers is not None:
         overrides["workers"] = workers
+    if copies is not None:
+        overrides["copies"] = copies
     if episodes is not None:
         overrides["episodes"] = episodes
     tcfg = replace(tcfg, **overrides)
@@ -822,6 +832,7 @@ def evaluate_checkpoint(
     seeds: Sequence[int] | None = None,
     workers: int = 1,
     *,
+    copies: int = 1,
     deterministic: bool | None = None,
     options: Callable[[int, int], dict[str, Any] | None] | None = None,
     sampling_seed: int | None = None,
@@ -844,7 +855,7 @@ def evaluate_checkpoint(
     agent = MAPPO(spec, MAPPOConfig.from_dict(ckpt["mappo_config"]), seed=tcfg.seed)
     agent.actor.load_state_dict(ckpt["agent"]["actor"])
     seeds = list(heldout_seeds(100) if seeds is None else seeds)
-    with RolloutWorkers(env_factory, workers) as pool:
+    with RolloutWorkers(env_factory, workers, copies=copies) as pool:
         if pool.spec != spec:
             raise ValueError(
                 f"the env differs from the one the checkpoint was trained on: {pool.spec} vs {spec}"

@@ -1,4 +1,6 @@
-"""Parallel rollouts: N worker processes, each holding ONE env built from a picklable ``env_factory``.
+"""Parallel rollouts: N worker processes, each holding ONE env built from a picklable ``env_factory``; with
+``copies`` > 1 that env plays up to ``copies`` episodes side by side (``env_factory(copies=copies)``, an env with
+:func:`~marl_hss_sumo.marl.rollout.run_batch`'s batch API).
 
 Why processes: libsumo runs one simulation per process. Why 'spawn': a forked copy of a parent that has imported
 torch (OpenMP threads) or opened SUMO is not safe; spawn starts clean interpreters. Workers never import torch
@@ -6,20 +8,22 @@ torch (OpenMP threads) or opened SUMO is not safe; spawn starts clean interprete
 
 Protocol, one ``Pipe`` per worker:
     parent -> worker  ("weights", [W0, b0, ...])   once per batch, before its episodes
-                      ("run", EpisodeTask)
+                      ("run", chunk_id, [EpisodeTask, ...])   episodes played side by side
                       ("close",)
     worker -> parent  ("ready", EnvSpec)            once, after building the env
-                      ("result", task_id, trajectory | None, metrics)
+                      ("result", chunk_id, [(trajectory | None, metrics), ...])
                       ("error", traceback_text, "ExceptionType: message")
 
-Results do not depend on the number of workers: every task carries its own env seed and sampling seed, every task
-of a call to ``run`` uses the same weights, and results come back in task order. Tasks are handed out dynamically
-(two in flight per worker) because episodes differ in length (a crash ends one early).
+Results do not depend on the number of workers or on ``copies``: every task carries its own env seed and sampling
+seed, every task of a call to ``run`` uses the same weights, an episode played beside others is the one played
+alone, and results come back in task order. Chunks of tasks are handed out dynamically (two in flight per worker)
+because episodes differ in length (a crash ends one early).
 """
 
 from __future__ import annotations
 
 import contextlib
+import math
 import multiprocessing as mp
 import os
 import pickle
@@ -35,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from .buffer import Trajectory
-from .rollout import EnvSpec, NumpyActor, run_episode
+from .rollout import EnvSpec, NumpyActor, run_batch, run_episode
 
 EnvFactory = Callable[[], Any]
 EpisodeResult = tuple[Trajectory | None, dict[str, float]]
@@ -69,7 +73,15 @@ class EpisodeTask:
     keep_trajectory: bool = True  # evaluation episodes only need the metrics
 
 
-def _play(env: Any, spec: EnvSpec, policy: NumpyActor, task: EpisodeTask) -> EpisodeResult:
+def _play(env: Any, spec: EnvSpec, policy: NumpyActor, tasks: Sequence[EpisodeTask]) -> list[EpisodeResult]:
+    """A chunk (:func:`chunks`): several tasks side by side, or one alone."""
+    if len(tasks) > 1:
+        first = tasks[0]
+        return run_batch(
+            env, policy, [t.env_seed for t in tasks], deterministic=first.deterministic,
+            episode_rng_seeds=[t.rng_seed for t in tasks], spec=spec, record=first.keep_trajectory,
+        )  # fmt: skip
+    (task,) = tasks
     traj, metrics = run_episode(
         env,
         policy,
@@ -80,17 +92,56 @@ def _play(env: Any, spec: EnvSpec, policy: NumpyActor, task: EpisodeTask) -> Epi
         spec=spec,
         record=task.keep_trajectory,
     )
-    return traj, metrics
+    return [(traj, metrics)]
 
 
-def _worker_main(conn: Connection, env_factory: EnvFactory) -> None:
+def chunks(tasks: Sequence[EpisodeTask], workers: int, copies: int) -> list[list[int]]:
+    """The tasks' indices in chunks of at most ``copies`` consecutive tasks alike (greedy or not, trajectory kept
+    or not), as many chunks as the workers can share evenly; a task with ``options`` (an FCD file, a video) is
+    played alone."""
+    runs: list[tuple[tuple[bool, bool] | None, list[int]]] = []
+    for i, task in enumerate(tasks):
+        kind = None if task.options else (task.deterministic, task.keep_trajectory)
+        if runs and kind is not None and kind == runs[-1][0]:
+            runs[-1][1].append(i)
+        else:
+            runs.append((kind, [i]))
+    out = []
+    for _, run in runs:
+        # the fewest pieces of at most ``copies`` tasks, a multiple of the workers
+        pieces = workers * math.ceil(len(run) / (workers * copies))
+        size, extra = divmod(len(run), pieces)
+        start = 0
+        for k in range(pieces):
+            end = start + size + (k < extra)
+            if end > start:
+                out.append(run[start:end])
+            start = end
+    return out
+
+
+def _build_env(env_factory: EnvFactory, copies: int) -> Any:
+    if copies == 1:
+        return env_factory()
+    try:
+        return env_factory(copies=copies)
+    except TypeError as err:
+        if "copies" not in str(err):
+            raise
+        raise TypeError(
+            f"copies={copies} needs an env factory that takes copies= and builds an env with the batch API "
+            f"(marl_hss_sumo.env.MergeEnv); this one does not ({err}): use copies=1"
+        ) from None
+
+
+def _worker_main(conn: Connection, env_factory: EnvFactory, copies: int = 1) -> None:
     # Ctrl-C (and a scheduler's SIGTERM) goes to the whole process group; only the parent handles it (it
     # checkpoints, then closes us, killing us if we do not stop).
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     env = None
     try:
-        env = env_factory()
+        env = _build_env(env_factory, copies)
         spec = EnvSpec.from_env(env)
         conn.send(("ready", spec))
         policy: NumpyActor | None = None
@@ -101,11 +152,10 @@ def _worker_main(conn: Connection, env_factory: EnvFactory) -> None:
             if msg[0] == "weights":
                 policy = NumpyActor(msg[1])
             elif msg[0] == "run":
-                task_id, task = msg[1], msg[2]
+                chunk_id, tasks = msg[1], msg[2]
                 if policy is None:
                     raise RuntimeError("worker got an episode before any weights")
-                traj, metrics = _play(env, spec, policy, task)
-                conn.send(("result", task_id, traj, metrics))
+                conn.send(("result", chunk_id, _play(env, spec, policy, tasks)))
     except (EOFError, BrokenPipeError):
         pass  # the parent went away; nothing to report to
     except BaseException as err:
@@ -125,6 +175,7 @@ def _main_thread() -> bool:
 
 class RolloutWorkers:
     """Plays batches of episodes on ``n`` workers; ``n == 1`` plays them in this process (no subprocess).
+    ``copies``: how many episodes each worker's env plays side by side (module docstring).
 
     Use as a context manager (or call ``close``). ``spec`` describes the env (read from worker 0).
     """
@@ -134,19 +185,22 @@ class RolloutWorkers:
         env_factory: EnvFactory,
         n: int = 1,
         *,
+        copies: int = 1,
         start_method: str = "spawn",
         start_timeout: float = 120.0,
         task_timeout: float = TASK_TIMEOUT_S,
     ):
         if n < 1:
             raise ValueError(f"workers must be >= 1, got {n}")
-        self.n = n
+        if copies < 1:
+            raise ValueError(f"copies must be >= 1, got {copies}")
+        self.n, self.copies = n, copies
         self.task_timeout = task_timeout
         self._local_env: Any = None
         self._procs: list[mp.process.BaseProcess] = []
         self._conns: list[Connection] = []
         if n == 1:
-            self._local_env = env_factory()
+            self._local_env = _build_env(env_factory, copies)
             self.spec = EnvSpec.from_env(self._local_env)
             return
         ctx = mp.get_context(start_method)
@@ -158,7 +212,10 @@ class RolloutWorkers:
             for k in range(n):
                 parent_conn, child_conn = ctx.Pipe()
                 proc = ctx.Process(
-                    target=_worker_main, args=(child_conn, env_factory), name=f"rollout-{k}", daemon=True
+                    target=_worker_main,
+                    args=(child_conn, env_factory, copies),
+                    name=f"rollout-{k}",
+                    daemon=True,
                 )
                 try:
                     proc.start()
@@ -217,28 +274,34 @@ class RolloutWorkers:
 
     def run(self, params: Sequence[np.ndarray], tasks: Sequence[EpisodeTask]) -> list[EpisodeResult]:
         """Play ``tasks`` with the actor ``params`` (sent once to each worker); results in task order."""
+        parts = chunks(tasks, self.n, self.copies)
+        results: list[EpisodeResult | None] = [None] * len(tasks)
         if self._local_env is not None:
             policy = NumpyActor(params)
-            return [_play(self._local_env, self.spec, policy, task) for task in tasks]
+            for part in parts:
+                for i, result in zip(
+                    part, _play(self._local_env, self.spec, policy, [tasks[i] for i in part]), strict=True
+                ):
+                    results[i] = result
+            return results  # type: ignore[return-value]
 
         for k in range(self.n):
             self._send(k, ("weights", list(params)))
-        results: list[EpisodeResult | None] = [None] * len(tasks)
-        next_task = 0
+        next_chunk = 0
         in_flight = [0] * self.n
 
         def submit(k: int) -> None:
-            nonlocal next_task
-            self._send(k, ("run", next_task, tasks[next_task]))
+            nonlocal next_chunk
+            self._send(k, ("run", next_chunk, [tasks[i] for i in parts[next_chunk]]))
             in_flight[k] += 1
-            next_task += 1
+            next_chunk += 1
 
-        # Two tasks in flight per worker hide the round trip without hurting the balance at the batch's end.
+        # Two chunks in flight per worker hide the round trip without hurting the balance at the batch's end.
         for _ in range(2):
             for k in range(self.n):
-                if next_task < len(tasks):
+                if next_chunk < len(parts):
                     submit(k)
-        remaining = len(tasks)
+        remaining = len(parts)
         while remaining:
             ready = wait(
                 [c for k, c in enumerate(self._conns) if in_flight[k]] + [p.sentinel for p in self._procs],
@@ -248,16 +311,18 @@ class RolloutWorkers:
                 busy = ", ".join(str(k) for k in range(self.n) if in_flight[k])
                 raise WorkerError(
                     f"rollout worker(s) {busy} sent no result for {self.task_timeout:.0f} s (hung; "
-                    f"{remaining} of {len(tasks)} episodes of the batch outstanding)"
+                    f"{sum(len(parts[c]) for c in range(len(parts)) if results[parts[c][0]] is None)} of "
+                    f"{len(tasks)} episodes of the batch outstanding)"
                 )
             for k, conn in enumerate(self._conns):
                 if conn in ready or (self._procs[k].sentinel in ready and conn.poll()):
                     msg = self._recv(k)
-                    _, task_id, traj, metrics = msg
-                    results[task_id] = (traj, metrics)
+                    _, chunk_id, chunk_results = msg
+                    for i, result in zip(parts[chunk_id], chunk_results, strict=True):
+                        results[i] = result
                     in_flight[k] -= 1
                     remaining -= 1
-                    if next_task < len(tasks):
+                    if next_chunk < len(parts):
                         submit(k)
                 elif self._procs[k].sentinel in ready:
                     raise WorkerError(f"rollout worker {k} died (exit code {self._procs[k].exitcode})")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import re
 import subprocess
 import tempfile
 from dataclasses import dataclass
@@ -27,6 +28,21 @@ MAIN_LANE_Y, ACCEL_LANE_Y = -2.0, -6.0  # lane centres (4 m lanes to the right o
 MERGE_START_X, MERGE_END_X, ROAD_END_X = 320.0, 420.0, 1420.0
 RAMP_STRAIGHT_END_X = 220.0
 LANE_WIDTH = 4.0
+_ID_ATTRIBUTE = re.compile(r'\b(id|from|to)="([^"]+)"')
+
+
+def copy_id(sumo_id: str, copy: int) -> str:
+    """The id of edge, node, route or lane ``sumo_id`` in copy ``copy`` of the road (copy 0 keeps the XML's ids)."""
+    return f"c{copy}_{sumo_id}" if copy else sumo_id
+
+
+def copy_of_id(sumo_id: str) -> tuple[int, str]:
+    """(copy, id in the XML) of an edge or lane id of a several-copy network (internal lanes: ``:``-prefixed)."""
+    internal = sumo_id.startswith(":")
+    bare = sumo_id[1:] if internal else sumo_id
+    match = re.match(r"c(\d+)_(.*)", bare)
+    copy, base = (int(match[1]), match[2]) if match else (0, bare)
+    return copy, (":" if internal else "") + base
 
 
 @dataclass(frozen=True)
@@ -45,8 +61,10 @@ def network_inputs(name: str = NETWORK_NAME) -> list[Path]:
     return files
 
 
-def _cache_key(inputs: list[Path], sumo_version: str) -> str:
-    digest = hashlib.sha256(sumo_version.encode())
+def _cache_key(inputs: list[Path], sumo_version: str, copies: int) -> str:
+    digest = hashlib.sha256(
+        f"{sumo_version} copies={copies}".encode() if copies > 1 else sumo_version.encode()
+    )
     digest.update(" ".join(NETCONVERT_OPTIONS).encode())
     for path in inputs:
         digest.update(path.name.encode())
@@ -54,30 +72,55 @@ def _cache_key(inputs: list[Path], sumo_version: str) -> str:
     return digest.hexdigest()[:16]
 
 
+def _copied(path: Path, copies: int) -> str:
+    """The XML of ``path`` with its elements repeated for each copy, ids, sources and targets renamed by
+    :func:`copy_id`, coordinates unchanged: the copies lie on top of each other, each with its own edges and
+    junctions, so that SUMO computes every copy's geometry from the same numbers (docs/architecture.md §4)."""
+    text = re.sub(r"<!--.*?-->", "", path.read_text(), flags=re.S)
+    match = re.search(r"<(nodes|edges|connections)>(.*)</\1>", text, re.S)
+    if match is None:
+        raise SumoError(f"{path}: expected one <nodes>, <edges> or <connections> element")
+    tag, inner = match.groups()
+    copied = (_ID_ATTRIBUTE.sub(lambda m, c=c: f'{m[1]}="{copy_id(m[2], c)}"', inner) for c in range(copies))
+    return f"<{tag}>{''.join(copied)}</{tag}>\n"
+
+
 def build_network(
-    name: str = NETWORK_NAME, *, force: bool = False, install: SumoInstall | None = None
+    name: str = NETWORK_NAME, *, copies: int = 1, force: bool = False, install: SumoInstall | None = None
 ) -> BuiltNetwork:
     """Return the built ``.net.xml``, running netconvert only when the inputs or SUMO changed.
 
-    The result is written to a temporary file and renamed, so parallel workers never read half a network.
+    ``copies`` > 1: that many copies of the road in one network (:func:`_copied`), for several episodes in one
+    simulation. The result is written to a temporary file and renamed, so parallel workers never read half a
+    network.
     """
+    if copies < 1:
+        raise ValueError(f"copies must be >= 1, got {copies}")
     install = install or find_sumo()
     inputs = network_inputs(name)
     version = install.version_string
-    target = cache_dir() / "networks" / f"{name}-{version}-{_cache_key(inputs, version)}.net.xml"
+    label = f"{name}-x{copies}" if copies > 1 else name
+    target = cache_dir() / "networks" / f"{label}-{version}-{_cache_key(inputs, version, copies)}.net.xml"
     if target.is_file() and not force:
         return BuiltNetwork(target, version, from_cache=True)
     target.parent.mkdir(parents=True, exist_ok=True)
-    nod, edg, con = inputs
-    fd, tmp_name = tempfile.mkstemp(dir=target.parent, suffix=".net.xml.tmp")
-    os.close(fd)
-    cmd = [str(install.binary("netconvert")), "-n", str(nod), "-e", str(edg), "-x", str(con)]
-    cmd += ["-o", tmp_name, *NETCONVERT_OPTIONS]
-    proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    with tempfile.TemporaryDirectory(dir=target.parent) as folder:
+        if copies > 1:
+            sources = [Path(folder) / f"{label}.{path.name.split('.')[1]}.xml" for path in inputs]
+            for source, path in zip(sources, inputs, strict=True):
+                source.write_text(_copied(path, copies))
+        else:
+            sources = inputs
+        nod, edg, con = sources
+        fd, tmp_name = tempfile.mkstemp(dir=target.parent, suffix=".net.xml.tmp")
+        os.close(fd)
+        cmd = [str(install.binary("netconvert")), "-n", str(nod), "-e", str(edg), "-x", str(con)]
+        cmd += ["-o", tmp_name, *NETCONVERT_OPTIONS]
+        proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
     if proc.returncode != 0:
         Path(tmp_name).unlink(missing_ok=True)
         raise SumoError(
-            f"netconvert failed on {nod.parent}/{name}.*.xml:\n{proc.stderr.strip() or proc.stdout}"
+            f"netconvert failed on {inputs[0].parent}/{name}.*.xml:\n{proc.stderr.strip() or proc.stdout}"
         )
     os.replace(tmp_name, target)
     return BuiltNetwork(target, version, from_cache=False)

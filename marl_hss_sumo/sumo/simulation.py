@@ -122,7 +122,7 @@ class StepEvents:
     left: list[str] = field(default_factory=list)  # reached the end of the road
 
 
-def _routes_file(scenario: Scenario) -> Path:
+def _routes_file(scenario: Scenario, copies: int = 1) -> Path:
     vehicle = scenario.vehicle
     vtype = (
         f'    <vType id="{VTYPE_ID}" length="{vehicle.length}" width="{vehicle.width}" minGap="2.5" '
@@ -130,7 +130,11 @@ def _routes_file(scenario: Scenario) -> Path:
         'accel="6" decel="12.5" emergencyDecel="12.5" sigma="0" latAlignment="center" '
         'lcStrategic="-1" lcCooperative="-1" lcSpeedGain="0" lcKeepRight="0"/>\n'
     )
-    routes = "".join(f'    <route id="{rid}" edges="{" ".join(edges)}"/>\n' for rid, edges in ROUTES.items())
+    routes = "".join(
+        f'    <route id="{road.copy_id(rid, c)}" edges="{" ".join(road.copy_id(e, c) for e in edges)}"/>\n'
+        for c in range(copies)
+        for rid, edges in ROUTES.items()
+    )
     text = f"<routes>\n{vtype}{routes}</routes>\n"
     path = cache_dir() / "routes" / f"cav-{hashlib.sha256(text.encode()).hexdigest()[:12]}.rou.xml"
     if not path.is_file():
@@ -147,7 +151,9 @@ class RoadGeometry:
     """What the Python side needs of the built network: lane codes and the converging ramp lane's centre line."""
 
     lane_code: dict[str, int]
-    """Lane id -> MAIN, ACCEL or RAMP (internal lanes take the code of the lane they lead to)."""
+    """Lane id -> MAIN, ACCEL or RAMP (internal lanes take the code of the lane they lead to), of every copy."""
+    accel_lanes: frozenset[str]
+    """The acceleration lane of every copy of the road."""
     accel_lane_length: float
     ramp_x: np.ndarray
     """The converging ramp lane's centre line (world x, world y) and arc length at its shape points."""
@@ -229,12 +235,16 @@ def _road_geometry(net_file: str) -> RoadGeometry:
     net = sumolib.net.readNet(net_file, withInternal=True)
     family = {road.MAIN_IN: MAIN, road.MAIN_OUT: MAIN, road.RAMP_IN: RAMP, road.RAMP_MERGE: RAMP}
     codes: dict[str, int] = {}
+    accel_lanes = set()
     for edge in net.getEdges(withInternal=False):
+        _, base = road.copy_of_id(edge.getID())
         for lane in edge.getLanes():
-            if edge.getID() == road.MERGE:
-                codes[lane.getID()] = ACCEL if lane.getID() == road.ACCEL_LANE else MAIN
+            if base == road.MERGE:
+                codes[lane.getID()] = ACCEL if road.copy_of_id(lane.getID())[1] == road.ACCEL_LANE else MAIN
+                if codes[lane.getID()] == ACCEL:
+                    accel_lanes.add(lane.getID())
             else:
-                codes[lane.getID()] = family[edge.getID()]
+                codes[lane.getID()] = family[base]
     for edge in net.getEdges(withInternal=False):
         for lane in edge.getLanes():
             for conn in lane.getOutgoing():
@@ -243,7 +253,7 @@ def _road_geometry(net_file: str) -> RoadGeometry:
     accel_length = net.getLane(road.ACCEL_LANE).getLength()
     shape = np.asarray(net.getLane(f"{road.RAMP_MERGE}_0").getShape())
     arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(shape, axis=0).T))])
-    return RoadGeometry(codes, accel_length, shape[:, 0], shape[:, 1], arc)
+    return RoadGeometry(codes, frozenset(accel_lanes), accel_length, shape[:, 0], shape[:, 1], arc)
 
 
 class Simulation:
@@ -251,6 +261,9 @@ class Simulation:
 
     ``reset`` removes the previous episode's cars and inserts the new ones in the running simulation
     (≈ 0.3 ms, no new process); an episode that writes FCD reloads SUMO with the FCD option instead.
+    ``copies`` > 1 puts that many copies of the road into the network, on the same coordinates, each with its own
+    edges and junctions: ``reset`` then places each car on the copy it is given, and one step advances the
+    episodes of all copies (SUMO keeps them independent to the bit: docs/architecture.md §4).
     """
 
     def __init__(
@@ -261,16 +274,18 @@ class Simulation:
         gui: bool = False,
         install: SumoInstall | None = None,
         extra_args: list[str] | None = None,
+        copies: int = 1,
     ) -> None:
         self.scenario = scenario
+        self.copies = copies
         self.install = install or find_sumo()
         self.backend_name = "traci" if gui else (backend or scenario.simulation.backend)
         self.gui = gui
         self._module: ModuleType = import_backend(self.backend_name)
         self.api = self._module  # libsumo: the module; traci: this simulation's own connection
         self._label = f"marl-hss-sumo-{id(self):x}"
-        self.net = road.build_network(install=self.install)
-        self.routes = _routes_file(scenario)
+        self.net = road.build_network(install=self.install, copies=copies)
+        self.routes = _routes_file(scenario, copies)
         self.extra_args = list(extra_args or [])
         self.geometry = _road_geometry(str(self.net.net_file))
         self._lane_code, self.accel_lane_length = self.geometry.lane_code, self.geometry.accel_lane_length
@@ -363,8 +378,19 @@ class Simulation:
         self.close()
 
     # ----------------------------------------------------------------------------------------------------------
-    def reset(self, cars: list[tuple[str, Spawn]], seed: int, fcd_file: Path | None = None) -> Snapshot:
-        """Start a new episode with ``cars`` = [(name, spawn)]; returns the snapshot after insertion."""
+    def reset(
+        self,
+        cars: list[tuple[str, Spawn]],
+        seed: int,
+        fcd_file: Path | None = None,
+        copy_of: list[int] | None = None,
+    ) -> Snapshot:
+        """Start a new episode with ``cars`` = [(name, spawn)], car k on copy ``copy_of[k]`` of the road (default:
+        all on copy 0); returns the snapshot after insertion, the cars in the order given."""
+        if copy_of is not None and any(not 0 <= c < self.copies for c in copy_of):
+            raise ValueError(
+                f"copy_of: every copy must lie in 0..{self.copies - 1}, got {sorted(set(copy_of))}"
+            )
         if not self._running or fcd_file is not None or self._fcd_file is not None:
             self.start(seed, fcd_file)  # a fresh run, so the FCD file holds just this episode
         else:
@@ -375,8 +401,8 @@ class Simulation:
             self._name.clear()
             self._changed()
         self._episode += 1
-        for name, spawn in cars:
-            self._add(name, spawn)
+        for k, (name, spawn) in enumerate(cars):
+            self._add(name, spawn, copy_of[k] if copy_of is not None else 0)
         # Insert standing (SUMO's insertion check would refuse a fast car close behind a slow one), then give
         # every car its speed at once; SUMO inserts at the end of a step.
         self._advance()
@@ -397,15 +423,15 @@ class Simulation:
                 )
         return snap
 
-    def _add(self, name: str, spawn: Spawn) -> None:
+    def _add(self, name: str, spawn: Spawn, copy: int = 0) -> None:
         api, half = self.api, self.scenario.vehicle.length / 2
         sumo_id = f"{name}.{self._episode}"
         route, lane, pos = self._place(
             spawn.on_ramp, spawn.x + half
         )  # spawns are centres; SUMO uses the front
         api.vehicle.add(
-            sumo_id, route, typeID=VTYPE_ID, depart="now", departLane=str(lane), departPos=f"{pos:.6f}",
-            departSpeed="0",
+            sumo_id, road.copy_id(route, copy), typeID=VTYPE_ID, depart="now", departLane=str(lane),
+            departPos=f"{pos:.6f}", departSpeed="0",
         )  # fmt: skip
         api.vehicle.setSpeedMode(sumo_id, 0)  # no safe speed, no accel limits: the shield alone keeps it safe
         api.vehicle.setLaneChangeMode(sumo_id, 0)  # no lane changes of SUMO's own; ours are never vetoed
@@ -591,6 +617,6 @@ class Simulation:
     def _at_lane_end(self, sumo_id: str) -> bool:
         vehicle = self.api.vehicle
         return (
-            vehicle.getLaneID(sumo_id) == road.ACCEL_LANE
+            vehicle.getLaneID(sumo_id) in self.geometry.accel_lanes
             and vehicle.getLanePosition(sumo_id) >= self.accel_lane_length - LANE_END_TOLERANCE
         )
