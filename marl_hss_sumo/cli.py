@@ -576,8 +576,6 @@ def train(
             run_name = name or f"{config.name}-{shield}-seed{schedule.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
             run_dir = out / run_name
             n_workers = _workers(workers)
-            if copies is None and schedule.copies != 1:  # --set train.copies=K
-                copies = schedule.copies
             tcfg = tr.TrainConfig(
                 **{**asdict(schedule), "workers": n_workers, "run_dir": str(run_dir),
                    "copies": _copies(copies, schedule.episodes_per_update, n_workers)}

@@ -22,7 +22,11 @@ SECTIONS: dict[str, type] = {"mappo": MAPPOConfig, "train": TrainConfig}
 assert tuple(SECTIONS) == TRAINING_SECTIONS
 # Keys of the schedule that a command sets by its own options, because they change where or how fast a run
 # goes, never what it computes.
-NOT_SETTABLE = {"train.run_dir": "use --out and --name", "train.workers": "use --workers"}
+NOT_SETTABLE = {
+    "train.run_dir": "use --out and --name",
+    "train.workers": "use --workers",
+    "train.copies": "use --copies",
+}
 
 
 @dataclass(frozen=True)

@@ -73,7 +73,7 @@ class Cell:
 
         resolved = resolve(self.scenario, self.overrides)
         train = asdict(checked(TrainConfig, {**resolved.train, "seed": self.seed}, "train"))
-        for key in ("workers", "run_dir"):  # where and how fast, never what
+        for key in ("workers", "copies", "run_dir"):  # where and how fast, never what
             train.pop(key)
         return {
             "scenario": resolved.scenario.to_dict(),

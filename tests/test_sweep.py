@@ -57,6 +57,7 @@ def test_set_reaches_mappo_and_the_schedule_with_types():
         ("mappo.epochs=2.5", "expected an integer, got 2.5"),
         ("mappo.epochs=0", "--set mappo.epochs is out of range: 0"),
         ("train.workers=4", "use --workers"),
+        ("train.copies=4", "use --copies"),
         ("train.run_dir=x", "use --out and --name"),
         ("trian.episodes=4", "unknown key 'trian'; known keys here: name, description, traffic"),
         ("mappo.gamma", "expected KEY=VALUE"),
