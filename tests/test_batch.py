@@ -186,3 +186,34 @@ def test_copies_need_an_env_factory_that_takes_them():
 
     with pytest.raises(TypeError, match="copies=2 needs an env factory that takes copies="):
         RolloutWorkers(CueMatchEnv, 1, copies=2)
+
+
+def test_the_actor_computes_each_row_alone():
+    rng = np.random.default_rng(1)
+    dims = [30, 128, 128, 5]
+    params = []
+    for n_in, n_out in zip(dims, dims[1:], strict=False):
+        params += [rng.normal(0, 1 / np.sqrt(n_in), (n_out, n_in)).astype(np.float32),
+                   rng.normal(0, 0.1, n_out).astype(np.float32)]  # fmt: skip
+    actor, obs = NumpyActor(params), rng.normal(size=(83, 30)).astype(np.float32)
+    together = actor.log_probs(obs)
+    for size in (1, 3, 8, 17):
+        pieces = [actor.log_probs(obs[i : i + size]) for i in range(0, len(obs), size)]
+        assert np.array_equal(np.concatenate(pieces), together)
+    counts = [8, 5, 0, 7]
+    rows = obs[: sum(counts)]
+    for deterministic in (False, True):
+        actions, logp = actor.act_rows(
+            rows, counts, [np.random.default_rng(k) for k in range(4)], deterministic
+        )
+        starts = np.cumsum([0, *counts])
+        for k, n in enumerate(counts):
+            alone = actor.act(rows[starts[k] : starts[k] + n], np.random.default_rng(k), deterministic)
+            assert np.array_equal(actions[starts[k] : starts[k] + n], alone[0])
+            assert np.array_equal(logp[starts[k] : starts[k] + n], alone[1])
+    # the same distribution as the log-probabilities say: sampled frequencies against exp(logp)
+    draws = np.concatenate(
+        [actor.act(np.repeat(obs[:1], 500, axis=0), np.random.default_rng(s), False)[0] for s in range(8)]
+    )
+    expected = np.exp(together[0].astype(np.float64))
+    assert np.abs(np.bincount(draws, minlength=5) / len(draws) - expected).max() < 0.03

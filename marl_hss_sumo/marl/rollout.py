@@ -1,8 +1,9 @@
 """Run one episode of a PettingZoo ``ParallelEnv`` with the shared actor, record it as a ``Trajectory``.
 
-Pure numpy (no torch): the rollout uses a numpy copy of the actor MLP. For the ≤ 8 × 30 inputs of one policy step a
-numpy forward is ≈ 2× faster than a torch one (no dispatcher, no autograd bookkeeping), and worker processes skip
-importing torch altogether. The learner recomputes log-probabilities with torch; both agree to ~1e-7.
+No torch: the rollout uses a compiled copy of the actor MLP (:class:`NumpyActor`). For the few rows of a policy step
+it is several times faster than torch (no dispatcher, no autograd bookkeeping), it computes each row alone (so a
+batch of episodes gets the numbers each episode would get alone), and worker processes skip importing torch
+altogether. The learner recomputes log-probabilities with torch; both agree to ~1e-6.
 
 Episode randomness is explicit: the env is reset with ``seed`` and the policy samples from a numpy ``Generator``
 built from ``episode_rng_seed``, so an episode depends only on (actor weights, env seed, sampling seed), never on
@@ -16,6 +17,8 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
+from marl_hss_sumo.jit import jit
 
 from .buffer import Trajectory
 
@@ -47,8 +50,72 @@ class EnvSpec:
         return cls(agents, int(np.prod(obs_shapes.pop())), state_dim, action_ns.pop())
 
 
+@jit
+def _dense(x, w, b, relu):
+    """x @ w + b (w: [in, out]), then ReLU if ``relu``; row by row, each output's sum over the inputs in index order
+    and kept apart from ``out`` (so LLVM vectorises it across the outputs). Every row runs the same code on its own
+    numbers: a row's result never depends on the other rows, as a BLAS product's may."""
+    n_out = w.shape[1]
+    out = np.empty((x.shape[0], n_out), np.float32)
+    acc = np.empty(n_out, np.float32)
+    for r in range(x.shape[0]):
+        for j in range(n_out):
+            acc[j] = b[j]
+        for k in range(w.shape[0]):
+            xk, wk = x[r, k], w[k]
+            for j in range(n_out):
+                acc[j] += xk * wk[j]
+        for j in range(n_out):
+            out[r, j] = max(acc[j], np.float32(0.0)) if relu else acc[j]
+    return out
+
+
+@jit
+def _log_softmax(h):
+    """Each row's log-probabilities, in float32, in place."""
+    for r in range(h.shape[0]):
+        top = h[r, 0]
+        for j in range(1, h.shape[1]):
+            top = max(top, h[r, j])
+        total = np.float32(0.0)
+        for j in range(h.shape[1]):
+            h[r, j] -= top
+            total += np.exp(h[r, j])
+        log_total = np.log(total)
+        for j in range(h.shape[1]):
+            h[r, j] -= log_total
+    return h
+
+
+@jit
+def _choose(logp, uniforms, deterministic):
+    """Each row's action and its log-probability: the first most likely (``deterministic``), or by inverse-CDF
+    sampling with the row's uniform in [0, 1)."""
+    n, m = logp.shape
+    actions, chosen = np.empty(n, np.int64), np.empty(n, np.float32)
+    cdf = np.empty(m, np.float32)
+    for r in range(n):
+        a = 0
+        if deterministic:
+            for j in range(1, m):
+                if logp[r, j] > logp[r, a]:
+                    a = j
+        else:
+            total = np.float32(0.0)
+            for j in range(m):
+                total += np.exp(logp[r, j])
+                cdf[j] = total
+            u = uniforms[r] * np.float64(total)
+            for j in range(m):
+                a += np.float64(cdf[j]) < u
+            a = min(a, m - 1)
+        actions[r], chosen[r] = a, logp[r, a]
+    return actions, chosen
+
+
 class NumpyActor:
-    """The actor MLP (Linear-ReLU-...-Linear, logits) evaluated with numpy; built from ``MAPPO.actor_params()``."""
+    """The actor MLP (Linear-ReLU-...-Linear, logits) without torch, compiled row by row (:func:`_dense`), so that
+    one call can serve the rows of several episodes; built from ``MAPPO.actor_params()``."""
 
     def __init__(self, params: Sequence[np.ndarray]):
         # params = [W0, b0, W1, b1, ...] as in torch (W: [out, in]); keep W transposed for x @ W.
@@ -56,31 +123,30 @@ class NumpyActor:
             (np.ascontiguousarray(params[k].T, dtype=np.float32), np.asarray(params[k + 1], np.float32))
             for k in range(0, len(params), 2)
         ]
+        self._no_uniforms = np.zeros(0)
 
     def log_probs(self, obs: np.ndarray) -> np.ndarray:
-        h = obs
+        h = np.ascontiguousarray(obs, dtype=np.float32)
         for k, (w, b) in enumerate(self.layers):
-            h = h @ w  # a new array: the in-place operations below never touch ``obs``
-            h += b
-            if k < len(self.layers) - 1:
-                np.maximum(h, 0.0, out=h)
-        # the ufuncs' reductions directly: what .max / .sum / np.cumsum call, without their Python wrappers
-        h -= np.maximum.reduce(h, axis=1, keepdims=True)
-        h -= np.log(np.add.reduce(np.exp(h), axis=1, keepdims=True))
-        return h
+            h = _dense(h, w, b, k < len(self.layers) - 1)
+        return _log_softmax(h)
 
     def act(
         self, obs: np.ndarray, rng: np.random.Generator, deterministic: bool
     ) -> tuple[np.ndarray, np.ndarray]:
         """Actions and their log-probabilities for a batch of observations ``[n, obs_dim]``."""
-        logp = self.log_probs(obs)
+        return self.act_rows(obs, [obs.shape[0]], [rng], deterministic)
+
+    def act_rows(
+        self, obs: np.ndarray, counts: Sequence[int], rngs: Sequence[np.random.Generator], deterministic: bool
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`act` for several episodes in one call: episode e's ``counts[e]`` rows follow each other in
+        ``obs`` and sample with ``rngs[e]`` (one uniform per agent, so the stream is fixed by each rng alone)."""
         if deterministic:
-            actions = logp.argmax(axis=1)
-        else:  # inverse-CDF sampling: one uniform per agent, so the stream is fixed by the rng alone
-            cdf = np.add.accumulate(np.exp(logp), axis=1)
-            u = rng.random((obs.shape[0], 1)) * cdf[:, -1:]
-            actions = np.minimum(np.add.reduce(cdf < u, axis=1), logp.shape[1] - 1)
-        return actions, logp[np.arange(obs.shape[0]), actions]
+            uniforms = self._no_uniforms
+        else:
+            uniforms = np.concatenate([rng.random(n) for rng, n in zip(rngs, counts, strict=True)])
+        return _choose(self.log_probs(obs), uniforms, deterministic)
 
 
 def run_episode(
@@ -190,8 +256,7 @@ def run_batch(
     """Play ``len(seeds)`` episodes side by side on an env with the batch API (``reset_batch``, ``step_batch``,
     ``acting``, ``state_batch``, ``episode_metrics(b)``: :class:`~marl_hss_sumo.env.MergeEnv` with ``copies``).
     Episode b is what ``run_episode(env, policy, seeds[b], episode_rng_seed=episode_rng_seeds[b], ...)`` plays,
-    to the bit: the env keeps the episodes apart, and the policy runs on each episode's rows alone (numpy's
-    matrix product may round a row differently in another batch)."""
+    to the bit: the env keeps the episodes apart, and the actor computes every row on its own."""
     spec = spec or EnvSpec.from_env(env)
     n_pool, batch = len(spec.agents), len(seeds)
     rng_seeds = list(episode_rng_seeds) if episode_rng_seeds is not None else [None] * batch
@@ -216,10 +281,12 @@ def run_batch(
         playing = [b for b in range(batch) if acting[b].any()]
         if max(lengths[b] for b in playing) >= max_steps:
             raise RuntimeError(f"episode did not end within {max_steps} steps")
-        actions, logp, ids = np.zeros((batch, n_pool), np.int64), np.zeros((batch, n_pool), np.float32), {}
-        for b in playing:
-            ids[b] = np.flatnonzero(acting[b])
-            actions[b, ids[b]], logp[b, ids[b]] = policy.act(obs[b, ids[b]], rngs[b], deterministic)
+        actions, logp = np.zeros((batch, n_pool), np.int64), np.zeros((batch, n_pool), np.float32)
+        ids = {b: np.flatnonzero(acting[b]) for b in playing}
+        # one forward for the agents of every episode, in episode order (acting's rows), each row on its own
+        actions[acting], logp[acting] = policy.act_rows(
+            obs[acting], [len(ids[b]) for b in playing], [rngs[b] for b in playing], deterministic
+        )
         out = env.step_batch(actions)
         obs, rewards, still_there = out.observations, out.rewards.astype(np.float32), env.acting()
         # gone without a flag: treat as terminal (no bootstrap from an unknown future)
