@@ -17,7 +17,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from marl_hss_sumo.marl.workers import WorkerError, usable_cpus
+from marl_hss_sumo.marl.workers import MAX_AUTO_COPIES, WorkerError, default_copies, usable_cpus
 from marl_hss_sumo.scenario import TRAINING_SECTIONS, ScenarioError, ShieldMode, load_scenario
 from marl_hss_sumo.shield.params import Barrier
 from marl_hss_sumo.sumo.locate import SumoError, backend_available, find_sumo
@@ -450,13 +450,8 @@ def _short(err: Exception) -> str:
 _SLUG = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")  # a run directory's name: one folder, never a path
 
 
-MAX_AUTO_COPIES = 16  # the most episodes a worker plays side by side unless told (docs/results.md, issue 12)
-
-
 def _copies(requested: int | None, episodes: int, workers: int) -> int:
-    """Episodes each worker plays side by side in one SUMO: by default as many as a batch of ``episodes`` gives
-    each of the ``workers``, at most MAX_AUTO_COPIES; like the worker count it changes nothing but the wall time."""
-    return requested if requested is not None else min(MAX_AUTO_COPIES, -(-episodes // workers))
+    return requested if requested is not None else default_copies(episodes, workers)
 
 
 CopiesOpt = Annotated[

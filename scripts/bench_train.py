@@ -2,12 +2,13 @@
 cvxpy solver against the closed form, and the slope of the memory over a long run.
 
     python scripts/bench_train.py [--episodes 400] [--workers 1 2] [--cavs 2 4 8 12] [--solvers closed_form cvxpy]
-                                  [--rss-episodes 0] [--scenario moderate]
+                                  [--rss-episodes 0] [--scenario moderate] [--copies K]
 
 Each measurement is a real `train()` run on the paper's schedule (SUMO, shield, MAPPO updates, an evaluation of
 20 episodes every 200, checkpoints, CSV and TensorBoard logs) in a temporary run directory, with every episode
 holding exactly the given number of CAVs (``traffic.cav_count_draws = [[n, n]]``; no CAV count given: the
-scenario's own draw). Its rate excludes only the worker start-up, so the projection is 20,000 / rate. The split into
+scenario's own draw), each worker playing ``--copies`` episodes side by side (default: as ``train``, its share of
+a batch). Its rate excludes only the worker start-up, so the projection is 20,000 / rate. The split into
 rollouts, updates and evaluations comes from the run's own ``perf/*`` TensorBoard scalars. ``--rss-episodes N``
 adds one run of N episodes that samples the resident memory of the trainer and its workers together after every
 batch, and reports it at 10 % of the run and at the end. This shared machine's speed drifts from minute to minute:
@@ -25,6 +26,7 @@ from pathlib import Path
 
 from marl_hss_sumo.env.merge_env import env_from_config
 from marl_hss_sumo.marl.trainer import TrainConfig, train
+from marl_hss_sumo.marl.workers import default_copies
 from marl_hss_sumo.scenario import load_scenario
 
 PAPER_EPISODES = 20_000
@@ -57,7 +59,7 @@ def tree_rss_mb(pid: int | None = None) -> float:
 
 def measure(
     scenario: str, workers: int, episodes: int, cavs: int | None = None, solver: str = "closed_form",
-    rss: list[tuple[int, float]] | None = None,
+    rss: list[tuple[int, float]] | None = None, copies: int | None = None,
 ) -> tuple[float, dict[str, float]]:  # fmt: skip
     overrides = [f"shield.solver={solver}"] + (
         [f"traffic.cav_count_draws=[[{cavs}, {cavs}]]"] if cavs else []
@@ -76,7 +78,12 @@ def measure(
         train(
             factory,
             None,
-            TrainConfig(episodes=episodes, workers=workers, run_dir=str(run_dir)),
+            TrainConfig(
+                episodes=episodes,
+                workers=workers,
+                run_dir=str(run_dir),
+                copies=default_copies(TrainConfig.episodes_per_update, workers) if copies is None else copies,
+            ),  # fmt: skip
             progress=progress,
         )
         return last["rate"], perf_split(run_dir)
@@ -104,6 +111,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--solvers", nargs="*", default=["closed_form", "cvxpy"])
     parser.add_argument("--rss-episodes", type=int, default=0, help="episodes of the memory run (0: none)")
     parser.add_argument("--scenario", default="moderate")
+    parser.add_argument("--copies", type=int, help="episodes side by side per worker (default: as train)")
     args = parser.parse_args(argv)
     print(
         f"{args.scenario}, shield hss, {args.episodes} training episodes per measurement, evaluations included\n"
@@ -114,7 +122,7 @@ def main(argv: list[str] | None = None) -> None:
     for cavs in args.cavs or [None]:
         for workers in args.workers:
             start = time.perf_counter()
-            rate, split = measure(args.scenario, workers, args.episodes, cavs)
+            rate, split = measure(args.scenario, workers, args.episodes, cavs, copies=args.copies)
             base = base or rate
             label = f"{cavs or 'drawn'}, {workers}"
             print(row(label, rate, base, split, args.episodes, time.perf_counter() - start), flush=True)
@@ -124,13 +132,15 @@ def main(argv: list[str] | None = None) -> None:
         base = None
         for solver in args.solvers:
             start = time.perf_counter()
-            rate, split = measure(args.scenario, max(args.workers), args.episodes, solver=solver)
+            rate, split = measure(
+                args.scenario, max(args.workers), args.episodes, solver=solver, copies=args.copies
+            )
             base = base or rate
             print(row(solver, rate, base, split, args.episodes, time.perf_counter() - start), flush=True)
 
     if args.rss_episodes:
         samples: list[tuple[int, float]] = []
-        measure(args.scenario, max(args.workers), args.rss_episodes, rss=samples)
+        measure(args.scenario, max(args.workers), args.rss_episodes, rss=samples, copies=args.copies)
         early = next(mb for done, mb in samples if done >= args.rss_episodes // 10)
         peak_late = max(mb for done, mb in samples if done >= args.rss_episodes // 10)
         print(f"\nmemory ({max(args.workers)} workers, trainer + workers): {early:.0f} MB at episode "

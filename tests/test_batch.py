@@ -217,3 +217,25 @@ def test_the_actor_computes_each_row_alone():
     )
     expected = np.exp(together[0].astype(np.float64))
     assert np.abs(np.bincount(draws, minlength=5) / len(draws) - expected).max() < 0.03
+
+
+@pytest.mark.sumo
+def test_an_fcd_episode_on_a_several_copy_env_is_the_lone_episode_on_the_road_of_the_xml(tmp_path):
+    """FCD written by an env with copies replays on the one-copy network: the first copy keeps the XML's ids."""
+
+    def timesteps(env: MergeEnv, path) -> list[str]:
+        obs, _ = env.reset(seed=21, options={"fcd_file": str(path)})
+        while env.agents:
+            env.step(dict.fromkeys(env.agents, 3))  # FASTER
+        env.reset_batch([22, 23][: env.copies])  # SUMO reloads without FCD: the file is complete
+        text = path.read_text()
+        return text[text.index("<timestep") : text.rindex("</timestep>")].splitlines()
+
+    written = []
+    for copies in (1, 3):  # one libsumo simulation per process: one after the other
+        env = MergeEnv("light", copies=copies)
+        try:
+            written.append(timesteps(env, tmp_path / f"copies{copies}.xml"))
+        finally:
+            env.close()
+    assert written[0] == written[1] and len(written[0]) > 100

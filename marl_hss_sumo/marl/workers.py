@@ -59,6 +59,15 @@ def usable_cpus() -> int:
     return max(1, len(os.sched_getaffinity(0)))
 
 
+MAX_AUTO_COPIES = 16  # the most episodes a worker plays side by side unless told (docs/results.md, issue 12)
+
+
+def default_copies(batch_episodes: int, workers: int) -> int:
+    """Episodes each worker plays side by side by default: its share of a batch of ``batch_episodes``, at most
+    MAX_AUTO_COPIES (at K = 10 and 16 a rollout step costs the same, docs/results.md)."""
+    return max(1, min(MAX_AUTO_COPIES, -(-batch_episodes // workers)))
+
+
 TASK_TIMEOUT_S = 300.0  # no result from any busy worker for this long: hung (an episode takes well under 1 s)
 
 
