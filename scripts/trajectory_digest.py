@@ -5,7 +5,7 @@
 For each variant (shield paper / braking / none, both lane-change-heavy and random policies) it runs seeded
 episodes and hashes, per variant, three streams separately so that a change can be located:
 
-- ``trajectory``: every playing car's position, speed and lane after each policy step (what SUMO did);
+- ``trajectory``: every car's position, speed and lane after each policy step (what SUMO did);
 - ``shield``: every agent's shield telemetry per step (interventions, infeasible, lane-change counters, TH);
 - ``rewards``: the regional and local rewards and their terms, rounded to 12 significant digits (a different
   but equally exact exp/log may move the last bit; more than that is a real change);
@@ -51,10 +51,9 @@ def digest_variant(
             obs, _ = env.reset(seed=seed + episode)
             while env.agents:
                 obs, rewards, _, _, infos = env.step(act(env, rng))
-                kin, playing = env.sim.kinematics(), set(env.agents)  # an ended episode's cars leave SUMO
-                cars = [i for i, name in enumerate(kin.names) if name in playing]
-                streams["trajectory"].update(repr(([kin.names[i] for i in cars], kin.x[cars].tolist(), kin.y[cars].tolist(),
-                                                   kin.speed[cars].tolist(), kin.lane[cars].tolist())).encode())  # fmt: skip
+                kin = env.sim.kinematics()
+                streams["trajectory"].update(repr((kin.names, kin.x.tolist(), kin.y.tolist(),
+                                                   kin.speed.tolist(), kin.lane.tolist())).encode())  # fmt: skip
                 for agent in sorted(infos):
                     info = infos[agent]
                     streams["shield"].update(repr([agent] + [info[k] for k in SHIELD_KEYS]).encode())

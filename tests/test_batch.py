@@ -157,12 +157,41 @@ def test_bad_batches_are_clear_errors():
             env.step_batch(np.zeros((3, len(env.possible_agents)), int))
         with pytest.raises(ValueError, match=r"action 9 of cav_0 in episode 1"):
             env.step_batch(np.array([[1] * len(env.possible_agents), [9] * len(env.possible_agents)]))
+        env.reset_batch([1, 2])
+        with pytest.raises(RuntimeError, match="use step_batch"):
+            env.step({})
+        with pytest.raises(IndexError, match="episode 2 is not in the batch of 2"):
+            env.episode_metrics(2)
+    finally:
+        env.close()
+    env = MergeEnv("light", copies=2)
+    try:
+        with pytest.raises(RuntimeError, match="call reset"):
+            env.step_batch(np.zeros((1, len(env.possible_agents)), int))
     finally:
         env.close()
     with pytest.raises(ValueError, match="copies must be an integer"):
         MergeEnv("light", copies=0)
+    with pytest.raises(ValueError, match="copies must be an integer"):
+        MergeEnv("light", copies=True)
     with pytest.raises(ValueError, match="a view shows one episode"):
         MergeEnv("light", copies=2, render_mode="rgb_array")
+
+
+@pytest.mark.sumo
+def test_every_copy_orders_its_cars_ids_as_the_first_copy():
+    """SUMO reports a step's collisions ordered by vehicle id, and which pair of a chain collision is recorded
+    depends on that order: every episode's SUMO ids (name.episode) must sort as the first's (cav_1 before cav_10)."""
+    env = MergeEnv(load_scenario("moderate", ["traffic.cav_count_draws=[[12, 12]]"]), copies=3)
+    try:
+        names = env._group_names
+        assert len(names[0]) == 12
+        first = sorted(range(12), key=lambda i: f"{names[0][i]}.7")
+        assert first[:3] == [0, 1, 10]
+        for group in names[1:]:
+            assert sorted(range(12), key=lambda i: f"{group[i]}.7") == first
+    finally:
+        env.close()
 
 
 def _task(i: int, **kwargs) -> EpisodeTask:

@@ -117,8 +117,9 @@ class MergeEnv(ParallelEnv):
             )
         if shield not in get_args(ShieldMode):
             raise ValueError(f"shield must be one of {', '.join(get_args(ShieldMode))}, got {shield!r}")
-        if not isinstance(copies, int) or copies < 1:
+        if isinstance(copies, bool) or not isinstance(copies, int | np.integer) or copies < 1:
             raise ValueError(f"copies must be an integer >= 1, got {copies!r}")
+        copies = int(copies)
         if copies > 1 and (gui or render_mode is not None):
             raise ValueError("a view shows one episode: use copies=1 with gui or render_mode")
         self.scenario = cfg = load_scenario(scenario) if isinstance(scenario, str) else scenario
@@ -126,9 +127,11 @@ class MergeEnv(ParallelEnv):
         self.copies = copies
         self.possible_agents = [f"cav_{i}" for i in range(cfg.traffic.max_cavs)]
         self._pool = pool = len(self.possible_agents)
-        # group g's agents: the pool's names, with "@g" beyond the first group (SUMO needs one id per car)
+        # group g's agents: the pool's names, with "#g" beyond the first group (SUMO needs one id per car). "#" sorts
+        # before the digits, as the "." of a SUMO id ("cav_1.5") does: SUMO orders its collisions by id, so every
+        # group's cars come in the first group's order
         self._group_names = [
-            [a if g == 0 else f"{a}@{g}" for a in self.possible_agents] for g in range(copies)
+            [a if g == 0 else f"{a}#{g}" for a in self.possible_agents] for g in range(copies)
         ]
         self._slot = {
             name: g * pool + i for g, names in enumerate(self._group_names) for i, name in enumerate(names)
@@ -158,6 +161,7 @@ class MergeEnv(ParallelEnv):
             np.zeros(1, np.int64),
         )
         self._batch = 1  # episodes of the batch being played
+        self._started = False
         self._allocate()
 
     # -- PettingZoo API --------------------------------------------------------------------------------------
@@ -198,6 +202,11 @@ class MergeEnv(ParallelEnv):
         return {a: observations[i] for i, a in enumerate(self.agents)}, {a: {} for a in self.agents}
 
     def step(self, actions: dict[str, int]):
+        self._check_started("step")
+        if self._batch != 1:
+            raise RuntimeError(
+                f"step: the env plays a batch of {self._batch} episodes (reset_batch): use step_batch, or reset()"
+            )
         acting = list(self.agents)
         chosen = np.full(len(acting), NO_ACTION, np.int64)
         for i, agent in enumerate(acting):
@@ -205,7 +214,7 @@ class MergeEnv(ParallelEnv):
                 action = int(actions[agent])
                 if not 0 <= action < len(ACTION_NAMES):
                     raise ValueError(
-                        f"action {actions[agent]!r} of {agent} is not in Discrete(5) ({ACTION_NAMES})"
+                        f"action {actions[agent]!r} of {agent} is not in Discrete({len(ACTION_NAMES)}) ({ACTION_NAMES})"
                     )
                 chosen[i] = action
         slots = np.array([self._slot[a] for a in acting], dtype=np.int64)
@@ -223,6 +232,7 @@ class MergeEnv(ParallelEnv):
     def reset_batch(self, seeds: Sequence[int]) -> np.ndarray:
         """Start ``len(seeds)`` (at most ``copies``) episodes side by side, episode b as ``reset(seed=seeds[b])``
         would. Returns their observations, float32 (B, pool, obs_dim), zero rows for agents not in an episode."""
+        seeds = list(seeds)
         if not 1 <= len(seeds) <= self.copies:
             raise ValueError(f"reset_batch: 1 to {self.copies} seeds (the env's copies), got {len(seeds)}")
         slots, observations = self._reset_groups([int(s) for s in seeds], [None] * len(seeds))
@@ -231,20 +241,25 @@ class MergeEnv(ParallelEnv):
     def step_batch(self, actions: np.ndarray) -> BatchStep:
         """One policy step of every episode of the batch: ``actions`` (B, pool) ints, read for the agents still
         in their episodes (:meth:`acting`); ``NO_ACTION`` keeps an agent's targets. An episode that is over
-        stays over (no agents) until the next :meth:`reset_batch`."""
+        stays over (no agents) until the next :meth:`reset_batch`; when all are, nothing moves."""
+        self._check_started("step_batch")
         actions = np.asarray(actions)
         if actions.shape != (self._batch, self._pool) or not np.issubdtype(actions.dtype, np.integer):
             raise ValueError(f"step_batch: actions must be integers of shape {(self._batch, self._pool)}, "
                              f"got {actions.dtype} {actions.shape}")  # fmt: skip
         acting = self.acting()
         slots = np.flatnonzero(acting.reshape(-1))
+        if not len(slots):
+            nothing = np.zeros(acting.shape, bool)
+            obs = np.zeros((*acting.shape, *self._obs_space.shape), np.float32)
+            return BatchStep(obs, np.zeros(acting.shape), acting, nothing, nothing.copy())
         chosen = actions.reshape(-1)[slots].astype(np.int64)
         bad = (chosen < NO_ACTION) | (chosen >= len(ACTION_NAMES))
         if bad.any():
             slot = int(slots[np.argmax(bad)])
             raise ValueError(
                 f"step_batch: action {int(chosen[np.argmax(bad)])} of {self.possible_agents[slot % self._pool]} "
-                f"in episode {slot // self._pool} is not in Discrete(5) ({ACTION_NAMES}) or NO_ACTION"
+                f"in episode {slot // self._pool} is not in Discrete({len(ACTION_NAMES)}) ({ACTION_NAMES}) or NO_ACTION"
             )
         observations, _, _, regional, terminated, truncated, _, _ = self._step_groups(slots, chosen)
         return BatchStep(
@@ -266,7 +281,13 @@ class MergeEnv(ParallelEnv):
 
     def state(self) -> np.ndarray:
         """Per slot (present, its kinematics or zeros), then the episode's progress; float32."""
+        if self._batch != 1:
+            raise RuntimeError(f"state: the env plays a batch of {self._batch} episodes: use state_batch")
         return self._state(0)
+
+    def _check_started(self, what: str) -> None:
+        if not self._started:
+            raise RuntimeError(f"{what}: no episode yet; call reset() (or reset_batch) first")
 
     def state_batch(self) -> np.ndarray:
         """:meth:`state` of every episode of the batch, float32 (B, state_dim)."""
@@ -333,6 +354,8 @@ class MergeEnv(ParallelEnv):
     def episode_metrics(self, episode: int = 0) -> dict[str, float]:
         """Summary of the episode so far (the paper's evaluation metrics plus the shield's telemetry); ``episode``:
         which of a batch's."""
+        if not 0 <= episode < self._batch:
+            raise IndexError(f"episode_metrics: episode {episode} is not in the batch of {self._batch}")
         e = self._episodes[episode]
         n, totals = max(1, e.n_cars), e.totals
         cars = self._cars[episode * self._pool : (episode + 1) * self._pool]
@@ -371,6 +394,7 @@ class MergeEnv(ParallelEnv):
             self._viewer.finish_recording()  # an episode cut short still leaves its files
         self._batch = len(seeds)
         self._allocate()
+        self._idx_cache = ([], np.zeros(0, np.int64), np.zeros(1, np.int64))
         placed, copy_of, slots, from_ramp = [], [], [], []
         for g, (seed, spawns) in enumerate(zip(seeds, given, strict=True)):
             spawns = spawns or draw_spawns(self.scenario.traffic, seed)
@@ -384,6 +408,7 @@ class MergeEnv(ParallelEnv):
             slots += range(g * self._pool, g * self._pool + len(spawns))
             from_ramp += [s.on_ramp for s in spawns]
         snap = self.sim.reset(placed, seeds[0], fcd_file, copy_of=copy_of)
+        self._started = True
         self.dt = dt = self.sim.dt
         self._shield_constants = shield_constants(
             self.scenario.shield, dt
@@ -487,6 +512,8 @@ class MergeEnv(ParallelEnv):
                 ending.add(group)
             left += events.left
             if ending and end_on_crash:
+                if not {self._slot[name] // pool for name in sim.names} - ending:
+                    break  # no other episode goes on: the cars stay where they are, as after any episode's end
                 ended.update(self._end_by_crash(ending))
         return crashed, left, ended
 
@@ -512,8 +539,8 @@ class MergeEnv(ParallelEnv):
         return v_cmd, lateral, sideways
 
     def _end_by_crash(self, groups: set[int]) -> dict[int, list[int]]:
-        """A crash ended the episodes ``groups``: remember their cars where they are now (as :meth:`_after_step`
-        would), and take them out of SUMO, which goes on stepping the other episodes."""
+        """A crash ended the episodes ``groups`` while others go on: remember their cars where they are now (as
+        :meth:`_after_step` would), and take them out of SUMO, which goes on stepping the other episodes."""
         final = self.sim.kinematics()
         if not len(final):
             return {g: [] for g in groups}

@@ -1,4 +1,5 @@
-"""Run one episode of a PettingZoo ``ParallelEnv`` with the shared actor, record it as a ``Trajectory``.
+"""Run an episode of a PettingZoo ``ParallelEnv`` with the shared actor (or several side by side on an env with the
+batch API: :func:`run_batch`), and record each as a ``Trajectory``.
 
 No torch: the rollout uses a compiled copy of the actor MLP (:class:`NumpyActor`). For the few rows of a policy step
 it is several times faster than torch (no dispatcher, no autograd bookkeeping), it computes each row alone (so a

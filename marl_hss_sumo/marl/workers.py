@@ -68,7 +68,9 @@ def default_copies(batch_episodes: int, workers: int) -> int:
     return max(1, min(MAX_AUTO_COPIES, -(-batch_episodes // workers)))
 
 
-TASK_TIMEOUT_S = 300.0  # no result from any busy worker for this long: hung (an episode takes well under 1 s)
+TASK_TIMEOUT_S = (
+    300.0  # no result from any busy worker for this long: hung (a chunk of 16 episodes takes seconds)
+)
 
 
 @dataclass(frozen=True)

@@ -394,8 +394,9 @@ class Simulation:
         if not self._running or fcd_file is not None or self._fcd_file is not None:
             self.start(seed, fcd_file)  # a fresh run, so the FCD file holds just this episode
         else:
+            present = set(self.api.vehicle.getIDList())
             for sumo_id in self._sumo_id.values():
-                if sumo_id in self.api.vehicle.getIDList():
+                if sumo_id in present:
                     self.api.vehicle.remove(sumo_id)
             self._sumo_id.clear()
             self._name.clear()
