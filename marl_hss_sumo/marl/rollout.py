@@ -224,17 +224,11 @@ def run_episode(
         obs_rows.append(obs_row(obs_dict))
         states.append(np.asarray(env.state(), np.float32).reshape(-1))
 
-    traj = Trajectory(
-        obs=np.stack(obs_rows),
-        state=np.stack(states),
-        actions=np.stack(actions) if actions else np.zeros((0, n_pool), np.int64),
-        logp=np.stack(logps) if logps else np.zeros((0, n_pool), np.float32),
-        rewards=np.stack(rewards) if rewards else np.zeros((0, n_pool), np.float32),
-        alive=np.stack(alive) if alive else np.zeros((0, n_pool), bool),
-        terminated=np.stack(terms) if terms else np.zeros((0, n_pool), bool),
-        truncated=np.stack(truncs) if truncs else np.zeros((0, n_pool), bool),
-        env_seed=int(seed),
-    )
+    traj = _trajectory(
+        {"obs": obs_rows, "state": states, "actions": actions, "logp": logps, "rewards": rewards, "alive": alive,
+         "terminated": terms, "truncated": truncs},
+        n_pool, seed,
+    )  # fmt: skip
     metrics: dict[str, float] = {
         "reward": total_reward,
         "length": float(traj.length),
@@ -306,15 +300,17 @@ def run_batch(
     results: list[tuple[Trajectory | None, dict[str, float]]] = []
     for b in range(batch):
         metrics = {"reward": totals[b], "length": float(lengths[b]), "n_agents": float(n_agents_start[b])}
-        traj = None
-        if record:
-            row = columns[b]
-            traj = Trajectory(
-                **{key: np.stack(row[key]) if row[key] else _EMPTY[key](n_pool) for key in row},
-                env_seed=int(seeds[b]),
-            )
+        traj = _trajectory(columns[b], n_pool, seeds[b]) if record else None
         results.append((traj, _with_env_metrics(env, metrics, b)))
     return results
+
+
+def _trajectory(rows: dict[str, list[np.ndarray]], n_pool: int, seed: int) -> Trajectory:
+    """An episode's per-step rows stacked into its ``Trajectory``; an episode without steps gets empty columns."""
+    return Trajectory(
+        **{key: np.stack(values) if values else _EMPTY[key](n_pool) for key, values in rows.items()},
+        env_seed=int(seed),
+    )
 
 
 _EMPTY = {  # the columns of an episode without steps
