@@ -55,6 +55,21 @@ def test_forced_rear_end_collision_is_detected(sim):
     assert sim.names == []  # crashed cars are removed
 
 
+def test_a_chain_collision_crashes_every_car_in_it(sim):
+    # a hits b and b hits c in the same step: SUMO reports both pairs, and c has crashed, not left the road
+    sim.reset(
+        [("c", Spawn(False, 100.0, 10.0)), ("b", Spawn(False, 80.0, 25.0)), ("a", Spawn(False, 60.0, 40.0))],
+        seed=0,
+    )
+    events = _run(sim, 60, speeds={"c": 10.0, "b": 25.0, "a": 40.0})
+    crashes = [c for e in events for c in e.crashes]
+    assert sorted(n for c in crashes for n in c.names) == ["a", "b", "c"]
+    assert len({c.time for c in crashes}) == 1  # one step
+    assert all(c.kind == "rear-end" for c in crashes)
+    assert not any(e.left for e in events)
+    assert sim.names == []
+
+
 def test_forced_side_collision_is_detected(sim):
     # a ramp car on the acceleration lane beside a main-road car, pushed sideways into it
     sim.reset([("main", Spawn(False, 342.0, 15.0)), ("ramp", Spawn(True, 340.0, 15.0))], seed=0)

@@ -593,16 +593,18 @@ class Simulation:
         seen: set[str] = set()
         for collision in collisions:
             pair = tuple(self._name[v] for v in (collision.collider, collision.victim) if v in self._name)
-            if not pair or any(p in seen for p in pair):
+            # a chain (a hits b, b hits c in one step) comes as two pairs: c crashed too, it did not leave
+            new = tuple(p for p in pair if p not in seen)
+            if not new:
                 continue
-            seen.update(pair)
+            seen.update(new)
             kind = "side" if collision.type == "side" else "rear-end"
             if before is not None and len(pair) == 2:
                 where = before.index()
                 if pair[0] in where and pair[1] in where:
                     lateral = abs(before.y[where[pair[0]]] - before.y[where[pair[1]]])
                     kind = "rear-end" if lateral < 0.5 * self.scenario.vehicle.width else "side"
-            events.crashes.append(Crash(pair, kind, time))
+            events.crashes.append(Crash(new, kind, time))
         for sumo_id, name in list(self._name.items()):
             if name in seen:
                 continue
