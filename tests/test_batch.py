@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from marl_hss_sumo.env.merge_env import NO_ACTION, MergeEnv, env_from_config
-from marl_hss_sumo.marl.rollout import EnvSpec, NumpyActor, run_batch, run_episode
+from marl_hss_sumo.marl.rollout import EnvSpec, NumpyActor, _BatchOfOne, run_batch, run_episode
 from marl_hss_sumo.marl.trainer import TrainConfig, train
 from marl_hss_sumo.marl.workers import EpisodeTask, RolloutWorkers, chunks
 from marl_hss_sumo.scenario import load_scenario
@@ -88,7 +88,9 @@ def test_an_episode_beside_others_is_the_episode_alone(shield, overrides, copies
 
 
 @pytest.mark.sumo
-def test_run_batch_records_the_trajectories_run_episode_records():
+def test_run_batch_records_the_trajectories_the_pettingzoo_api_plays_alone():
+    """Side by side through the batch API, and one at a time through reset/step as any ParallelEnv is played
+    (``_BatchOfOne``, what ``run_episode`` uses for envs without the batch API): the same trajectories."""
     env = MergeEnv("moderate", shield="hss", copies=4)
     try:
         spec = EnvSpec.from_env(env)
@@ -99,14 +101,21 @@ def test_run_batch_records_the_trajectories_run_episode_records():
             params += [rng.normal(0, 0.3, (n_out, n_in)).astype(np.float32), np.zeros(n_out, np.float32)]
         policy, seeds, rng_seeds = NumpyActor(params), [11, 12, 13, 14], [(7, 0, k) for k in range(4)]
         batch = run_batch(env, policy, seeds, episode_rng_seeds=rng_seeds, spec=spec)
+        pettingzoo = _BatchOfOne(env, spec, options=None)
         for (traj, metrics), seed, rng_seed in zip(batch, seeds, rng_seeds, strict=True):
-            alone, alone_metrics = run_episode(env, policy, seed, episode_rng_seed=rng_seed, spec=spec)
+            ((alone, alone_metrics),) = run_batch(
+                pettingzoo, policy, [seed], episode_rng_seeds=[rng_seed], spec=spec
+            )
             assert metrics == alone_metrics
             for key in ("obs", "state", "actions", "logp", "rewards", "alive", "terminated", "truncated"):
                 assert np.array_equal(getattr(traj, key), getattr(alone, key)), key
         greedy = run_batch(env, policy, seeds[:3], deterministic=True, record=False, spec=spec)
         for (traj, metrics), seed in zip(greedy, seeds, strict=False):
             assert traj is None
+            assert (
+                metrics
+                == run_batch(pettingzoo, policy, [seed], deterministic=True, record=False, spec=spec)[0][1]
+            )
             assert metrics == run_episode(env, policy, seed, deterministic=True, record=False, spec=spec)[1]
     finally:
         env.close()

@@ -35,6 +35,7 @@ from marl_hss_sumo.env import kernels
 from marl_hss_sumo.env import observation as obs_mod
 from marl_hss_sumo.env.kernels import CAR, COUNTS, LANE_CHANGE, NONE, REWARD, ROAD
 from marl_hss_sumo.jit import record
+from marl_hss_sumo.marl.rollout import BatchStep
 from marl_hss_sumo.scenario import RewardConfig, Scenario, ShieldMode, Spawn, draw_spawns, load_scenario
 from marl_hss_sumo.shield.barriers import RESULT, certify_rows
 from marl_hss_sumo.shield.barriers import constants as shield_constants
@@ -70,18 +71,6 @@ class _Episode:
 
     def __post_init__(self) -> None:
         self.last_step = (self.no_counts, [])
-
-
-@dataclass(frozen=True)
-class BatchStep:
-    """:meth:`MergeEnv.step_batch`'s result, (episodes, pool) arrays indexed like ``possible_agents``; rows of
-    agents that did not act are zero (``acted`` False)."""
-
-    observations: np.ndarray  # float32 (B, pool, obs_dim)
-    rewards: np.ndarray  # the regional rewards (B, pool)
-    acted: np.ndarray  # bool (B, pool): the agents of the step
-    terminated: np.ndarray  # bool (B, pool)
-    truncated: np.ndarray  # bool (B, pool)
 
 
 class MergeEnv(ParallelEnv):

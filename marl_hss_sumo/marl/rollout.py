@@ -169,72 +169,83 @@ def run_episode(
     ``env.state()``; the actions, and so the metrics, are the same.
     Metrics: ``reward`` (sum over steps of the mean raw reward of the agents that acted), ``length`` (policy steps),
     ``n_agents`` (agents at reset), plus every item of ``env.episode_metrics()`` when the env has that method.
+
+    It is :func:`run_batch` with a batch of one: an env with the batch API plays it as such, any other
+    ``ParallelEnv`` through :class:`_BatchOfOne`, and so does an env with reset ``options`` or a render mode (its
+    PettingZoo ``reset`` and ``step`` record and show the episode). One loop plays every episode.
     """
     spec = spec or EnvSpec.from_env(env)
-    index = {a: i for i, a in enumerate(spec.agents)}
-    n_pool = len(spec.agents)
-    rng = np.random.default_rng(
-        np.random.SeedSequence(seed if episode_rng_seed is None else episode_rng_seed)
-    )
-
-    obs_dict, _ = env.reset(seed=seed, options=options)
-    n_agents_start = len(env.agents)
-
-    def obs_row(d: dict[str, Any]) -> np.ndarray:
-        row = np.zeros((n_pool, spec.obs_dim), np.float32)
-        if d:  # one conversion for all agents
-            row[[index[a] for a in d]] = np.asarray(list(d.values()), np.float32).reshape(len(d), -1)
-        return row
-
-    if not record:
-        return _play_unrecorded(env, policy, rng, deterministic, obs_dict, n_agents_start, max_steps)
-    obs_rows = [obs_row(obs_dict)]
-    states = [np.asarray(env.state(), np.float32).reshape(-1)]
-    actions, logps, rewards, alive, terms, truncs = [], [], [], [], [], []
-    total_reward = 0.0
-    while env.agents:
-        if len(actions) >= max_steps:
-            raise RuntimeError(f"episode did not end within {max_steps} steps")
-        agents = list(env.agents)
-        ids = np.array([index[a] for a in agents])
-        # One batched forward for all agents; the observations are already in the row built from the last step.
-        act, lp = policy.act(obs_rows[-1][ids], rng, deterministic)
-        obs_dict, rew, term, trunc, _ = env.step(dict(zip(agents, act.tolist(), strict=True)))
-
-        a_row = np.zeros(n_pool, np.int64)
-        lp_row = np.zeros(n_pool, np.float32)
-        r_row = np.zeros(n_pool, np.float32)
-        alive_row = np.zeros(n_pool, bool)
-        term_row = np.zeros(n_pool, bool)
-        trunc_row = np.zeros(n_pool, bool)
-        a_row[ids], lp_row[ids], alive_row[ids] = act, lp, True
-        r_row[ids] = [rew[a] for a in agents]
-        trunc_row[ids] = [bool(trunc[a]) for a in agents]
-        still_there = set(env.agents)
-        # gone without a flag: treat as terminal (no bootstrap from an unknown future)
-        term_row[ids] = [bool(term[a]) or (a not in still_there and not trunc[a]) for a in agents]
-        total_reward += _mean_reward(r_row[ids])
-
-        actions.append(a_row)
-        logps.append(lp_row)
-        rewards.append(r_row)
-        alive.append(alive_row)
-        terms.append(term_row)
-        truncs.append(trunc_row)
-        obs_rows.append(obs_row(obs_dict))
-        states.append(np.asarray(env.state(), np.float32).reshape(-1))
-
-    traj = _trajectory(
-        {"obs": obs_rows, "state": states, "actions": actions, "logp": logps, "rewards": rewards, "alive": alive,
-         "terminated": terms, "truncated": truncs},
-        n_pool, seed,
+    batch_api = hasattr(env, "step_batch") and options is None and getattr(env, "render_mode", None) is None
+    batch_env = env if batch_api else _BatchOfOne(env, spec, options)
+    (result,) = run_batch(
+        batch_env, policy, [seed], deterministic=deterministic, episode_rng_seeds=[episode_rng_seed], spec=spec,
+        max_steps=max_steps, record=record,
     )  # fmt: skip
-    metrics: dict[str, float] = {
-        "reward": total_reward,
-        "length": float(traj.length),
-        "n_agents": float(n_agents_start),
-    }
-    return traj, _with_env_metrics(env, metrics)
+    return result
+
+
+@dataclass(frozen=True)
+class BatchStep:
+    """The result of a batch API's ``step_batch``: (episodes, pool) arrays indexed like ``possible_agents``;
+    rows of agents that did not act are zero (``acted`` False)."""
+
+    observations: np.ndarray  # float32 (B, pool, obs_dim)
+    rewards: np.ndarray  # (B, pool)
+    acted: np.ndarray  # bool (B, pool): the agents of the step
+    terminated: np.ndarray  # bool (B, pool)
+    truncated: np.ndarray  # bool (B, pool)
+
+
+class _BatchOfOne:
+    """A PettingZoo ``ParallelEnv`` through :func:`run_batch`'s batch API, as a batch of one episode; ``options``
+    go to its ``reset``. Rows are in ``spec.agents`` order, as the env's own batch API has them."""
+
+    def __init__(self, env: Any, spec: EnvSpec, options: dict[str, Any] | None):
+        self.env, self.options = env, options
+        self._index = {a: i for i, a in enumerate(spec.agents)}
+        self._shape = (1, len(spec.agents))
+        self._obs_dim = spec.obs_dim
+
+    def _slots(self, agents: Sequence[str]) -> list[int]:
+        return [self._index[a] for a in agents]
+
+    def _rows(self, observations: dict[str, Any]) -> np.ndarray:
+        rows = np.zeros((*self._shape, self._obs_dim), np.float32)
+        if observations:  # one conversion for all agents
+            rows[0, self._slots(observations)] = np.asarray(list(observations.values()), np.float32).reshape(
+                len(observations), -1
+            )
+        return rows
+
+    def reset_batch(self, seeds: Sequence[int]) -> np.ndarray:
+        (seed,) = seeds
+        observations, _ = self.env.reset(seed=seed, options=self.options)
+        return self._rows(observations)
+
+    def acting(self) -> np.ndarray:
+        mask = np.zeros(self._shape, bool)
+        mask[0, self._slots(self.env.agents)] = True
+        return mask
+
+    def step_batch(self, actions: np.ndarray) -> BatchStep:
+        agents = list(self.env.agents)
+        slots = self._slots(agents)
+        observations, rewards, terminated, truncated, _ = self.env.step(
+            dict(zip(agents, actions[0, slots].tolist(), strict=True))
+        )
+        columns = np.zeros((3, *self._shape))
+        columns[:, 0, slots] = [[rewards[a] for a in agents], [bool(terminated[a]) for a in agents],
+                                [bool(truncated[a]) for a in agents]]  # fmt: skip
+        acted = np.zeros(self._shape, bool)
+        acted[0, slots] = True
+        return BatchStep(self._rows(observations), columns[0], acted, columns[1] != 0, columns[2] != 0)
+
+    def state_batch(self) -> np.ndarray:
+        return np.asarray(self.env.state(), np.float32).reshape(1, -1)
+
+    def episode_metrics(self, episode: int = 0) -> dict[str, float]:
+        metrics = getattr(self.env, "episode_metrics", None)
+        return metrics() if callable(metrics) else {}
 
 
 def run_batch(
@@ -318,26 +329,6 @@ _EMPTY = {  # the columns of an episode without steps
     "rewards": lambda n: np.zeros((0, n), np.float32), "alive": lambda n: np.zeros((0, n), bool),
     "terminated": lambda n: np.zeros((0, n), bool), "truncated": lambda n: np.zeros((0, n), bool),
 }  # fmt: skip
-
-
-def _play_unrecorded(
-    env: Any, policy: NumpyActor, rng: np.random.Generator, deterministic: bool, obs_dict: dict[str, Any],
-    n_agents_start: int, max_steps: int,
-) -> tuple[None, dict[str, float]]:  # fmt: skip
-    """:func:`run_episode`'s loop without the trajectory: the same policy inputs (the acting agents' observations
-    as float32 rows, in ``env.agents`` order) and the same reward arithmetic."""
-    total_reward, steps = 0.0, 0
-    while env.agents:
-        if steps >= max_steps:
-            raise RuntimeError(f"episode did not end within {max_steps} steps")
-        agents = list(env.agents)
-        obs = np.asarray([obs_dict[a] for a in agents], np.float32).reshape(len(agents), -1)
-        act, _ = policy.act(obs, rng, deterministic)
-        obs_dict, rew, _, _, _ = env.step(dict(zip(agents, act.tolist(), strict=True)))
-        total_reward += _mean_reward(np.array([rew[a] for a in agents], np.float32))
-        steps += 1
-    metrics = {"reward": total_reward, "length": float(steps), "n_agents": float(n_agents_start)}
-    return None, _with_env_metrics(env, metrics)
 
 
 def _mean_reward(acted: np.ndarray) -> float:
