@@ -427,13 +427,18 @@ class MergeEnv(ParallelEnv):
         for g in active:
             self._episodes[g].policy_steps += 1
         self._after_step(crashed, ended)
-        if crashed or left:
-            self._cars["alive"][[self._slot[n] for n in crashed + left]] = False
+        crashed_slots = [self._slot[n] for n in crashed]
+        gone_slots = crashed_slots + [self._slot[n] for n in left]
+        if gone_slots:
+            self._cars["alive"][gone_slots] = False
         observations = self._observe(slots, starts)
-        crashed_slots = {self._slot[n] for n in crashed}
-        crashed_mask = np.array([s in crashed_slots for s in slots.tolist()], dtype=bool)
+        slot_list, crashed_set, gone_set = slots.tolist(), set(crashed_slots), set(gone_slots)
+        crashed_mask = np.array([s in crashed_set for s in slot_list], dtype=bool)
         terms, local, regional = self._rewards(slots, crashed_mask)
-        terminated, truncated = self._done(slots, starts, active, crashed, left)
+        gone_mask = np.array([s in gone_set for s in slot_list], dtype=bool)
+        terminated, truncated = self._done(
+            starts, active, gone_mask, {s // self._pool for s in crashed_slots}
+        )
         rows = kernels.count_rows(counts, slots)
         self._accumulate(slots, starts, active, rows)
         names = [self._name_of(s) for s in slots.tolist()]
@@ -530,20 +535,28 @@ class MergeEnv(ParallelEnv):
     def _end_by_crash(self, groups: set[int]) -> dict[int, list[int]]:
         """A crash ended the episodes ``groups`` while others go on: remember their cars where they are now (as
         :meth:`_after_step` would), and take them out of SUMO, which goes on stepping the other episodes."""
+        slots, names = self._remember_on_road(groups)
+        ended: dict[int, list[int]] = {g: [] for g in groups}
+        for slot in slots.tolist():
+            ended[slot // self._pool].append(slot)
+        if names:
+            self.sim.remove(names)
+        return ended
+
+    def _remember_on_road(self, groups: set[int] | None = None) -> tuple[np.ndarray, list[str]]:
+        """Remember where the cars on the road are now (those of the episodes ``groups``, or all of them).
+        Returns their slots and names."""
         final = self.sim.kinematics()
         if not len(final):
-            return {g: [] for g in groups}
-        idx, _ = self._index(final.names)
-        mine = np.flatnonzero(np.isin(idx // self._pool, list(groups)))
-        kernels.remember(
-            self.road_constants, self._cars, self._lane_changes, idx[mine], final.columns[:, mine],
-            final.lane[mine], final.length[mine],
-        )  # fmt: skip
-        ended: dict[int, list[int]] = {g: [] for g in groups}
-        for slot in idx[mine].tolist():
-            ended[slot // self._pool].append(slot)
-        self.sim.remove([final.names[i] for i in mine.tolist()])
-        return ended
+            return np.zeros(0, dtype=np.int64), []
+        idx, names = self._index(final.names)[0], final.names
+        columns, lane, length = final.columns, final.lane, final.length
+        if groups is not None:
+            mine = np.flatnonzero(np.isin(idx // self._pool, list(groups)))
+            idx, columns, lane, length = idx[mine], columns[:, mine], lane[mine], length[mine]
+            names = [names[i] for i in mine.tolist()]
+        kernels.remember(self.road_constants, self._cars, self._lane_changes, idx, columns, lane, length)
+        return idx, names
 
     def _actuate(self, names: list[str], v_cmd: np.ndarray, lateral: np.ndarray, sideways: int) -> None:
         """The one place commands reach SUMO: every car's speed, and the ``sideways`` moves decided."""
@@ -557,11 +570,7 @@ class MergeEnv(ParallelEnv):
         episode still on the road *and* those that crashed in this step, at their last positions, so that a crash
         penalty reaches the neighbours' regional reward (the paper's semantics). ``ended``: the cars of the
         episodes a crash ended, remembered then."""
-        final = self.sim.kinematics()
-        idx = self._index(final.names)[0] if len(final) else np.zeros(0, dtype=np.int64)
-        kernels.remember(
-            self.road_constants, self._cars, self._lane_changes, idx, final.columns, final.lane, final.length
-        )
+        idx, _ = self._remember_on_road()
         if crashed or ended:
             groups: list[list[int]] = [[] for _ in range(self._batch)]
             for slot in idx.tolist():
@@ -593,14 +602,12 @@ class MergeEnv(ParallelEnv):
         return dict(zip(TERMS, terms, strict=True)), local, regional
 
     def _done(
-        self, slots: np.ndarray, starts: np.ndarray, active: list[int], crashed: list[str], left: list[str]
+        self, starts: np.ndarray, active: list[int], gone: np.ndarray, crashed_groups: set[int]
     ) -> tuple[np.ndarray, np.ndarray]:
         """A crash that ends the episode ends it for everyone: terminated, no bootstrap (the paper's env). A car
-        that crashed or left is terminated; the rest are truncated at the time limit."""
-        gone = {self._slot[n] for n in crashed} | {self._slot[n] for n in left}
-        terminated = np.array([s in gone for s in slots.tolist()], dtype=bool)
-        truncated = np.zeros(len(slots), dtype=bool)
-        crashed_groups = {self._slot[n] // self._pool for n in crashed}
+        that crashed or left (``gone``, per acting slot) is terminated; the rest are truncated at the time limit."""
+        terminated = gone.copy()
+        truncated = np.zeros(len(gone), dtype=bool)
         end_on_crash, limit = (
             self.scenario.simulation.end_on_crash,
             self.scenario.simulation.episode_policy_steps,
