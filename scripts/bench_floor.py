@@ -32,7 +32,7 @@ from bench_env import record_commands, run_bare, run_env_episodes
 
 from marl_hss_sumo.env import MergeEnv
 from marl_hss_sumo.marl.mappo import MAPPO, MAPPOConfig
-from marl_hss_sumo.marl.rollout import EnvSpec, NumpyActor, run_batch, run_episode
+from marl_hss_sumo.marl.rollout import EnvSpec, NumpyActor, run_batch
 from marl_hss_sumo.marl.trainer import TrainConfig
 from marl_hss_sumo.scenario import load_scenario
 
@@ -44,22 +44,17 @@ LANE_WIDTH_RESOLUTION = "simulation.lateral_resolution=3.2"  # one sublane per l
 
 
 def rollout_cost(seeds: list[int], copies: int = 1) -> tuple[float, int, list, EnvSpec]:
-    """Seconds and SUMO steps of ``run_episode`` over ``seeds`` (``copies`` > 1: ``run_batch``, ``copies`` at a
+    """Seconds and SUMO steps of ``run_batch`` over ``seeds``, ``copies`` at a time (1: ``run_episode``, one at a
     time), and their trajectories (a batch for the update) with the env's spec."""
     env = MergeEnv(load_scenario("moderate"), shield="hss", copies=copies)
     spec = EnvSpec.from_env(env)
     policy = NumpyActor(MAPPO(spec, MAPPOConfig(), seed=0).actor_params())
-    run_episode(env, policy, seeds[0], spec=spec)  # warm-up
-    if copies > 1:
-        run_batch(env, policy, seeds[:copies], spec=spec)
+    run_batch(env, policy, seeds[:copies], spec=spec)  # warm-up
     start, results = time.perf_counter(), []
     for first in range(0, len(seeds), copies):
         part = seeds[first : first + copies]
         rng_seeds = [(0, 0, first + k) for k in range(len(part))]
-        if copies == 1:
-            results.append(run_episode(env, policy, part[0], episode_rng_seed=rng_seeds[0], spec=spec))
-        else:
-            results += run_batch(env, policy, part, episode_rng_seeds=rng_seeds, spec=spec)
+        results += run_batch(env, policy, part, episode_rng_seeds=rng_seeds, spec=spec)
     seconds = time.perf_counter() - start
     steps = sum(int(m["length"]) for _, m in results) * env.scenario.simulation.policy_period
     env.close()
