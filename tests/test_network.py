@@ -86,3 +86,12 @@ def test_network_is_cached_by_inputs_and_version():
     second = road.build_network()
     assert second.from_cache and second.net_file == first.net_file
     assert first.sumo_version in first.net_file.name
+
+
+def test_copies_refuse_an_input_that_names_elements_they_would_share(tmp_path):
+    nodes = tmp_path / "onramp.nod.xml"
+    nodes.write_text('<nodes>\n    <node id="a" x="0" y="0" type="priority"/>\n</nodes>\n')
+    assert 'id="a"' in road._copied(nodes, copies=2) and 'id="c1_a"' in road._copied(nodes, copies=2)
+    nodes.write_text('<nodes>\n    <node id="a" x="0" y="0" type="traffic_light" tl="signal"/>\n</nodes>\n')
+    with pytest.raises(road.SumoError, match=r"tl=.*extend sumo/network.py"):
+        road._copied(nodes, copies=2)
