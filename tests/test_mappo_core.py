@@ -170,6 +170,25 @@ def test_an_agent_gone_without_a_flag_is_terminal():
     assert ((tr.terminated | tr.truncated) & tr.alive).sum() == tr.alive[0].sum()  # one flag per life
 
 
+class _EmptyRoadEnv(CueMatchEnv):
+    """An episode nobody plays: no agents at reset."""
+
+    def reset(self, seed=None, options=None):
+        super().reset(seed=seed, options=options)
+        self.agents = []
+        return {}, {}
+
+
+def test_an_episode_without_agents_has_a_trajectory_without_steps():
+    env = _EmptyRoadEnv()
+    spec = EnvSpec.from_env(env)
+    policy = NumpyActor(MAPPO(spec, MAPPOConfig(), seed=0).actor_params())
+    tr, metrics = run_episode(env, policy, 3, spec=spec)
+    assert tr.length == 0 and tr.obs.shape == (1, 3, spec.obs_dim) and tr.state.shape == (1, spec.state_dim)
+    assert tr.actions.shape == (0, 3) and tr.actions.dtype == np.int64 and tr.alive.dtype == bool
+    assert metrics["length"] == 0 and metrics["n_agents"] == 0 and metrics["reward"] == 0
+
+
 def test_episode_depends_only_on_weights_and_seeds():
     env1, env2 = CueMatchEnv(), CueMatchEnv()
     spec = EnvSpec.from_env(env1)

@@ -272,7 +272,7 @@ class MergeEnv(ParallelEnv):
         """Per slot (present, its kinematics or zeros), then the episode's progress; float32."""
         if self._batch != 1:
             raise RuntimeError(f"state: the env plays a batch of {self._batch} episodes: use state_batch")
-        return self._state(0)
+        return self.state_batch()[0]
 
     def _check_started(self, what: str) -> None:
         if not self._started:
@@ -280,17 +280,15 @@ class MergeEnv(ParallelEnv):
 
     def state_batch(self) -> np.ndarray:
         """:meth:`state` of every episode of the batch, float32 (B, state_dim)."""
-        return np.stack([self._state(g) for g in range(self._batch)])
-
-    def _state(self, group: int) -> np.ndarray:
-        n = self._pool
-        group_slots = slice(group * n, (group + 1) * n)
-        kin, alive = self._kinematics()[1][group_slots], self._cars["alive"][group_slots]
-        state = np.empty(n * (1 + kin.shape[1]) + 1, np.float32)
-        rows = state[:-1].reshape(n, -1)
-        rows[:, 0] = alive
-        np.multiply(kin, alive[:, None], out=rows[:, 1:], casting="same_kind")  # in float64, then cast
-        state[-1] = self._episodes[group].policy_steps / self.scenario.simulation.episode_policy_steps
+        batch, n = self._batch, self._pool
+        kin = self._kinematics()[1][: batch * n].reshape(batch, n, -1)
+        alive = self._cars["alive"][: batch * n].reshape(batch, n, 1)
+        state = np.empty((batch, n * (1 + kin.shape[2]) + 1), np.float32)
+        rows = state[:, :-1].reshape(batch, n, -1)  # a view: each episode's slots, one row each
+        rows[:, :, 0] = alive[:, :, 0]
+        np.multiply(kin, alive, out=rows[:, :, 1:], casting="same_kind")  # in float64, then cast
+        limit = self.scenario.simulation.episode_policy_steps
+        state[:, -1] = [episode.policy_steps / limit for episode in self._episodes[:batch]]
         return state
 
     def close(self) -> None:

@@ -272,17 +272,11 @@ def run_batch(
     acting = env.acting()
     n_agents_start = acting.sum(axis=1).tolist()
     totals, lengths = [0.0] * batch, [0] * batch
-    columns: list[dict[str, list[np.ndarray]]] = [
-        {
-            key: []
-            for key in ("obs", "state", "actions", "logp", "rewards", "alive", "terminated", "truncated")
-        }
-        for _ in range(batch)
-    ]
+    # the whole batch's rows, step by step; episode b's are its first lengths[b] steps (an episode over stays over)
+    columns: dict[str, list[np.ndarray]] = {key: [] for key in _COLUMNS}
     if record:
-        for b, state in enumerate(env.state_batch()):
-            columns[b]["obs"].append(obs[b])
-            columns[b]["state"].append(state)
+        columns["obs"].append(obs)
+        columns["state"].append(env.state_batch())
     while acting.any():
         playing = [b for b in range(batch) if acting[b].any()]
         if max(lengths[b] for b in playing) >= max_steps:
@@ -297,34 +291,40 @@ def run_batch(
         obs, rewards, still_there = out.observations, out.rewards.astype(np.float32), env.acting()
         # gone without a flag: treat as terminal (no bootstrap from an unknown future)
         terminated = out.terminated | (acting & ~still_there & ~out.truncated)
-        states = env.state_batch() if record else None
         for b in playing:
             totals[b] += _mean_reward(rewards[b, ids[b]])
             lengths[b] += 1
-            if record:
-                row = columns[b]
-                for key, value in (("obs", obs[b]), ("state", states[b]), ("actions", actions[b]), ("logp", logp[b]),
-                                   ("rewards", rewards[b]), ("alive", acting[b]), ("terminated", terminated[b]),
-                                   ("truncated", out.truncated[b] & acting[b])):  # fmt: skip
-                    row[key].append(value)
+        if record:
+            for key, value in (("obs", obs), ("state", env.state_batch()), ("actions", actions), ("logp", logp),
+                               ("rewards", rewards), ("alive", acting), ("terminated", terminated),
+                               ("truncated", out.truncated & acting)):  # fmt: skip
+                columns[key].append(value)
         acting = still_there
+    stacked = {key: np.stack(values) for key, values in columns.items() if values}
     results: list[tuple[Trajectory | None, dict[str, float]]] = []
     for b in range(batch):
         metrics = {"reward": totals[b], "length": float(lengths[b]), "n_agents": float(n_agents_start[b])}
-        traj = _trajectory(columns[b], n_pool, seeds[b]) if record else None
+        traj = _trajectory(stacked, b, lengths[b], n_pool, seeds[b]) if record else None
         results.append((traj, _with_env_metrics(env, metrics, b)))
     return results
 
 
-def _trajectory(rows: dict[str, list[np.ndarray]], n_pool: int, seed: int) -> Trajectory:
-    """An episode's per-step rows stacked into its ``Trajectory``; an episode without steps gets empty columns."""
-    return Trajectory(
-        **{key: np.stack(values) if values else _EMPTY[key](n_pool) for key, values in rows.items()},
-        env_seed=int(seed),
-    )
+# a Trajectory's columns; obs and state have a row more than the steps (the one after the last step)
+_COLUMNS = ("obs", "state", "actions", "logp", "rewards", "alive", "terminated", "truncated")
 
 
-_EMPTY = {  # the columns of an episode without steps
+def _trajectory(stacked: dict[str, np.ndarray], b: int, length: int, n_pool: int, seed: int) -> Trajectory:
+    """Episode ``b``'s ``Trajectory``: its first ``length`` steps of the batch's stacked rows (copies of them, so
+    the episode does not hold on to the batch's arrays); a batch without steps gives empty columns."""
+    columns = {}
+    for key in _COLUMNS:
+        rows = length + 1 if key in ("obs", "state") else length
+        values = stacked.get(key)
+        columns[key] = values[:rows, b].copy() if values is not None else _EMPTY[key](n_pool)
+    return Trajectory(**columns, env_seed=int(seed))
+
+
+_EMPTY = {  # the columns of a batch without steps
     "actions": lambda n: np.zeros((0, n), np.int64), "logp": lambda n: np.zeros((0, n), np.float32),
     "rewards": lambda n: np.zeros((0, n), np.float32), "alive": lambda n: np.zeros((0, n), bool),
     "terminated": lambda n: np.zeros((0, n), bool), "truncated": lambda n: np.zeros((0, n), bool),
