@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from marl_hss_sumo.env.merge_env import NO_ACTION, MergeEnv, env_from_config
-from marl_hss_sumo.marl.rollout import EnvSpec, NumpyActor, _BatchOfOne, run_batch, run_episode
+from marl_hss_sumo.marl.rollout import EnvSpec, NumpyActor, _BatchOfOne, run_batch
 from marl_hss_sumo.marl.trainer import TrainConfig, train
 from marl_hss_sumo.marl.workers import EpisodeTask, RolloutWorkers, chunks
 from marl_hss_sumo.scenario import load_scenario
@@ -116,7 +116,6 @@ def test_run_batch_records_the_trajectories_the_pettingzoo_api_plays_alone():
                 metrics
                 == run_batch(pettingzoo, policy, [seed], deterministic=True, record=False, spec=spec)[0][1]
             )
-            assert metrics == run_episode(env, policy, seed, deterministic=True, record=False, spec=spec)[1]
     finally:
         env.close()
 

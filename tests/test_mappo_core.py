@@ -189,6 +189,38 @@ def test_an_episode_without_agents_has_a_trajectory_without_steps():
     assert metrics["length"] == 0 and metrics["n_agents"] == 0 and metrics["reward"] == 0
 
 
+def test_a_wrapped_env_is_played_through_the_wrappers_own_step():
+    """A PettingZoo wrapper forwards unknown attributes, ``step_batch`` too: the wrapper's ``step`` must still run."""
+    from pettingzoo.utils.wrappers import BaseParallelWrapper
+
+    from marl_hss_sumo.batch_api import has_batch_api
+
+    class Batched(CueMatchEnv):
+        def step_batch(self, actions):
+            raise AssertionError("the wrapper's step was bypassed")
+
+    class Bonus(BaseParallelWrapper):
+        def step(self, actions):
+            obs, rewards, terms, truncs, infos = super().step(actions)
+            return obs, {a: r + 1.0 for a, r in rewards.items()}, terms, truncs, infos
+
+    plain, wrapped = CueMatchEnv(), Bonus(Batched())
+    assert has_batch_api(Batched()) and not has_batch_api(wrapped)
+    spec = EnvSpec.from_env(plain)
+    policy = NumpyActor(MAPPO(spec, MAPPOConfig(), seed=0).actor_params())
+    tr, m = run_episode(wrapped, policy, 4, spec=spec)
+    tr_plain, m_plain = run_episode(plain, policy, 4, spec=spec)
+    assert np.array_equal(tr.rewards[tr.alive], tr_plain.rewards[tr_plain.alive] + 1.0)
+    assert m["reward"] == pytest.approx(m_plain["reward"] + m["length"])
+
+
+def test_run_episode_refuses_a_seed_of_none():
+    env = CueMatchEnv()
+    spec = EnvSpec.from_env(env)
+    with pytest.raises(ValueError, match="seed"):
+        run_episode(env, NumpyActor(MAPPO(spec, MAPPOConfig(), seed=0).actor_params()), None, spec=spec)
+
+
 def test_episode_depends_only_on_weights_and_seeds():
     env1, env2 = CueMatchEnv(), CueMatchEnv()
     spec = EnvSpec.from_env(env1)

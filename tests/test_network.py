@@ -92,6 +92,13 @@ def test_copies_refuse_an_input_that_names_elements_they_would_share(tmp_path):
     nodes = tmp_path / "onramp.nod.xml"
     nodes.write_text('<nodes>\n    <node id="a" x="0" y="0" type="priority"/>\n</nodes>\n')
     assert 'id="a"' in road._copied(nodes, copies=2) and 'id="c1_a"' in road._copied(nodes, copies=2)
-    nodes.write_text('<nodes>\n    <node id="a" x="0" y="0" type="traffic_light" tl="signal"/>\n</nodes>\n')
-    with pytest.raises(road.SumoError, match=r"tl=.*extend sumo/network.py"):
-        road._copied(nodes, copies=2)
+    nodes.write_text("<nodes>\n    <node id='a' x='0' y='0' type='priority'/>\n</nodes>\n")
+    assert "id='c1_a'" in road._copied(nodes, copies=2)
+    for shared in ('tl="signal"', "tl='signal'"):
+        nodes.write_text(f'<nodes>\n    <node id="a" x="0" y="0" type="traffic_light" {shared}/>\n</nodes>\n')
+        with pytest.raises(road.SumoError, match=r"tl=.*extend sumo/network.py"):
+            road._copied(nodes, copies=2)
+    edges = tmp_path / "onramp.edg.xml"
+    edges.write_text('<edges>\n    <roundabout nodes="a b" edges="e f"/>\n</edges>\n')
+    with pytest.raises(road.SumoError, match=r"nodes="):
+        road._copied(edges, copies=2)

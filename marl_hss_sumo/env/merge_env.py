@@ -31,11 +31,11 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
+from marl_hss_sumo.batch_api import BatchStep
 from marl_hss_sumo.env import kernels
 from marl_hss_sumo.env import observation as obs_mod
 from marl_hss_sumo.env.kernels import CAR, COUNTS, LANE_CHANGE, NONE, REWARD, ROAD
 from marl_hss_sumo.jit import record
-from marl_hss_sumo.marl.rollout import BatchStep
 from marl_hss_sumo.scenario import RewardConfig, Scenario, ShieldMode, Spawn, draw_spawns, load_scenario
 from marl_hss_sumo.shield.barriers import RESULT, certify_rows
 from marl_hss_sumo.shield.barriers import constants as shield_constants

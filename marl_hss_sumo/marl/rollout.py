@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from marl_hss_sumo.batch_api import BatchStep, has_batch_api
 from marl_hss_sumo.jit import jit
 
 from .buffer import Trajectory
@@ -174,26 +175,18 @@ def run_episode(
     ``ParallelEnv`` through :class:`_BatchOfOne`, and so does an env with reset ``options`` or a render mode (its
     PettingZoo ``reset`` and ``step`` record and show the episode). One loop plays every episode.
     """
+    if seed is None:
+        raise ValueError(
+            "run_episode: give the episode's seed (an episode depends only on its seeds), not None"
+        )
     spec = spec or EnvSpec.from_env(env)
-    batch_api = hasattr(env, "step_batch") and options is None and getattr(env, "render_mode", None) is None
+    batch_api = has_batch_api(env) and options is None and getattr(env, "render_mode", None) is None
     batch_env = env if batch_api else _BatchOfOne(env, spec, options)
     (result,) = run_batch(
         batch_env, policy, [seed], deterministic=deterministic, episode_rng_seeds=[episode_rng_seed], spec=spec,
         max_steps=max_steps, record=record,
     )  # fmt: skip
     return result
-
-
-@dataclass(frozen=True)
-class BatchStep:
-    """The result of a batch API's ``step_batch``: (episodes, pool) arrays indexed like ``possible_agents``;
-    rows of agents that did not act are zero (``acted`` False)."""
-
-    observations: np.ndarray  # float32 (B, pool, obs_dim)
-    rewards: np.ndarray  # (B, pool)
-    acted: np.ndarray  # bool (B, pool): the agents of the step
-    terminated: np.ndarray  # bool (B, pool)
-    truncated: np.ndarray  # bool (B, pool)
 
 
 class _BatchOfOne:

@@ -28,9 +28,11 @@ MAIN_LANE_Y, ACCEL_LANE_Y = -2.0, -6.0  # lane centres (4 m lanes to the right o
 MERGE_START_X, MERGE_END_X, ROAD_END_X = 320.0, 420.0, 1420.0
 RAMP_STRAIGHT_END_X = 220.0
 LANE_WIDTH = 4.0
-_ID_ATTRIBUTE = re.compile(r'\b(id|from|to)="([^"]+)"')
-# attributes that name another element of the network, which _copied does not rename: a copy would share it
-_UNCOPIED_REFERENCE = re.compile(r'\b(tl|via|controlledInner)="')
+_ID_ATTRIBUTE = re.compile(r'\b(id|from|to)\s*=\s*(["\'])(.*?)\2')
+# attributes that name other elements of the network, which _copied does not rename: the copies would share them
+_UNCOPIED_REFERENCE = re.compile(
+    r'\b(tl|via|controlledInner|nodes|edges|prohibitor|prohibited|oppositeID|lane)\s*=\s*["\']'
+)
 
 
 def copy_id(sumo_id: str, copy: int) -> str:
@@ -86,10 +88,13 @@ def _copied(path: Path, copies: int) -> str:
     shared = _UNCOPIED_REFERENCE.search(inner)
     if shared is not None and copies > 1:
         raise SumoError(
-            f'{path}: {shared[1]}="…" names another element, which the copies of the road would share '
+            f'{path}: {shared[1]}="…" names other elements, which the copies of the road would share '
             "(only id, from and to are renamed per copy): extend sumo/network.py's _copied, or use copies=1"
         )
-    copied = (_ID_ATTRIBUTE.sub(lambda m, c=c: f'{m[1]}="{copy_id(m[2], c)}"', inner) for c in range(copies))
+    copied = (
+        _ID_ATTRIBUTE.sub(lambda m, c=c: f"{m[1]}={m[2]}{copy_id(m[3], c)}{m[2]}", inner)
+        for c in range(copies)
+    )
     return f"<{tag}>{''.join(copied)}</{tag}>\n"
 
 
