@@ -14,6 +14,9 @@ In one process, alternating over ``--rounds`` (the machine's speed drifts; the b
   update      one MAPPO update on a batch of 20 of those episodes (``episodes_per_update``), with the trainer's
               2 torch threads, and with 1 (do the 2 threads use both cores?); and with each ``--learner``
               EPOCHSxMINIBATCHES (a cheaper PPO update: ``--set mappo.epochs=E --set mappo.minibatches=M``)
+  products    the matrix products of that update alone (every linear layer's forward, weight gradient and input
+              gradient, at the minibatch's size, with torch's GEMM and the trainer's threads): the arithmetic that
+              any implementation of this update does, and the rate this machine does it at
 
 on the moderate scenario's own CAV draws. Then the schedule (20,000 training + 2,000 evaluation episodes of at most
 300 SUMO steps; 1,000 updates) at those costs: SUMO alone on ``--cores`` cores, plus the updates, which occupy
@@ -75,6 +78,30 @@ def update_cost(
     return best
 
 
+def products_cost(agent: MAPPO, rows: int, threads: int, repeats: int = 5) -> tuple[float, float]:
+    """Seconds and floating-point operations of the matrix products of one minibatch of ``rows`` samples, forward
+    and backward through the actor and the critic, as autograd does them (``F.linear``'s ``x @ W.T``, then
+    ``grad.T @ x`` and ``grad @ W``; the first layer's input needs no gradient). Best of ``repeats``."""
+    torch.set_num_threads(threads)
+    products = []
+    for net in (agent.actor, agent.critic):
+        for k, layer in enumerate(m for m in net if isinstance(m, torch.nn.Linear)):
+            x, weight = (
+                torch.randn(rows, layer.in_features),
+                torch.randn(layer.out_features, layer.in_features),
+            )
+            grad = torch.randn(rows, layer.out_features)
+            products += [(x, weight.t()), (grad.t(), x)] + ([(grad, weight)] if k else [])
+    flops = sum(2.0 * a.shape[0] * a.shape[1] * b.shape[1] for a, b in products)
+    best = float("inf")
+    for _ in range(repeats + 1):  # the first pass warms up
+        start = time.perf_counter()
+        for a, b in products:
+            torch.mm(a, b)
+        best = min(best, time.perf_counter() - start)
+    return best, flops
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -120,6 +147,12 @@ def main(argv: list[str] | None = None) -> None:
         for learner in learners
     ]
     samples = sum(int(t.alive.sum()) for t in batch)
+    default = MAPPOConfig()
+    passes = default.epochs * default.minibatches  # minibatch passes per update
+    pass_s, pass_flops = products_cost(
+        MAPPO(spec, default), -(-samples // default.minibatches), TRAIN.torch_threads
+    )
+    products_s, products_flops = passes * pass_s, passes * pass_flops
 
     us = {key: value * 1e6 for key, value in best.items()}
     print(f"moderate, drawn CAV counts, best of {args.rounds} rounds of {args.episodes} episodes\n")
@@ -136,6 +169,9 @@ def main(argv: list[str] | None = None) -> None:
     for learner, seconds in cheaper:
         print(f"| update, {learner_label(learner)} | {seconds * 1e3:.0f} ms "
               f"({seconds / update[TRAIN.torch_threads]:.2f}× the default's) | |")  # fmt: skip
+    print(f"| the default update's matrix products alone, {TRAIN.torch_threads} threads | {products_s * 1e3:.0f} ms "
+          f"({products_flops / 1e9:.1f} GFLOP at {products_flops / products_s / 1e9:.0f} GFLOP/s; the update takes "
+          f"{update[TRAIN.torch_threads] / products_s:.2f}× them) | |")  # fmt: skip
     print()
 
     sumo_steps = SCHEDULE_EPISODES * STEPS_PER_EPISODE
@@ -146,10 +182,14 @@ def main(argv: list[str] | None = None) -> None:
           f"SUMO steps, {UPDATES:,} updates, on {args.cores} cores:")  # fmt: skip
     coarse_s = sumo_steps * best["bare_coarse"] / args.cores
     print(f"  SUMO alone                {sumo_s:7.0f} s  ({coarse_s:.0f} s with {LANE_WIDTH_RESOLUTION})")
-    print(f"  updates alone             {updates_s:7.0f} s")
+    print(f"  updates alone             {updates_s:7.0f} s  (their matrix products alone "
+          f"{UPDATES * products_s:.0f} s)")  # fmt: skip
     print(
         f"  floor (SUMO + updates)    {sumo_s + updates_s:7.0f} s  ({(sumo_s + updates_s) / 300:.2f}× the 5-minute target)"
     )
+    arithmetic_s = sumo_s + UPDATES * products_s
+    print(f"  SUMO + the products alone {arithmetic_s:7.0f} s  ({arithmetic_s / 300:.2f}× the target: the default "
+          "learner's arithmetic at this machine's GEMM rate, with nothing else)")  # fmt: skip
     print(f"  at this code's costs      {rollout_s + updates_s:7.0f} s  (rollouts {rollout_s:.0f} s + updates; no "
           "process start-up, logging or waiting)")  # fmt: skip
     for k, key in zip(args.copies, batched, strict=True):
