@@ -439,7 +439,7 @@ class MergeEnv(ParallelEnv):
         )
         rows = kernels.count_rows(counts, slots)
         self._accumulate(slots, starts, active, rows)
-        names = [self._name_of(s) for s in slots.tolist()]
+        names = [self._name_of(s) for s in slot_list]
         for g in active:
             a, b = starts[g], starts[g + 1]
             episode = self._episodes[g]

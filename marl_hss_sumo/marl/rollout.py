@@ -226,12 +226,13 @@ class _BatchOfOne:
         observations, rewards, terminated, truncated, _ = self.env.step(
             dict(zip(agents, actions[0, slots].tolist(), strict=True))
         )
-        columns = np.zeros((3, *self._shape))
-        columns[:, 0, slots] = [[rewards[a] for a in agents], [bool(terminated[a]) for a in agents],
-                                [bool(truncated[a]) for a in agents]]  # fmt: skip
-        acted = np.zeros(self._shape, bool)
+        reward_rows = np.zeros(self._shape)
+        acted, terminated_rows, truncated_rows = (np.zeros(self._shape, bool) for _ in range(3))
+        reward_rows[0, slots] = [rewards[a] for a in agents]
         acted[0, slots] = True
-        return BatchStep(self._rows(observations), columns[0], acted, columns[1] != 0, columns[2] != 0)
+        terminated_rows[0, slots] = [bool(terminated[a]) for a in agents]
+        truncated_rows[0, slots] = [bool(truncated[a]) for a in agents]
+        return BatchStep(self._rows(observations), reward_rows, acted, terminated_rows, truncated_rows)
 
     def state_batch(self) -> np.ndarray:
         return np.asarray(self.env.state(), np.float32).reshape(1, -1)
