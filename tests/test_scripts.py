@@ -168,3 +168,42 @@ def test_bench_copies_on_a_tiny_input():
     assert proc.returncode == 0, proc.stderr
     rows = [line for line in proc.stdout.splitlines() if line.startswith("| 1 ") or line.startswith("| 2 ")]
     assert len(rows) == 2 and "| 1.00 |" in rows[0]
+
+
+def test_compare_learners_reproduces_the_committed_comparison(tmp_path):
+    script = [sys.executable, str(ROOT / "scripts" / "compare_learners.py")]
+    proc = subprocess.run(script, capture_output=True, text=True, check=False, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert (
+        "| avg speed [m/s] | 27.22 (26.78–27.43) | 27.15 (26.96–27.33) | +0.07 ± 0.17 (+0.4 SE) |"
+        in proc.stdout
+    )
+    assert "| held-out crashes, all runs | 0 | 0 | |" in proc.stdout
+    # a run directory without its held-out evaluation: a message saying what to run, not a traceback
+    (tmp_path / "run" / "metrics").mkdir(parents=True)
+    (tmp_path / "run" / "metrics" / "evaluations.csv").write_text(
+        "episode,reward_mean,crash_count\n200,1.0,0\n"
+    )
+    proc = subprocess.run([*script, "--group", "a", str(tmp_path / "run"), str(tmp_path / "run"), "--group", "b",
+                           str(tmp_path / "run"), str(tmp_path / "run")], capture_output=True, text=True,
+                          check=False, timeout=120)  # fmt: skip
+    assert proc.returncode != 0 and "marl-hss-sumo evaluate RUN" in proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def test_profile_shares_counts_each_frame_once_per_stack_within_the_frame(tmp_path):
+    raw = tmp_path / "raw.txt"
+    raw.write_text(
+        "<module> (a.py:1);step (libsumo.so);simulationStep (libsumo.so);change (libsumo.so) 3\n"
+        "<module> (a.py:1);step (libsumo.so);simulationStep (libsumo.so);f (x);f (x) 1\n"
+        "<module> (a.py:1);other (a.py:9) 6\n"
+    )
+    script = [sys.executable, str(ROOT / "scripts" / "profile_shares.py"), str(raw)]
+    proc = subprocess.run(script, capture_output=True, text=True, check=False, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert "4 samples through 'simulationStep'" in proc.stdout
+    assert " 75.0 %  change" in proc.stdout and " 25.0 %  f" in proc.stdout and "other" not in proc.stdout
+    proc = subprocess.run(
+        [*script, "--within", "nowhere"], capture_output=True, text=True, check=False, timeout=60
+    )
+    assert proc.returncode != 0 and "no sample" in proc.stderr
