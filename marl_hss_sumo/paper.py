@@ -59,7 +59,7 @@ def load_cells(sweep: Path) -> pd.DataFrame:
                 "scenario": settings["scenario"]["name"], "method": method, "paper_method": paper_method,
                 "seed": record["seed"], "cell": record["name"], "run": str(run),
                 "train_wall_s": record.get("train_wall_s"), "evaluate_wall_s": record.get("evaluate_wall_s"),
-                "cpus": record.get("cpus"), "host": record.get("host"),
+                "cpus": record.get("cpus"),
                 "barrier": settings["scenario"]["shield"]["barrier"] if settings["shield"] == "hss" else None,
                 "tau": settings["scenario"]["shield"]["tau"], "train_episodes": settings["train"]["episodes"],
                 "heldout_episodes": settings["heldout_episodes"],

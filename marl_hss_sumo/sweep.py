@@ -205,7 +205,11 @@ def run_cell(
         "--workers",
         str(cpus),
     ]
-    evaluate += ["--fcd", "1", "--json"]
+    # the best checkpoint is the paper's protocol; the last one shows what the best-checkpoint rule picked over
+    evaluations = {
+        "best": [*evaluate, "--checkpoint", "best", "--fcd", "1", "--json"],
+        "last": [*evaluate, "--checkpoint", "last", "--fcd", "0", "--json"],
+    }
     log = run.parent.parent / LOGS / f"{run.name}.log"
     log.parent.mkdir(exist_ok=True)
     started = time.time()
@@ -214,10 +218,13 @@ def run_cell(
         out.flush()
         _run(train, out, f"cell {cell['name']}: training")
         trained = time.time()
-        out.write(f"# {' '.join(evaluate)}\n")
-        out.flush()
-        _run(evaluate, out, f"cell {cell['name']}: evaluation")
-    summary = json.loads((run / "evaluation" / "best" / "summary.json").read_text())
+        for label, command in evaluations.items():
+            out.write(f"# {' '.join(command)}\n")
+            out.flush()
+            _run(command, out, f"cell {cell['name']}: evaluation of the {label} checkpoint")
+    sweep_dir = run.parent.parent
+    heldout = {label: _relative_paths(json.loads((run / "evaluation" / label / "summary.json").read_text()),
+                                      sweep_dir) for label in evaluations}  # fmt: skip
     record = {
         **cell,
         "status": "done",
@@ -227,11 +234,25 @@ def run_cell(
         "train_wall_s": round(trained - started, 1),
         "evaluate_wall_s": round(time.time() - trained, 1),
         "cpus": cpus,
-        "host": os.uname().nodename,
-        "heldout": summary,
+        "heldout": heldout["best"],
+        "heldout_last": heldout["last"],
     }
     _write_json(run / CELL_FILE, record)
     return record
+
+
+def _relative_paths(summary: dict[str, Any], sweep_dir: Path) -> dict[str, Any]:
+    """A summary whose paths inside the sweep directory are relative to it: a committed cell stays valid in a
+    clone elsewhere (the sweep directory is the root its readers resolve them against)."""
+    root = sweep_dir.resolve()
+
+    def relative(value: Any) -> Any:
+        if isinstance(value, str) and os.path.isabs(value):
+            with contextlib.suppress(ValueError):
+                return Path(value).resolve().relative_to(root).as_posix()
+        return value
+
+    return {key: relative(value) for key, value in summary.items()}
 
 
 _RUNNING: set[subprocess.Popen] = (
