@@ -76,7 +76,10 @@ class _Episode:
 class MergeEnv(ParallelEnv):
     """MARL-HSS at the 1420 m on-ramp. ``possible_agents`` is a fixed pool as large as the scenario's largest
     CAV count; each episode's CAVs are its first ``agents``. Crashed or departed agents are removed for good.
-    ``copies``: the episodes :meth:`reset_batch` may run side by side (module docstring)."""
+    ``copies``: the episodes :meth:`reset_batch` may run side by side (module docstring).
+
+    A pickled env (cloudpickle, ``copy.deepcopy``, a spawned process) is rebuilt from its constructor's
+    arguments and its seed generator's state: a fresh env with no episode (the episode lives in SUMO)."""
 
     metadata = {
         "name": "marl_hss_sumo_merge_v0",
@@ -112,6 +115,8 @@ class MergeEnv(ParallelEnv):
         if copies > 1 and (gui or render_mode is not None):
             raise ValueError("a view shows one episode: use copies=1 with gui or render_mode")
         self.scenario = cfg = load_scenario(scenario) if isinstance(scenario, str) else scenario
+        self._init_args = {"scenario": cfg, "shield": shield, "seed": seed, "backend": backend, "gui": gui,
+                           "render_mode": render_mode, "follow": follow, "copies": copies}  # fmt: skip
         self.shield_mode = shield
         self.copies = copies
         self.possible_agents = [f"cav_{i}" for i in range(cfg.traffic.max_cavs)]
@@ -152,6 +157,13 @@ class MergeEnv(ParallelEnv):
         self._batch = 1  # episodes of the batch being played
         self._started = False
         self._allocate()
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {"init": self._init_args, "seed_rng": self._seed_rng.bit_generator.state}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__init__(**state["init"])  # type: ignore[misc]
+        self._seed_rng.bit_generator.state = state["seed_rng"]
 
     # -- PettingZoo API --------------------------------------------------------------------------------------
     @functools.cache  # noqa: B019 - spaces must be the same object on every call

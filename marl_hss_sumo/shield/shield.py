@@ -13,7 +13,6 @@ environment's compiled step calls the same :func:`~.barriers.certify_rows`.
 
 from __future__ import annotations
 
-import functools
 import math
 
 import numpy as np
@@ -33,8 +32,23 @@ class HybridSafetyShield:
     def __init__(self, params: ShieldParams | None = None) -> None:
         self.params = params if params is not None else ShieldParams()
         self._programs: dict[int, object] = {}
-        self.constants = functools.lru_cache(maxsize=8)(lambda dt: constants(self.params, dt))
-        """The compiled kernels' record of the params at step length dt."""
+        self._constants: dict[float, np.void] = {}
+
+    def constants(self, dt: float) -> np.void:
+        """The compiled kernels' record of the params at step length ``dt`` (the last few kept)."""
+        record = self._constants.get(dt)
+        if record is None:
+            if len(self._constants) >= 8:
+                self._constants.clear()
+            record = self._constants[dt] = constants(self.params, dt)
+        return record
+
+    def __getstate__(self) -> dict[str, object]:
+        """Only the params: the caches (records, cvxpy problems holding a Clarabel solver) are rebuilt on use."""
+        return {"params": self.params}
+
+    def __setstate__(self, state: dict[str, object]) -> None:
+        self.__init__(state["params"])  # type: ignore[misc, arg-type]
 
     def __repr__(self) -> str:
         return f"HybridSafetyShield({self.params!r})"
