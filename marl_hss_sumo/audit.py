@@ -20,6 +20,7 @@ import numpy as np
 from marl_hss_sumo.env.kernels import NONE, snapshot_neighbours
 from marl_hss_sumo.env.merge_env import FASTER, LANE_LEFT, SLOWER, MergeEnv
 from marl_hss_sumo.shield.barriers import leader_constraint
+from marl_hss_sumo.strict_json import finite_or_null
 from marl_hss_sumo.sumo.simulation import LANE_NAMES
 
 Policy = Callable[[MergeEnv, np.random.Generator], dict[str, int]]
@@ -278,11 +279,8 @@ class AuditResult:
     overrides: list[str] = field(default_factory=list)
 
     def as_dict(self) -> dict[str, object]:
-        data = asdict(self)
-        for key in ("min_time_headway", "unsafe_start_min_time_headway", "max_decel", "rms_jerk"):
-            if not math.isfinite(data[key]):
-                data[key] = None
-        return data
+        """The result as JSON would hold it: every value that is not finite is None (``strict_json``)."""
+        return finite_or_null(asdict(self))
 
 
 def summarise(

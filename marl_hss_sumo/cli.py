@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import os
 import re
 import sys
@@ -17,6 +16,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from marl_hss_sumo import strict_json
 from marl_hss_sumo.marl.workers import MAX_AUTO_COPIES, WorkerError, default_copies, usable_cpus
 from marl_hss_sumo.scenario import TRAINING_SECTIONS, ScenarioError, ShieldMode, load_scenario
 from marl_hss_sumo.shield.params import Barrier
@@ -143,7 +143,7 @@ def doctor(
     report["display"] = display_status()
     report["problems"] = problems
     if as_json:
-        print(json.dumps(report, indent=2))
+        print(strict_json.dumps(report, indent=2))
     else:
         table = Table(title="marl-hss-sumo doctor", show_header=False)
         table.add_row("python", sys.executable)
@@ -248,7 +248,7 @@ def stress(
             f"videos: {video_dir}/{case}-seed*.{video_format} (and the telemetry CSVs)", highlight=False
         )
     if as_json:
-        print(json.dumps(result.as_dict()))
+        print(strict_json.dumps(result.as_dict()))
         return
     table = Table(title=f"stress: {config.name}, shield {shield}, policy {policy}, {episodes} episodes")
     table.add_column("metric")
@@ -360,7 +360,7 @@ def audit(
     if out is not None:
         _write_audit(out, results, records, markdown)
     if as_json:
-        print(json.dumps({"elapsed_s": elapsed, "cases": [r.as_dict() for r in results]}))
+        print(strict_json.dumps({"elapsed_s": elapsed, "cases": [r.as_dict() for r in results]}))
         return
     console.print(markdown, markup=False, highlight=False, soft_wrap=True)
 
@@ -372,7 +372,7 @@ def _write_audit(out: Path, results, records, markdown: str) -> None:
 
     out.mkdir(parents=True, exist_ok=True)
     _atomic_write(out / "audit.md", markdown)
-    _atomic_write(out / "summary.json", json.dumps([r.as_dict() for r in results], indent=2) + "\n")
+    _atomic_write(out / "summary.json", strict_json.dumps([r.as_dict() for r in results], indent=2) + "\n")
     rows = []
     for label, recs in records.items():
         for r in recs:
@@ -682,14 +682,6 @@ def _checkpoint_path(run: Path, checkpoint: str) -> Path:
     return path
 
 
-def _json_safe(value):
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: _json_safe(v) for k, v in value.items()}
-    return value
-
-
 @app.command()
 def evaluate(
     run: Annotated[Path, typer.Argument(help="Run directory created by `train`.")],
@@ -759,12 +751,12 @@ def evaluate(
         raise fail(_short(err)) from None
     out_dir.mkdir(parents=True, exist_ok=True)
     _atomic_write(out_dir / "episodes.csv", frame.to_csv(index=False))
-    summary = _json_safe(
+    summary = strict_json.finite_or_null(
         {"checkpoint": str(path), **summary, "episodes": episodes, "set": list(overrides or [])}
     )
-    _atomic_write(out_dir / "summary.json", json.dumps(summary, indent=2))
+    _atomic_write(out_dir / "summary.json", strict_json.dumps(summary, indent=2))
     if as_json:
-        print(json.dumps(summary))
+        print(strict_json.dumps(summary))
         return
     table = Table(title=f"evaluation of {path} on {episodes} held-out episodes")
     table.add_column("metric")

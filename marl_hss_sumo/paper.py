@@ -63,7 +63,7 @@ def load_cells(sweep: Path) -> pd.DataFrame:
                 "barrier": settings["scenario"]["shield"]["barrier"] if settings["shield"] == "hss" else None,
                 "tau": settings["scenario"]["shield"]["tau"], "train_episodes": settings["train"]["episodes"],
                 "heldout_episodes": settings["heldout_episodes"],
-                **{name: float(read(summary)) for name, read in METRICS.items()},
+                **{name: _number(read(summary)) for name, read in METRICS.items()},
             }
         )  # fmt: skip
     if not rows:
@@ -71,6 +71,11 @@ def load_cells(sweep: Path) -> pd.DataFrame:
             f"{sweep} holds no finished cell ({sweep / RUNS}/*/cell.json): run `marl-hss-sumo sweep --out {sweep}`"
         )
     return pd.DataFrame(rows)
+
+
+def _number(value) -> float:
+    """A summary's number; null (strict JSON's value that is not finite, e.g. no headway measured) is nan."""
+    return np.nan if value is None else float(value)
 
 
 def ci95(values: np.ndarray, axis: int = 0) -> tuple[np.ndarray, np.ndarray]:

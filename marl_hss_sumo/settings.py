@@ -9,6 +9,7 @@ records.
 
 from __future__ import annotations
 
+import math
 import typing
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields
@@ -70,6 +71,8 @@ def _typed(cls: type, name: str, value: Any, key: str) -> Any:
         ok, want = isinstance(value, int) and not isinstance(value, bool), "an integer"
     elif hint is float:
         ok, want = isinstance(value, int | float) and not isinstance(value, bool), "a number"
+        if ok and not math.isfinite(value):  # as every number of a scenario; config.json is strict JSON
+            ok, want = False, "a finite number"
         value = float(value) if ok else value
     elif typing.get_origin(hint) is tuple:  # hidden layer sizes
         ok = isinstance(value, list) and all(isinstance(v, int) and not isinstance(v, bool) for v in value)

@@ -39,7 +39,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from marl_hss_sumo import __version__
+from marl_hss_sumo import __version__, strict_json
 from marl_hss_sumo.marl.workers import usable_cpus
 from marl_hss_sumo.scenario import ScenarioError
 
@@ -152,7 +152,7 @@ def expand(
 
 def _write_json(path: Path, obj: Any) -> None:
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(obj, indent=2, default=str) + "\n")
+    tmp.write_text(strict_json.dumps(obj, indent=2, default=str) + "\n")
     os.replace(tmp, path)
 
 

@@ -56,6 +56,8 @@ import numpy as np
 import pandas as pd
 import torch
 
+from marl_hss_sumo import strict_json
+
 from .mappo import MAPPO, MAPPOConfig
 from .rollout import EnvSpec
 from .workers import EnvFactory, EpisodeTask, RolloutWorkers
@@ -270,7 +272,9 @@ def _atomic_write_bytes(path: Path, data: bytes) -> None:
 
 
 def _atomic_write_json(path: Path, obj: Any) -> None:
-    _atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=False, default=str) + "\n").encode())
+    _atomic_write_bytes(
+        path, (strict_json.dumps(obj, indent=2, sort_keys=False, default=str) + "\n").encode()
+    )
 
 
 def _atomic_torch_save(path: Path, obj: Any) -> None:
