@@ -222,8 +222,8 @@ def test_rewards_and_metrics_are_reported(make):
 
 def test_second_libsumo_simulation_in_one_process_is_a_clear_error(make):
     make("light", "hss").reset(seed=0)
-    with pytest.raises(Exception, match="one simulation per process"):
-        make("light", "hss").reset(seed=0)
+    with pytest.raises(Exception, match="one simulation per process"):  # named; left out, traci (issue 28)
+        make("light", "hss", backend="libsumo").reset(seed=0)
 
 
 def test_a_solver_fallback_in_the_env_is_counted_not_silent(make, monkeypatch):

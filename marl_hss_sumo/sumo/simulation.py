@@ -14,6 +14,7 @@ import hashlib
 import math
 import os
 import tempfile
+import warnings
 import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -280,6 +281,8 @@ class Simulation:
         self.copies = copies
         self.install = install or find_sumo()
         self.backend_name = "traci" if gui else (backend or scenario.simulation.backend)
+        # a backend the caller did not name falls back to traci while another libsumo simulation is open (start)
+        self._may_fall_back = backend is None
         self.gui = gui
         self._module: ModuleType = import_backend(self.backend_name)
         self.api = self._module  # libsumo: the module; traci: this simulation's own connection
@@ -321,10 +324,19 @@ class Simulation:
         if self.backend_name == "libsumo" and not self._running:
             owner = _LIBSUMO_OWNER() if _LIBSUMO_OWNER is not None else None
             if owner is not None and owner is not self and owner._running:
-                raise SumoError(
-                    "libsumo runs one simulation per process and another one is still open: close it first, "
-                    "use worker processes, or use the traci backend (--set simulation.backend=traci)"
+                if not self._may_fall_back:
+                    raise SumoError(
+                        "libsumo runs one simulation per process and another one is still open: close it first, "
+                        "use worker processes, or use the traci backend (--set simulation.backend=traci)"
+                    )
+                warnings.warn(
+                    "libsumo runs one simulation per process and another one is open: this simulation runs on "
+                    "traci instead (a SUMO child process: the same trajectories, each step slower; "
+                    "docs/architecture.md decision 8)",
+                    stacklevel=2,
                 )
+                self.backend_name = "traci"
+                self._module = self.api = import_backend("traci")
         try:
             if self._running:
                 self.api.load(cmd[1:])
