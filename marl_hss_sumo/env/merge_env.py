@@ -22,10 +22,10 @@ import functools
 import math
 import warnings
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, get_args
+from typing import Any, Literal, get_args
 
 import numpy as np
 from gymnasium import spaces
@@ -50,6 +50,10 @@ LANE_CHANGE_DONE = 0.05  # [m] within this of the target lane centre a lane chan
 MIN_SPEED_FOR_HEADWAY = 0.1  # [m/s] time headway = gap / max(v, this)
 MIN_GAP_FOR_LOG = 0.1  # [m] the headway log is undefined at contact; clamp so the cost stays finite
 NO_ACTION = -1  # step_batch: an agent that does not act (absent, or keeping its targets)
+AgentSet = Literal["episode", "all"]  # MergeEnv(agents=...): the paper's varying set, or every possible agent
+CRASH_KINDS = (None, "rear-end", "side", "lane-end")  # agents="all": an info's crash is an index into these
+_ALL_ACTIONS = np.ones(len(ACTION_NAMES), np.int8)  # agents="all": the action masks of an active agent
+_IDLE_ONLY = np.eye(len(ACTION_NAMES), dtype=np.int8)[IDLE]  # and of an inactive one
 
 
 @dataclass
@@ -78,6 +82,14 @@ class MergeEnv(ParallelEnv):
     CAV count; each episode's CAVs are its first ``agents``. Crashed or departed agents are removed for good.
     ``copies``: the episodes :meth:`reset_batch` may run side by side (module docstring).
 
+    ``agents="all"`` (for libraries that need one agent set, docs/interop.md): every episode presents all of
+    ``possible_agents`` from reset to its end. A car absent from the episode, or gone from it (crashed, or
+    left the road), is *inactive*: its info says ``active: False`` with an ``action_mask`` that allows only
+    IDLE, its observation is zeros, its reward 0, its action is ignored, and it enters no metric. The step in
+    which a car leaves still carries its last observation and reward (as with the default set); every agent
+    is terminated or truncated together when the episode ends, the inactive ones terminated. The cars, the
+    physics and the metrics are those of the default ``agents="episode"``, the paper's varying set.
+
     A pickled env (cloudpickle, ``copy.deepcopy``, a spawned process) is rebuilt from its constructor's
     arguments and its seed generator's state: a fresh env with no episode (the episode lives in SUMO)."""
 
@@ -98,11 +110,16 @@ class MergeEnv(ParallelEnv):
         render_mode: str | None = None,
         follow: str | None = None,
         copies: int = 1,
+        agents: AgentSet = "episode",
     ) -> None:
         """``render_mode``: ``"human"``, live sumo-gui playing at real time, following the CAV ``follow`` (default:
         the first) with the cars coloured by their state (:data:`~marl_hss_sumo.render.STATE_COLOURS`);
         ``"rgb_array"``, :meth:`render` returns top-down frames (no display needed). ``gui=True``: sumo-gui
-        without either (it waits for Play)."""
+        without either (it waits for Play). ``backend``: ``"libsumo"`` or ``"traci"``; left out, the scenario's,
+        and traci with a warning while another libsumo simulation is open in this process (libsumo runs one).
+        ``agents``: ``"episode"`` (the paper's varying set) or ``"all"`` (the class docstring)."""
+        if agents not in get_args(AgentSet):
+            raise ValueError(f"agents must be one of {', '.join(get_args(AgentSet))}, got {agents!r}")
         if render_mode not in (None, *self.metadata["render_modes"]):
             raise ValueError(
                 f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}"
@@ -116,7 +133,9 @@ class MergeEnv(ParallelEnv):
             raise ValueError("a view shows one episode: use copies=1 with gui or render_mode")
         self.scenario = cfg = load_scenario(scenario) if isinstance(scenario, str) else scenario
         self._init_args = {"scenario": cfg, "shield": shield, "seed": seed, "backend": backend, "gui": gui,
-                           "render_mode": render_mode, "follow": follow, "copies": copies}  # fmt: skip
+                           "render_mode": render_mode, "follow": follow, "copies": copies, "agents": agents}  # fmt: skip
+        self.agent_set: AgentSet = agents
+        self._presented: list[str] = []  # agents="all": the agents presented (possible_agents while playing)
         self.shield_mode = shield
         self.copies = copies
         self.possible_agents = [f"cav_{i}" for i in range(cfg.traffic.max_cavs)]
@@ -176,12 +195,16 @@ class MergeEnv(ParallelEnv):
 
     @property
     def agents(self) -> list[str]:
-        """The agents of the episode being played (the PettingZoo API's one episode: the batch's first)."""
-        return self._episodes[0].agents
+        """The agents of the episode being played (the PettingZoo API's one episode: the batch's first); with
+        ``agents="all"``, every possible agent until the episode ends."""
+        return self._presented if self.agent_set == "all" else self._episodes[0].agents
 
     @agents.setter
     def agents(self, value: list[str]) -> None:
-        self._episodes[0].agents = list(value)
+        if self.agent_set == "all":
+            self._presented = list(value)
+        else:
+            self._episodes[0].agents = list(value)
 
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None):
         """``options``: ``spawns`` (a list of :class:`~marl_hss_sumo.scenario.Spawn`, instead of drawing them),
@@ -200,15 +223,35 @@ class MergeEnv(ParallelEnv):
         if options.get("video_file") or options.get("telemetry_file"):
             self._view().start_recording(options.get("video_file"), options.get("telemetry_file"))
         self._after_view_step()
-        return {a: observations[i] for i, a in enumerate(self.agents)}, {a: {} for a in self.agents}
+        present = self._episodes[0].agents
+        if self.agent_set == "all":
+            self._presented = list(self.possible_agents)
+            speeds = dict(zip(present, self._cars["speed"][: len(present)].tolist(), strict=True))
+            blank = {a: _blank_info(speeds.get(a, 0.0)) for a in self.possible_agents}
+            return self._all_agents({a: observations[i] for i, a in enumerate(present)}, None, blank)
+        return {a: observations[i] for i, a in enumerate(present)}, {a: {} for a in present}
 
     def step(self, actions: dict[str, int]):
+        """One policy step. ``actions``: an action per agent of :attr:`agents` (one left out keeps its targets,
+        as IDLE); an agent not in the episode, or a step after the episode's end, is an error."""
         self._check_started("step")
         if self._batch != 1:
             raise RuntimeError(
                 f"step: the env plays a batch of {self._batch} episodes (reset_batch): use step_batch, or reset()"
             )
-        acting = list(self.agents)
+        if not self.agents:
+            raise RuntimeError(
+                "step: the episode is over (every agent is done): call reset() to start another"
+            )
+        if not isinstance(actions, Mapping):
+            raise TypeError(f"step: actions must be a dict of agent -> action, got {type(actions).__name__}")
+        strangers = [a for a in actions if a not in self.agents]
+        if strangers:
+            raise ValueError(
+                f"step: action(s) for {', '.join(map(str, strangers))}, not in the episode; its agents are "
+                f"{', '.join(self.agents)}"
+            )
+        acting = list(self._episodes[0].agents)
         chosen = np.full(len(acting), NO_ACTION, np.int64)
         for i, agent in enumerate(acting):
             if agent in actions:
@@ -228,6 +271,38 @@ class MergeEnv(ParallelEnv):
         rewards = dict(zip(acting, regional.tolist(), strict=True))
         terminations = dict(zip(acting, terminated.tolist(), strict=True))
         truncations = dict(zip(acting, truncated.tolist(), strict=True))
+        if self.agent_set == "all":
+            return self._step_all(acting, obs, rewards, terminations, truncations, infos)
+        return obs, rewards, terminations, truncations, infos
+
+    def _all_agents(self, obs, rewards, infos):
+        """agents="all": ``obs``, ``rewards`` and ``infos`` of the agents that acted, completed for every possible
+        agent (zeros, 0.0, a blank info); every info says whether its agent acts in the next step (``active``)
+        and has the PettingZoo ``action_mask`` that says so (an inactive agent may only IDLE, which is ignored).
+        Infos hold numbers only, the same keys for every agent: ``crash`` is an index into CRASH_KINDS."""
+        zero = np.zeros(self._obs_space.shape, self._obs_space.dtype)
+        names, still = self.possible_agents, set(self._episodes[0].agents)
+        full_obs = {a: obs[a] if a in obs else zero.copy() for a in names}
+        full_infos = {}
+        for a in names:
+            info = dict(infos[a]) if a in infos else _blank_info(0.0)
+            info["crash"] = CRASH_KINDS.index(info["crash"])
+            info["active"] = a in still
+            info["action_mask"] = _ALL_ACTIONS.copy() if a in still else _IDLE_ONLY.copy()
+            full_infos[a] = info
+        if rewards is None:
+            return full_obs, full_infos
+        return full_obs, {a: rewards.get(a, 0.0) for a in names}, full_infos
+
+    def _step_all(self, acting, obs, rewards, terminations, truncations, infos):
+        """agents="all": every possible agent stays until the episode ends; then all are done together (an
+        inactive one terminated, the others with their own flags)."""
+        obs, rewards, infos = self._all_agents(obs, rewards, infos)
+        over = not self._episodes[0].agents
+        terminations = {a: over and (terminations[a] if a in acting else True) for a in self.possible_agents}
+        truncations = {a: over and a in acting and truncations[a] for a in self.possible_agents}
+        if over:
+            self._presented = []
         return obs, rewards, terminations, truncations, infos
 
     def reset_batch(self, seeds: Sequence[int]) -> np.ndarray:
@@ -715,6 +790,16 @@ class MergeEnv(ParallelEnv):
             ):
                 if name in episode.totals:
                     episode.totals[name] += int(total)
+
+
+def _blank_info(speed: float) -> dict[str, Any]:
+    """agents="all": the info of an agent that did not act in a step (or of anyone at reset): the step's keys,
+    nothing counted, no headway measured (inf)."""
+    return {
+        "speed": speed, "time_headway": math.inf, "intervened": 0, "infeasible": 0, "lane_change_aborted": 0,
+        "lane_change_refused": 0, "lane_change_committed_despite_check": 0, "crash": None, "local_reward": 0.0,
+        **{f"reward_{term}": 0.0 for term in TERMS},
+    }  # fmt: skip
 
 
 def road_constants(scenario: Scenario, dt: float) -> np.void:
