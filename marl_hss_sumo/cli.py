@@ -105,7 +105,8 @@ def doctor(
         bool, typer.Option("--json", help="Print one JSON object instead of a table.")
     ] = False,
 ) -> None:
-    """Check the SUMO installation: version and source, binaries, Python backends, FCD replay support."""
+    """Check the SUMO installation: version and source, binaries, Python backends, FCD replay support; and
+    where numba caches the compiled kernels (a read-only filesystem is reported, not an error)."""
     report: dict[str, object] = {"python": sys.executable}
     problems: list[str] = []
     try:
@@ -141,6 +142,7 @@ def doctor(
     from marl_hss_sumo.sumo.replay import display_status
 
     report["display"] = display_status()
+    report["numba_cache"] = _numba_cache()
     report["problems"] = problems
     if as_json:
         print(strict_json.dumps(report, indent=2))
@@ -155,6 +157,7 @@ def doctor(
                 f"import {name}", ("[green]yes[/] " if info["importable"] else "[red]no[/] ") + info["where"]
             )
         table.add_row("display (sumo-gui)", report["display"])
+        table.add_row("numba cache", report["numba_cache"]["note"])
         replay = report["native_fcd_replay"]
         table.add_row(
             "FCD replay",
@@ -166,6 +169,29 @@ def doctor(
             err_console.print("[bold red]problem:[/] ", end="", highlight=False)
             err_console.print(problem, markup=False, highlight=False, soft_wrap=True)
         raise typer.Exit(1)
+
+
+def _numba_cache() -> dict[str, object]:
+    """Where the compiled kernels are cached (``jit.cache_status``), with a note for the table: a read-only
+    package folder and home are not a problem, but every new process then compiles again or uses a temp folder."""
+    import marl_hss_sumo.env.kernels
+    import marl_hss_sumo.marl.rollout
+    import marl_hss_sumo.shield.barriers
+    import marl_hss_sumo.sumo.simulation  # noqa: F401  (every module with kernels)
+    from marl_hss_sumo.jit import cache_status
+
+    status = cache_status()
+    folders = status["folders"]
+    where = os.path.commonpath(folders) if folders else "-"
+    keep = "; set NUMBA_CACHE_DIR to a writable folder to keep them"
+    status["note"] = {
+        "cache": where,
+        "temporary": f"{where} (a temporary folder: the package's and the user's cache folders are not "
+        f"writable{keep})",
+        "none": "none: no folder is writable, so every process compiles the kernels again (about 30 s of CPU)"
+        + keep,
+    }.get(status["how"], f"{where}; without a cache: {', '.join(status['uncached']) or '-'}{keep}")
+    return status
 
 
 def _sumolib_available() -> tuple[bool, str]:
