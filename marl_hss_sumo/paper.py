@@ -31,6 +31,17 @@ METRICS = {
     "merge rate": lambda s: s["merge_rate_mean"],
     "best checkpoint (episode)": lambda s: s["checkpoint_episode"],
 }
+# the last checkpoint's held-out numbers: what the best-checkpoint rule chose over (it can pick an early episode)
+LAST_METRICS = {
+    "last: avg speed [m/s]": METRICS["avg speed [m/s]"],
+    "last: crashed / 100": METRICS["crashed / 100"],
+}
+# each method against unsafe MARL on the same scenario: (column, the metric it differences)
+VERSUS_UNSAFE = {
+    "vs unsafe: crashed / 100": "crashed / 100",
+    "vs unsafe: avg speed [m/s]": "avg speed [m/s]",
+}
+UNSAFE = "unsafe MARL"
 CRASH_SEMANTICS = (
     "a crash ends the episode for every agent (no bootstrap), and the crashed cars' penalty enters their "
     "neighbours' regional reward in that step (the paper's environment)"
@@ -53,7 +64,7 @@ def load_cells(sweep: Path) -> pd.DataFrame:
             continue
         settings = record["settings"]
         method, paper_method = method_of(settings)
-        summary = record["heldout"]
+        summary, last = record["heldout"], record.get("heldout_last")
         rows.append(
             {
                 "scenario": settings["scenario"]["name"], "method": method, "paper_method": paper_method,
@@ -64,6 +75,7 @@ def load_cells(sweep: Path) -> pd.DataFrame:
                 "tau": settings["scenario"]["shield"]["tau"], "train_episodes": settings["train"]["episodes"],
                 "heldout_episodes": settings["heldout_episodes"],
                 **{name: _number(read(summary)) for name, read in METRICS.items()},
+                **{name: _number(read(last)) if last else np.nan for name, read in LAST_METRICS.items()},
             }
         )  # fmt: skip
     if not rows:
@@ -100,40 +112,75 @@ def ci95(values: np.ndarray, axis: int = 0) -> tuple[np.ndarray, np.ndarray]:
     return low, high
 
 
+def ci95_difference(values: np.ndarray, baseline: np.ndarray) -> tuple[float, float]:
+    """The 95 % percentile-bootstrap interval of mean(values) - mean(baseline), the two samples resampled
+    independently (different seeds' runs); nan when either has fewer than 2 values."""
+    from scipy.stats import bootstrap
+
+    values, baseline = np.asarray(values, float), np.asarray(baseline, float)
+    if len(values) < 2 or len(baseline) < 2:
+        return np.nan, np.nan
+    difference = values.mean() - baseline.mean()
+    if np.ptp(values) == 0 and np.ptp(baseline) == 0:
+        return difference, difference
+    with np.errstate(invalid="ignore"):
+        result = bootstrap(
+            (values, baseline), lambda a, b, axis=-1: a.mean(axis=axis) - b.mean(axis=axis), paired=False,
+            vectorized=True, confidence_level=0.95, n_resamples=9_999, method="percentile",
+            rng=np.random.default_rng(0),
+        )  # fmt: skip
+    return float(result.confidence_interval.low), float(result.confidence_interval.high)
+
+
 def table_i(cells: pd.DataFrame) -> pd.DataFrame:
-    """Per scenario × method: seeds, and mean / CI low / CI high of every metric, and the paper's values."""
+    """Per scenario × method: seeds, and mean / CI low / CI high of every metric (the best checkpoint's, and the
+    last checkpoint's speed and crashes), each method's difference to unsafe MARL on the same scenario, and the
+    paper's values."""
     rows = []
+    for name in LAST_METRICS:
+        if name not in cells:
+            cells = cells.assign(**{name: np.nan})
     for (scenario, method), group in cells.groupby(["scenario", "method"], sort=True):
         row = {"scenario": scenario, "method": method, "seeds": len(group)}
-        for name in METRICS:
+        for name in (*METRICS, *LAST_METRICS):
             low, high = ci95(group[name].to_numpy())
             row[name], row[f"{name} CI low"], row[f"{name} CI high"] = (
                 group[name].mean(),
                 float(low),
                 float(high),
             )
+        unsafe = cells[(cells["scenario"] == scenario) & (cells["method"] == UNSAFE)]
+        for name, metric in VERSUS_UNSAFE.items():
+            if method == UNSAFE or unsafe.empty:
+                row[name] = row[f"{name} CI low"] = row[f"{name} CI high"] = np.nan
+                continue
+            row[name] = group[metric].mean() - unsafe[metric].mean()
+            row[f"{name} CI low"], row[f"{name} CI high"] = ci95_difference(group[metric], unsafe[metric])
         speed, crashes = PAPER_VALUES.get((scenario, group["paper_method"].iloc[0]), (np.nan, np.nan))
         row["paper: avg speed [m/s]"], row["paper: crashed / 100"] = speed, crashes
         rows.append(row)
     return pd.DataFrame(rows)
 
 
-def _fmt(mean: float, low: float, high: float, digits: int) -> str:
+def _fmt(mean: float, low: float, high: float, digits: int, signed: bool = False) -> str:
+    sign = "+" if signed else ""
     if np.isnan(low):
-        return f"{mean:.{digits}f}"
-    return f"{mean:.{digits}f} [{low:.{digits}f}, {high:.{digits}f}]"
+        return f"{mean:{sign}.{digits}f}"
+    return f"{mean:{sign}.{digits}f} [{low:{sign}.{digits}f}, {high:{sign}.{digits}f}]"
 
 
 DIGITS = {"avg speed [m/s]": 2, "crashed / 100": 1, "min TH [s]": 3, "interventions / episode": 1,
-          "merge rate": 3, "best checkpoint (episode)": 0}  # fmt: skip
+          "merge rate": 3, "best checkpoint (episode)": 0, "last: avg speed [m/s]": 2, "last: crashed / 100": 1,
+          "vs unsafe: crashed / 100": 1, "vs unsafe: avg speed [m/s]": 2}  # fmt: skip
 
 
 def table_markdown(table: pd.DataFrame, cells: pd.DataFrame) -> str:
     shown = pd.DataFrame(
         {
             "scenario": table["scenario"], "method": table["method"], "seeds": table["seeds"],
-            **{name: [_fmt(r[name], r[f"{name} CI low"], r[f"{name} CI high"], DIGITS[name])
-                      for _, r in table.iterrows()] for name in METRICS},
+            **{name: ["—" if np.isnan(r[name]) else _fmt(r[name], r[f"{name} CI low"], r[f"{name} CI high"],
+                                                           DIGITS[name], signed=name in VERSUS_UNSAFE)
+                      for _, r in table.iterrows()] for name in (*METRICS, *LAST_METRICS, *VERSUS_UNSAFE)},
             "paper: speed / crashed": [
                 "—" if np.isnan(r["paper: avg speed [m/s]"])
                 else f"{r['paper: avg speed [m/s]']:.2f} / {r['paper: crashed / 100']:g}"
@@ -149,9 +196,13 @@ def table_markdown(table: pd.DataFrame, cells: pd.DataFrame) -> str:
         f"checkpoint on {'/'.join(map(str, heldout))} held-out episodes, after "
         f"{'/'.join(f'{e:,}' for e in episodes)} training episodes. Barriers: {', '.join(barriers) or 'none'} "
         f"(`paper`: the paper's Eq. 17–18; `braking`: the forward-invariant stopping-distance barrier). Crash "
-        f"semantics: {CRASH_SEMANTICS}. The paper's values are its Table I (MARL-HSS with its own barrier)."
+        f"semantics: {CRASH_SEMANTICS}. `last:` the same held-out evaluation of each seed's last checkpoint "
+        f"(the end of training, whatever the best-checkpoint rule chose). `vs unsafe:` the method's mean minus "
+        f"unsafe MARL's on the same scenario, with the 95 % bootstrap CI of that difference (each group's seeds "
+        f"resampled on their own). The paper's values are its Table I (MARL-HSS with its own barrier)."
     )
-    return caption + "\n\n" + shown.to_markdown(index=False) + "\n"
+    # as formatted: tabulate would re-read "27.00" as the number 27
+    return caption + "\n\n" + shown.to_markdown(index=False, disable_numparse=True) + "\n"
 
 
 def write_table(sweep: Path, out: Path | None = None) -> tuple[Path, Path, str]:

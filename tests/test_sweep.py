@@ -158,6 +158,54 @@ def test_table_i_groups_seeds_and_sets_the_papers_values_beside():
     ]
 
 
+def test_table_i_differences_each_method_to_unsafe_marl_and_shows_the_last_checkpoint():
+    def row(method, seed, speed, crashes, last_speed):
+        return {"scenario": "light", "method": method, "paper_method": method.split(" (")[0], "seed": seed,
+                "avg speed [m/s]": speed, "crashed / 100": crashes, "min TH [s]": 0.5,
+                "interventions / episode": 1.0, "merge rate": 1.0, "best checkpoint (episode)": 400.0,
+                "last: avg speed [m/s]": last_speed, "last: crashed / 100": 0.0}  # fmt: skip
+
+    cells = pd.DataFrame(
+        [row("unsafe MARL", s, 28.0 + s, 5.0 + s, 28.0) for s in range(3)]
+        + [row("MARL-HSS (braking barrier)", s, 27.0 + s, 0.0, 29.0 + s) for s in range(3)]
+    )
+    table = table_i(cells).set_index("method")
+    hss = table.loc["MARL-HSS (braking barrier)"]
+    assert hss["vs unsafe: crashed / 100"] == pytest.approx(-6.0)  # 0 against 5, 6, 7
+    assert hss["vs unsafe: avg speed [m/s]"] == pytest.approx(-1.0)
+    # resampling each group's three seeds: the difference of speeds lies within [-3, +1], and holds -1
+    assert (
+        -3.0
+        <= hss["vs unsafe: avg speed [m/s] CI low"]
+        < -1.0
+        < hss["vs unsafe: avg speed [m/s] CI high"]
+        <= 1.0
+    )
+    assert (
+        -7.0
+        <= hss["vs unsafe: crashed / 100 CI low"]
+        < -6.0
+        < hss["vs unsafe: crashed / 100 CI high"]
+        <= -5.0
+    )
+    assert hss["last: avg speed [m/s]"] == pytest.approx(30.0)
+    assert np.isnan(table.loc["unsafe MARL", "vs unsafe: crashed / 100"])  # nothing to difference with itself
+
+
+def test_the_table_of_cells_without_a_last_evaluation_shows_a_dash():
+    from marl_hss_sumo.paper import table_markdown
+
+    cells = pd.DataFrame(
+        [{"scenario": "light", "method": "unsafe MARL", "paper_method": "unsafe MARL", "seed": 0,
+          "avg speed [m/s]": 27.0, "crashed / 100": 4.0, "min TH [s]": 0.1, "interventions / episode": 0.0,
+          "merge rate": 1.0, "best checkpoint (episode)": 1000.0, "barrier": None, "train_episodes": 20000,
+          "heldout_episodes": 100}]
+    )  # fmt: skip
+    markdown = table_markdown(table_i(cells), cells)
+    row = next(line for line in markdown.splitlines() if line.startswith("| light"))
+    assert "| unsafe MARL |" in row and "| 27.00 " in row and "| —" in row and "27.70 / 6.3" in row
+
+
 # ------------------------------------------------------------------------------------------------- the pipeline
 
 
@@ -168,6 +216,10 @@ def _check_sweep(out: Path, cells: int) -> None:
         run = out / "runs" / record["name"]
         assert (run / "evaluation" / "best" / "summary.json").is_file()
         assert record["heldout"]["episodes"] == 2 and record["settings"]["train"]["episodes"] == 4
+        assert record["heldout_last"]["episodes"] == 2  # the last checkpoint, evaluated beside the best
+        # portable: the checkpoint relative to the sweep directory, no host name
+        assert record["heldout"]["checkpoint"] == f"runs/{record['name']}/checkpoints/best.pt"
+        assert (out / record["heldout_last"]["checkpoint"]).is_file() and "host" not in record
     table = (out / "table.md").read_text()
     assert "95 % bootstrap CI" in table and "crash ends the episode for every agent" in table
     assert "| moderate   | unsafe MARL" in table and "27.32 / 5" in table
@@ -177,6 +229,7 @@ def _check_sweep(out: Path, cells: int) -> None:
                 assert (out / f"{figure}_{scenario}{suffix}").stat().st_size > 1000
 
 
+@pytest.mark.e2e
 @pytest.mark.sumo
 def test_reproduce_paper_without_ray_runs_the_cells_here_and_says_what_to_install(tmp_path):
     blocker = tmp_path / "no-ray"
@@ -210,6 +263,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.e2e
 @pytest.mark.sumo
 def test_reproduce_paper_on_a_local_ray_cluster(tmp_path):
     pytest.importorskip("ray")
@@ -223,6 +277,7 @@ def test_reproduce_paper_on_a_local_ray_cluster(tmp_path):
     assert meta["executor"] == "ray" and meta["resources"]["CPU"] >= 1
 
 
+@pytest.mark.e2e
 @pytest.mark.sumo
 def test_a_sweep_joins_a_cluster_started_with_ray_start(tmp_path):
     pytest.importorskip("ray")
@@ -255,6 +310,7 @@ def test_a_sweep_joins_a_cluster_started_with_ray_start(tmp_path):
         shutil.rmtree(ray_tmp, ignore_errors=True)
 
 
+@pytest.mark.e2e
 @pytest.mark.sumo
 def test_an_interrupted_sweep_keeps_the_checkpoint_and_resumes_from_it(tmp_path):
     out = tmp_path / "sweep"
