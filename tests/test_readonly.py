@@ -168,8 +168,13 @@ def _read_only_run(
 def test_the_wheel_runs_doctor_and_stress_with_the_package_and_home_read_only(tmp_path):
     if shutil.which("unshare") is None or not _can_mount_read_only(tmp_path):
         pytest.skip("read-only bind mounts need `unshare -m` (root or user namespaces)")
-    wheels = tmp_path / "wheels"
-    build = subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "-w", str(wheels), str(ROOT)],
+    wheels, source = (
+        tmp_path / "wheels",
+        tmp_path / "source",
+    )  # a copy: setuptools leaves build/ where it builds
+    shutil.copytree(ROOT, source, ignore=shutil.ignore_patterns(".*", "build", "runs", "docs", "tests", "*.egg-info",
+                                                                 "__pycache__", "examples"))  # fmt: skip
+    build = subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "-w", str(wheels), str(source)],
                            capture_output=True, text=True, timeout=600)  # fmt: skip
     assert build.returncode == 0, build.stderr
     (wheel,) = wheels.glob("marl_hss_sumo-*.whl")
