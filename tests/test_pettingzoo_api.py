@@ -210,10 +210,10 @@ def test_all_agents_play_the_default_episode_with_the_absent_and_the_departed_ma
             departed |= {a for a in out_d[0] if a not in default.agents}
             assert not any(out_f[2].values()) and not any(out_f[3].values())
     assert step == 100 and departed == crashes == {"cav_0", "cav_3"}
-    # the end: all done together; the time limit truncates the cars still driving, the others are terminated
+    # the end: all done together; the time limit truncates every agent, the absent and departed are terminated
     assert fixed.agents == []
     driving = {a for a, t in out_d[3].items() if t}
-    assert {a for a, t in out_f[3].items() if t} == driving and driving
+    assert driving == set(cars) - departed and all(out_f[3].values())
     assert {a for a, t in out_f[2].items() if t} == set(fixed.possible_agents) - driving
     assert fixed.episode_metrics() == default.episode_metrics()  # no metric counts the absent agents
 
@@ -226,3 +226,15 @@ def test_all_agents_with_the_batch_api_are_the_default_episodes(make):
     a, b = fixed.step_batch(actions), default.step_batch(actions)
     np.testing.assert_array_equal(a.observations, b.observations)
     np.testing.assert_array_equal(a.rewards, b.rewards)
+
+
+def test_all_agents_a_crash_that_ends_the_episode_terminates_every_agent(make):
+    env = make("moderate", "none", agents="all")  # unshielded, the aggressive policy: moderate seed 2 crashes
+    env.reset(seed=2)
+    rng, step = np.random.default_rng(1), 0
+    while env.agents:
+        _, _, terminated, truncated, infos = env.step(_actions(env, step, rng))
+        step += 1
+    assert step < 100 and any(info["crash"] for info in infos.values())
+    assert all(terminated.values()) and not any(truncated.values())
+    assert env.episode_metrics()["crashed"] == 1.0

@@ -87,8 +87,9 @@ class MergeEnv(ParallelEnv):
     left the road), is *inactive*: its info says ``active: False`` with an ``action_mask`` that allows only
     IDLE, its observation is zeros, its reward 0, its action is ignored, and it enters no metric. The step in
     which a car leaves still carries its last observation and reward (as with the default set); every agent
-    is terminated or truncated together when the episode ends, the inactive ones terminated. The cars, the
-    physics and the metrics are those of the default ``agents="episode"``, the paper's varying set.
+    is done in the step the episode ends: the inactive ones terminated, the cars with their own termination,
+    and all truncated if the time limit ended it. The cars, the physics and the metrics are those of the
+    default ``agents="episode"``, the paper's varying set.
 
     A pickled env (cloudpickle, ``copy.deepcopy``, a spawned process) is rebuilt from its constructor's
     arguments and its seed generator's state: a fresh env with no episode (the episode lives in SUMO)."""
@@ -295,12 +296,14 @@ class MergeEnv(ParallelEnv):
         return full_obs, {a: rewards.get(a, 0.0) for a in names}, full_infos
 
     def _step_all(self, acting, obs, rewards, terminations, truncations, infos):
-        """agents="all": every possible agent stays until the episode ends; then all are done together (an
-        inactive one terminated, the others with their own flags)."""
+        """agents="all": every possible agent stays until the episode ends; then all are done together: a car
+        that acted keeps its termination, an inactive agent is terminated, and at the time limit every agent is
+        truncated (so that "all truncated" or "all terminated" says that the episode is over, as RLlib reads)."""
         obs, rewards, infos = self._all_agents(obs, rewards, infos)
         over = not self._episodes[0].agents
+        limit = over and self._episodes[0].policy_steps >= self.scenario.simulation.episode_policy_steps
         terminations = {a: over and (terminations[a] if a in acting else True) for a in self.possible_agents}
-        truncations = {a: over and a in acting and truncations[a] for a in self.possible_agents}
+        truncations = dict.fromkeys(self.possible_agents, limit)
         if over:
             self._presented = []
         return obs, rewards, terminations, truncations, infos
