@@ -238,3 +238,14 @@ def test_all_agents_a_crash_that_ends_the_episode_terminates_every_agent(make):
     assert step < 100 and any(info["crash"] for info in infos.values())
     assert all(terminated.values()) and not any(truncated.values())
     assert env.episode_metrics()["crashed"] == 1.0
+
+
+def test_reset_infos_have_the_step_infos_keys(make):
+    env = make("light")
+    _, infos = env.reset(seed=1)
+    assert list(infos) == env.agents
+    _, _, _, _, step_infos = env.step(dict.fromkeys(env.agents, IDLE))
+    assert all(infos[a].keys() == step_infos[a].keys() for a in env.agents)
+    assert all(
+        info["intervened"] == 0 and info["crash"] is None and info["speed"] > 0 for info in infos.values()
+    )

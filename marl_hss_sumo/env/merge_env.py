@@ -224,13 +224,16 @@ class MergeEnv(ParallelEnv):
         if options.get("video_file") or options.get("telemetry_file"):
             self._view().start_recording(options.get("video_file"), options.get("telemetry_file"))
         self._after_view_step()
+        # every info has the step's keys from the start (wrappers build their specs at reset), nothing counted yet
         present = self._episodes[0].agents
+        speeds = dict(zip(present, self._cars["speed"][: len(present)].tolist(), strict=True))
         if self.agent_set == "all":
             self._presented = list(self.possible_agents)
-            speeds = dict(zip(present, self._cars["speed"][: len(present)].tolist(), strict=True))
             blank = {a: _blank_info(speeds.get(a, 0.0)) for a in self.possible_agents}
             return self._all_agents({a: observations[i] for i, a in enumerate(present)}, None, blank)
-        return {a: observations[i] for i, a in enumerate(present)}, {a: {} for a in present}
+        return {a: observations[i] for i, a in enumerate(present)}, {
+            a: _blank_info(speeds[a]) for a in present
+        }
 
     def step(self, actions: dict[str, int]):
         """One policy step. ``actions``: an action per agent of :attr:`agents` (one left out keeps its targets,
@@ -796,8 +799,8 @@ class MergeEnv(ParallelEnv):
 
 
 def _blank_info(speed: float) -> dict[str, Any]:
-    """agents="all": the info of an agent that did not act in a step (or of anyone at reset): the step's keys,
-    nothing counted, no headway measured (inf)."""
+    """The info of an agent at reset (and, with agents="all", of one that did not act in a step): the step's
+    keys, nothing counted, no headway measured (inf)."""
     return {
         "speed": speed, "time_headway": math.inf, "intervened": 0, "infeasible": 0, "lane_change_aborted": 0,
         "lane_change_refused": 0, "lane_change_committed_despite_check": 0, "crash": None, "local_reward": 0.0,
