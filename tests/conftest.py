@@ -1,10 +1,29 @@
-"""Shared fixtures. Tests that need a real SUMO are marked ``sumo`` and skipped with a reason when it is missing."""
+"""Shared fixtures. Tests that need a real SUMO are marked ``sumo`` and skipped with a reason when it is missing.
+
+- ``invoke``: the CLI in this process (``cli.run()``, its error net included), for ``--help`` and bad input;
+- ``tiny_run``: one tiny training run, trained once per session, for every test that needs *a* run directory
+  (copy it with ``tiny_run_copy`` to change it);
+- Hypothesis profiles: ``ci`` (derandomised, 60 examples: the default) and ``slow`` (600 random examples), chosen
+  by ``HYPOTHESIS_PROFILE``; under ``slow`` the property tests also belong to the ``slow`` tier.
+"""
 
 from __future__ import annotations
 
+import os
+import shutil
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
 import pytest
+from hypothesis import is_hypothesis_test, settings
 
 from marl_hss_sumo.scenario import load_scenario
+
+settings.register_profile("ci", derandomize=True, max_examples=60, deadline=None, print_blob=True)
+settings.register_profile("slow", max_examples=600, deadline=None, print_blob=True)
+HYPOTHESIS_PROFILE = os.environ.get("HYPOTHESIS_PROFILE", "ci")
+settings.load_profile(HYPOTHESIS_PROFILE)
 
 
 def _sumo_problem() -> str | None:
@@ -19,10 +38,13 @@ def _sumo_problem() -> str | None:
     return None
 
 
+@pytest.hookimpl(tryfirst=True)  # before `-m` deselects: the marks added here count
 def pytest_collection_modifyitems(config, items):
     problem = None
     checked = False
     for item in items:
+        if HYPOTHESIS_PROFILE == "slow" and is_hypothesis_test(getattr(item, "obj", None)):
+            item.add_marker(pytest.mark.slow)  # the property tests, with 10x the examples, join `-m slow`
         if "sumo" in item.keywords:
             if not checked:
                 problem, checked = _sumo_problem(), True
@@ -38,3 +60,71 @@ def moderate():
 @pytest.fixture(scope="session")
 def light():
     return load_scenario("light")
+
+
+@dataclass
+class Invoked:
+    """What a CLI command returned and printed (as ``subprocess.CompletedProcess`` has it)."""
+
+    returncode: int
+    stdout: str
+    stderr: str
+
+
+def _invoke(capsys, *args: str) -> Invoked:
+    from marl_hss_sumo import cli
+
+    argv = sys.argv
+    capsys.readouterr()
+    sys.argv = ["marl-hss-sumo", *map(str, args)]
+    try:
+        cli.run()
+        code = 0
+    except SystemExit as done:  # click exits with the command's code; the error net with its own
+        code = done.code if isinstance(done.code, int) else (0 if done.code is None else 1)
+    finally:
+        sys.argv = argv
+    out = capsys.readouterr()
+    return Invoked(code, out.out, out.err)
+
+
+@pytest.fixture
+def invoke(capsys, monkeypatch):
+    """``invoke("stress", "--help")``: the command run in this process, as the console script runs it."""
+    monkeypatch.setenv("COLUMNS", "200")
+    return lambda *args: _invoke(capsys, *args)
+
+
+TINY_TRAIN = ["--scenario", "light", "--episodes", "8", "--episodes-per-update", "4", "--eval-every", "4",
+              "--eval-episodes", "2", "--workers", "1"]  # fmt: skip
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tmp_path_factory) -> Path:
+    """A run of 8 training episodes on light (two updates, two evaluations, best and last checkpoints), trained
+    once per session in a subprocess of the real entry point. Read it; to change it, use ``tiny_run_copy``."""
+    import subprocess
+
+    if problem := _sumo_problem():
+        pytest.skip(f"no SUMO: {problem}")
+    out = tmp_path_factory.mktemp("tiny-run")
+    command = [
+        sys.executable,
+        "-m",
+        "marl_hss_sumo.cli",
+        "train",
+        *TINY_TRAIN,
+        "--out",
+        str(out),
+        "--name",
+        "run",
+    ]
+    proc = subprocess.run(command, capture_output=True, text=True, timeout=600, check=False)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    return out / "run"
+
+
+@pytest.fixture
+def tiny_run_copy(tiny_run, tmp_path) -> Path:
+    """A private copy of ``tiny_run`` that a test may change."""
+    return Path(shutil.copytree(tiny_run, tmp_path / "run"))

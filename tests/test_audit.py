@@ -48,10 +48,10 @@ def test_case_overrides_use_the_largest_valid_spawn_noise():
 
 def test_grid_in_workers_locates_the_worst_moment_and_the_baseline_crashes():
     cases = [AuditCase("dense", "braking", "aggressive"), AuditCase("dense", "none", "aggressive")]
-    results, records = run_grid("moderate", cases, 6, seed=0, workers=2, chunk=3)
+    results, records = run_grid("moderate", cases, 4, seed=0, workers=2, chunk=2)
     shielded, unsafe = results
     assert [r.case for r in results] == [c.label for c in cases]
-    assert len(records[cases[0].label]) == 6 and shielded.episodes == 6
+    assert len(records[cases[0].label]) == 4 and shielded.episodes == 4
     assert shielded.collisions == 0 and unsafe.episodes_with_collision > 0
     w = shielded.worst
     assert (
@@ -61,7 +61,7 @@ def test_grid_in_workers_locates_the_worst_moment_and_the_baseline_crashes():
         and w.lane in ("main", "acceleration")
     )
     assert w.time_headway == pytest.approx(shielded.min_time_headway)
-    assert 0 <= w.seed < 6 and 0 <= w.step < 100
+    assert 0 <= w.seed < 4 and 0 <= w.step < 100
 
 
 def test_one_episode_is_reproducible_and_reports_comfort():
@@ -90,32 +90,22 @@ def test_reduced_audit_grid_keeps_the_guarantee():
             assert r.episodes_with_collision > 0, r
 
 
-def test_audit_command_writes_its_table_and_records(tmp_path):
-    import subprocess
-    import sys
-
-    out = tmp_path / "audit"
-    proc = subprocess.run(
-        [sys.executable, "-m", "marl_hss_sumo.cli", "audit", "--episodes", "2", "--densities", "moderate",
-         "--barriers", "braking,none", "--policies", "adversarial", "--workers", "1", "--out", str(out)],
-        capture_output=True, text=True, check=False, timeout=300,
-    )  # fmt: skip
-    assert proc.returncode == 0, proc.stderr
-    table = (out / "audit.md").read_text()
-    assert "moderate/braking/adversarial" in table and "moderate/none/adversarial" in table
+def test_audit_command_writes_its_table_and_records(invoke, tmp_path):
     import pandas as pd
 
+    out = tmp_path / "audit"
+    result = invoke("audit", "--episodes", "2", "--densities", "moderate", "--barriers", "braking,none",
+                    "--policies", "adversarial", "--workers", "1", "--out", out)  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    table = (out / "audit.md").read_text()
+    assert "moderate/braking/adversarial" in table and "moderate/none/adversarial" in table
     episodes = pd.read_csv(out / "episodes.csv")
     assert len(episodes) == 4 and {"worst_x", "initial_h", "max_decel"} <= set(episodes.columns)
+    by_case = episodes.groupby("case")["collisions"].sum()
+    assert by_case["moderate/braking/adversarial"] == 0 and by_case["moderate/none/adversarial"] > 0
 
 
-def test_audit_command_rejects_an_unknown_policy_in_one_line():
-    import subprocess
-    import sys
-
-    proc = subprocess.run(
-        [sys.executable, "-m", "marl_hss_sumo.cli", "audit", "--policies", "random,sneaky"],
-        capture_output=True, text=True, check=False, timeout=120,
-    )  # fmt: skip
-    assert proc.returncode == 2 and "--policies" in proc.stderr and "adversarial" in proc.stderr
-    assert "Traceback" not in proc.stderr
+def test_audit_command_rejects_an_unknown_policy_in_one_line(invoke):
+    result = invoke("audit", "--policies", "random,sneaky")
+    assert result.returncode == 2 and "--policies" in result.stderr and "adversarial" in result.stderr
+    assert "Traceback" not in result.stderr

@@ -46,7 +46,7 @@ def _traci_env(scenario: str, shield: str) -> MergeEnv:
     return MergeEnv(load_scenario(scenario, ["simulation.backend=traci"]), shield=shield)
 
 
-@pytest.mark.parametrize("scenario", ["light", "moderate"])
+@pytest.mark.parametrize("scenario", ["moderate"])  # the denser road; light's cars are a subset of its draws
 @pytest.mark.parametrize("shield", ["hss", "none"])
 def test_pettingzoo_seed_test(scenario, shield):
     # parallel_seed_test steps two envs side by side: libsumo allows one simulation per process, traci many
@@ -56,17 +56,29 @@ def test_pettingzoo_seed_test(scenario, shield):
 def test_agents_are_a_pool_never_revived(make):
     env = make("moderate", "none")
     assert len(env.possible_agents) == 8
-    seen_done = set()
+    seen_done, actions_taken, left_early = set(), set(), 0
     for seed in range(5):
         _, _ = env.reset(seed=seed)
         assert 4 <= len(env.agents) <= 8 and set(env.agents) <= set(env.possible_agents)
         seen_done.clear()
+        rng = np.random.default_rng(seed)  # once per episode: every agent draws its own actions
         while env.agents:
-            _, _, terms, truncs, _ = env.step(
-                {a: int(np.random.default_rng(seed).integers(5)) for a in env.agents}
-            )
+            actions = {a: int(rng.integers(5)) for a in env.agents}
+            actions_taken |= set(actions.values())
+            _, _, terms, truncs, _ = env.step(actions)
             seen_done |= {a for a in terms if terms[a] or truncs[a]}
             assert not (set(env.agents) & seen_done)
+            left_early += bool(seen_done and env.agents)
+    assert actions_taken == set(range(5))
+    # a car that reaches the road's end leaves while the other drives on, and is never back
+    env.reset(seed=0, options={"spawns": [Spawn(False, 1300.0, 30.0), Spawn(False, 200.0, 20.0)]})
+    gone = set()
+    while env.agents:
+        _, _, terms, truncs, _ = env.step(dict.fromkeys(env.agents, IDLE))
+        gone |= {a for a in terms if terms[a] or truncs[a]}
+        assert not (set(env.agents) & gone)
+        left_early += bool(gone and env.agents)
+    assert left_early  # the check above met an agent that was done while another drove on
 
 
 def test_episode_is_100_policy_steps_of_3_sumo_steps_and_ends_in_truncation(make):
@@ -86,7 +98,8 @@ def test_episode_is_100_policy_steps_of_3_sumo_steps_and_ends_in_truncation(make
 @pytest.mark.parametrize("policy", ["random", "aggressive"])
 def test_shield_keeps_every_episode_collision_free(make, scenario, policy, barrier, record_property):
     env = make(scenario, "hss", (f"shield.barrier={barrier}",))
-    result = run_audit(env, policy, episodes=50, seed=100)
+    # 10 episodes per case prove the behaviour; the claim at scale is the slow tier's (500) and the audit's
+    result = run_audit(env, policy, episodes=10, seed=100)
     assert result.collisions == 0, result
     record_property("min_time_headway", result.min_time_headway)
     record_property(

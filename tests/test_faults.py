@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-pytestmark = pytest.mark.sumo
+pytestmark = [pytest.mark.sumo, pytest.mark.e2e]  # real trainings in real processes
 
 TRAIN = [sys.executable, "-m", "marl_hss_sumo.cli", "train", "--scenario", "light", "--workers", "2"]
 

@@ -13,6 +13,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.e2e
 @pytest.mark.sumo
 def test_the_wheel_runs_doctor_build_net_and_stress_outside_the_checkout(tmp_path):
     wheels = tmp_path / "wheels"

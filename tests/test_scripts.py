@@ -12,6 +12,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.e2e
 @pytest.mark.sumo
 def test_sweep_braking_eta_on_a_tiny_input():
     proc = subprocess.run(
@@ -28,6 +29,7 @@ def test_sweep_braking_eta_on_a_tiny_input():
     assert len(rows) == 2 and "0.576 s" in rows[1]  # the braking barrier at eta 1: the paper's efficiency
 
 
+@pytest.mark.e2e
 @pytest.mark.sumo
 def test_policy_comfort_on_a_tiny_run(tmp_path):
     import json
@@ -46,6 +48,7 @@ def test_policy_comfort_on_a_tiny_run(tmp_path):
     )
 
 
+@pytest.mark.e2e
 @pytest.mark.sumo
 def test_readme_gifs_on_a_tiny_input(tmp_path):
     proc = subprocess.run(
@@ -56,6 +59,7 @@ def test_readme_gifs_on_a_tiny_input(tmp_path):
     assert {p.name for p in tmp_path.glob("*.gif")} == {"shielded_merge.gif", "unsafe_crash.gif"}
 
 
+@pytest.mark.e2e
 @pytest.mark.sumo
 def test_trajectory_digest_compares_streams(tmp_path):
     script = [sys.executable, str(ROOT / "scripts" / "trajectory_digest.py"), "--episodes", "1"]
@@ -69,6 +73,7 @@ def test_trajectory_digest_compares_streams(tmp_path):
     assert again.returncode == 0 and "differ: none" in again.stderr  # the same code: the same trajectories
 
 
+@pytest.mark.e2e
 @pytest.mark.sumo
 def test_bench_against_times_two_trees():
     proc = subprocess.run(
@@ -122,6 +127,7 @@ TINY = {  # every other script on a tiny input: (arguments, what its output must
 }
 
 
+@pytest.mark.e2e
 @pytest.mark.sumo
 @pytest.mark.parametrize("script", sorted(TINY))
 def test_every_script_runs_on_a_tiny_input(script, tmp_path):
@@ -132,6 +138,7 @@ def test_every_script_runs_on_a_tiny_input(script, tmp_path):
     assert expected.lower() in proc.stdout.lower(), proc.stdout[-2000:]
 
 
+@pytest.mark.e2e
 @pytest.mark.sumo
 def test_learning_check_on_a_tiny_run(tmp_path):
     script = ROOT / "scripts" / "learning_check.py"
@@ -141,6 +148,7 @@ def test_learning_check_on_a_tiny_run(tmp_path):
     assert (tmp_path / "summary.json").is_file()
 
 
+@pytest.mark.e2e
 @pytest.mark.sumo
 def test_compare_shield_on_a_tiny_schedule(tmp_path):
     # scripts/reproduce_paper.py runs in tests/test_sweep.py (the whole sweep pipeline, with Ray and without)
@@ -159,6 +167,7 @@ def test_compare_shield_on_a_tiny_schedule(tmp_path):
     assert (tmp_path / "compare" / "training_light.png").is_file()
 
 
+@pytest.mark.e2e
 @pytest.mark.sumo
 def test_bench_copies_on_a_tiny_input():
     proc = subprocess.run(

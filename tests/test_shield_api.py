@@ -8,7 +8,7 @@ import sys
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 
 from marl_hss_sumo.shield import HybridSafetyShield, NeighbourState, Obstacles, ShieldParams, ShieldResult
@@ -141,7 +141,6 @@ speeds = st.floats(0.0, 45.0)
 gaps = st.one_of(st.floats(-10.0, 200.0), st.just(np.inf))
 
 
-@settings(max_examples=150, deadline=None)
 @given(
     v=st.lists(speeds, min_size=1, max_size=8),
     data=st.data(),

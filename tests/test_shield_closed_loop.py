@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 
 from marl_hss_sumo.shield import HybridSafetyShield, NeighbourState, ShieldParams
@@ -49,7 +49,6 @@ def random_programmes(rng: np.random.Generator, n: int, steps: int, accel_high: 
 
 # -- braking barrier: forward invariant under the acceleration limits ---------------------------------------
 @pytest.mark.parametrize("eta", BRAKING_ETAS)
-@settings(max_examples=120, deadline=None)
 @given(
     v_ego=st.floats(0.0, 40.0),
     v_leader=st.floats(0.0, 40.0),
@@ -126,7 +125,6 @@ def test_braking_barrier_millions_of_adversarial_steps(eta: float) -> None:
 
 
 # -- paper barrier: safe from scenario-like states, not forward invariant -----------------------------------
-@settings(max_examples=120, deadline=None)
 @given(
     v_ego=st.floats(25.0, 27.0),
     v_leader=st.floats(25.0, 27.0),
@@ -157,7 +155,6 @@ def test_paper_barrier_many_scenario_rollouts() -> None:
     assert rollout.ever_infeasible.any()  # the limitation is real in these rollouts too
 
 
-@settings(max_examples=120, deadline=None)
 @given(
     v_ego=st.floats(25.0, 27.0),
     v_leader=st.floats(25.0, 27.0),

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import assume, given, settings
+from hypothesis import assume, given
 from hypothesis import strategies as st
 
 from marl_hss_sumo.shield import HybridSafetyShield, NeighbourState, ShieldParams, invariance_row
@@ -43,7 +43,6 @@ def steps(draw: st.DrawFn) -> tuple[NeighbourState, np.ndarray]:
 
 @pytest.mark.parametrize("mode", ["compiled", "problem"])
 @pytest.mark.parametrize("barrier", ["paper", "braking"])
-@settings(max_examples=100, deadline=None)
 @given(step=steps())
 def test_cvxpy_agrees_with_closed_form(
     barrier: str, mode: str, step: tuple[NeighbourState, np.ndarray]

@@ -69,11 +69,11 @@ def test_a_bad_set_names_the_key_and_what_is_allowed(item, message):
     assert message in str(err.value)
 
 
-def test_train_records_its_set_values_and_refuses_a_contradiction(tmp_path):
-    proc = cli("train", "--scenario", "light", "--episodes", "2", "--set", "mappo.epochs=1", "--set",
-               "train.episodes_per_update=2", "--set", "train.eval_episodes=0", "--workers", "1", "--out",
-               str(tmp_path), "--name", "run")  # fmt: skip
-    assert proc.returncode == 0, proc.stderr
+def test_train_records_its_set_values_and_refuses_a_contradiction(invoke, tmp_path):
+    result = invoke("train", "--scenario", "light", "--episodes", "2", "--set", "mappo.epochs=1", "--set",
+                    "train.episodes_per_update=2", "--set", "train.eval_episodes=0", "--workers", "1", "--out",
+                    tmp_path, "--name", "run")  # fmt: skip
+    assert result.returncode == 0, result.stderr
     config = json.loads((tmp_path / "run" / "config.json").read_text())
     assert config["mappo"]["epochs"] == 1 and config["train"]["episodes_per_update"] == 2
     assert config["run"]["overrides"] == [
@@ -81,10 +81,10 @@ def test_train_records_its_set_values_and_refuses_a_contradiction(tmp_path):
         "train.episodes_per_update=2",
         "train.eval_episodes=0",
     ]
-    proc = cli("train", "--episodes", "2", "--set", "train.episodes=3", "--out", str(tmp_path))
-    assert proc.returncode == 2 and "--episodes 2 and --set train.episodes=3 disagree" in proc.stderr
-    proc = cli("evaluate", str(tmp_path / "run"), "--set", "mappo.epochs=2")
-    assert proc.returncode == 2 and "settings of training" in proc.stderr
+    result = invoke("train", "--episodes", "2", "--set", "train.episodes=3", "--out", tmp_path)
+    assert result.returncode == 2 and "--episodes 2 and --set train.episodes=3 disagree" in result.stderr
+    result = invoke("evaluate", tmp_path / "run", "--set", "mappo.epochs=2")
+    assert result.returncode == 2 and "settings of training" in result.stderr
 
 
 # ------------------------------------------------------------------------------------------------- cells
