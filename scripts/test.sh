@@ -10,11 +10,11 @@ if [ "${1:-}" = "--debian" ]; then
     venv=.venv-debian
     # Debian's libsumo is built for /usr/bin/python3 and lives in its dist-packages
     [ -x "$venv/bin/python" ] || /usr/bin/python3 -m venv --system-site-packages "$venv"
-    "$venv/bin/python" -m pip install -q -e ".[test,ray]"
+    "$venv/bin/python" -m pip install -q -e ".[test,ray,video]"
 else
     venv=.venv
     [ -x "$venv/bin/python" ] || python3 -m venv "$venv"
-    "$venv/bin/python" -m pip install -q -e ".[sumo,test,ray]"
+    "$venv/bin/python" -m pip install -q -e ".[sumo,test,ray,video]"
 fi
 "$venv/bin/ruff" check .
 "$venv/bin/ruff" format --check .
