@@ -952,8 +952,20 @@ def sweep(
     ] = "ray",
     address: Annotated[
         str | None,
-        typer.Option(help="Join this Ray cluster (e.g. auto, or HOST:6379) instead of a local one."),
+        typer.Option(
+            help="Join this Ray cluster (e.g. auto, or HOST:6379) instead of a local one (which listens on "
+            "127.0.0.1 only); it must run with Ray's token authentication (docs/reliability.md, Security)."
+        ),
     ] = None,
+    allow_unauthenticated_ray: Annotated[
+        bool,
+        typer.Option(
+            "--allow-unauthenticated-ray",
+            help="Start or join a Ray cluster without token authentication (RAY_AUTH_MODE=disabled, which must "
+            "then be set here too): only on a trusted private network, where anyone who reaches its ports runs "
+            "any code.",
+        ),
+    ] = False,
     dry_run: Annotated[bool, typer.Option(help="List the cells and exit.")] = False,
     overrides: SetOpt = None,
 ) -> None:
@@ -1000,7 +1012,7 @@ def sweep(
 
     try:
         records = sw.run_sweep(cells, out, cpus=cpus, executor=executor, address=address, on_done=on_done,
-                               command=sys.argv)  # fmt: skip
+                               command=sys.argv, allow_unauthenticated_ray=allow_unauthenticated_ray)  # fmt: skip
     except sw.SweepError as err:
         raise fail(str(err)) from None
     except KeyboardInterrupt:

@@ -27,6 +27,7 @@ import hashlib
 import itertools
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -321,8 +322,11 @@ def run_sweep(
     address: str | None = None,
     on_done: CellDone | None = None,
     command: Sequence[str] = (),
+    allow_unauthenticated_ray: bool = False,
 ) -> list[dict[str, Any]]:
-    """Run the cells not finished yet; returns every cell's record (failed ones as {"name", "error"})."""
+    """Run the cells not finished yet; returns every cell's record (failed ones as {"name", "error"}). On
+    Ray, a cluster without token authentication is refused unless ``allow_unauthenticated_ray``
+    (:func:`init_ray`)."""
     out.mkdir(parents=True, exist_ok=True)
     jobs = [
         {
@@ -354,7 +358,9 @@ def run_sweep(
             on_done(record, finished, len(jobs))
 
     if executor == "ray":
-        meta["resources"] = _run_on_ray(pending, out, cpus, address, collect, meta, out / SWEEP_FILE)
+        meta["resources"] = _run_on_ray(
+            pending, out, cpus, address, collect, meta, out / SWEEP_FILE, allow_unauthenticated_ray
+        )
     elif executor == "local":
         meta["resources"] = {"CPU": float(usable_cpus())}
         _write_json(out / SWEEP_FILE, meta)
@@ -386,19 +392,104 @@ def run_sweep(
     return [records[job["name"]] for job in jobs]
 
 
-def _run_on_ray(pending, out, cpus, address, collect, meta, meta_path) -> dict[str, float]:
+# Ray from which token authentication is on by default for every cluster (docs/reliability.md, Security)
+RAY_MIN_VERSION = (2, 61)
+SECURITY_DOC = "docs/reliability.md, Security"
+# Ray's switch for clusters of more than one machine: off, a node takes the loopback address and its servers
+# listen there only, and no other node can join (Ray's default on Windows and macOS)
+_SINGLE_MACHINE = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
+_saved_single_machine: list[str | None] = []
+
+
+def init_ray(address: str | None, *, allow_unauthenticated: bool = False):
+    """Ray, connected to the cluster at ``address``, or to a new one on this machine that listens on the
+    loopback address only. Either must authenticate with Ray's token (``RAY_AUTH_MODE=token``, Ray's default
+    from 2.61): ``RAY_AUTH_MODE=disabled`` here, or a cluster that refuses this machine's token, is a
+    SweepError naming the setting, unless ``allow_unauthenticated`` (``--allow-unauthenticated-ray``). Undo
+    with :func:`shutdown_ray`."""
+    mode = os.environ.get("RAY_AUTH_MODE", "token").strip()
+    if mode not in ("token", "disabled"):
+        raise SweepError(f"RAY_AUTH_MODE={mode!r}: Ray knows token (its default) and disabled")
+    if mode == "disabled" and not allow_unauthenticated:
+        what = f"join the Ray cluster at {address}" if address else "start a Ray cluster"
+        raise SweepError(
+            f"RAY_AUTH_MODE=disabled: the sweep would {what} without token authentication, on which "
+            "anyone who can reach its ports runs any code; unset RAY_AUTH_MODE (Ray authenticates by default "
+            f"from 2.61), or pass --allow-unauthenticated-ray on a trusted private network ({SECURITY_DOC})"
+        )
+    if not address:  # before Ray is imported: its constants are read then, and its processes inherit it
+        _saved_single_machine.append(os.environ.get(_SINGLE_MACHINE))
+        os.environ[_SINGLE_MACHINE] = "0"
     try:
         import ray
     except ImportError:
+        _restore_single_machine()
         raise SweepError(
             "the sweep runs its cells on Ray, which is not installed: pip install -e '.[ray]' "
             "(or run them here with --executor local)"
         ) from None
+    version = tuple(int(part) for part in re.findall(r"\d+", ray.__version__)[:2])
+    if version < RAY_MIN_VERSION:
+        _restore_single_machine()
+        raise SweepError(
+            f"Ray {ray.__version__} does not authenticate its clusters by default (Ray 2.61 does): "
+            "pip install 'ray>=2.61' (pip install -e '.[ray]'), or run the cells here with --executor local"
+        )
     quiet = {"include_dashboard": False, "log_to_driver": False, "configure_logging": False}
     if address:
-        ray.init(address=address, **quiet)
-    else:
-        ray.init(address="local", num_cpus=usable_cpus(), **quiet)  # a new cluster, never a running one
+        try:
+            ray.init(address=address, **quiet)
+        except ray.exceptions.AuthenticationError:
+            raise SweepError(
+                f"--address {address}: the Ray cluster refused this machine's token; either it runs without "
+                "token authentication (RAY_AUTH_MODE=disabled), which the sweep joins only with "
+                "RAY_AUTH_MODE=disabled here too and --allow-unauthenticated-ray, or its token is not here: "
+                "run `ray get-auth-token` on its head node and put the token in ~/.ray/auth_token or in the "
+                f"file RAY_AUTH_TOKEN_PATH names ({SECURITY_DOC})"
+            ) from None
+        except ConnectionError as err:  # nothing there, or not Ray
+            first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+            raise SweepError(f"--address {address}: no Ray cluster to join ({first})") from None
+        return ray
+    try:  # a new cluster, never a running one
+        context = ray.init(address="local", num_cpus=usable_cpus(), **quiet)
+    except BaseException:
+        _restore_single_machine()
+        raise
+    node = context.address_info.get("node_ip_address")
+    if node not in ("127.0.0.1", "::1"):
+        shutdown_ray()
+        raise SweepError(
+            f"the sweep's Ray cluster took the address {node}, not the loopback address "
+            f"({_SINGLE_MACHINE}=0 did not keep Ray {ray.__version__} there): run the cells here with "
+            f"--executor local, or start a cluster as you need it and give its --address ({SECURITY_DOC})"
+        )
+    return ray
+
+
+def shutdown_ray() -> None:
+    """Disconnect from Ray (and stop the cluster :func:`init_ray` started); its environment is put back."""
+    import ray
+
+    try:
+        ray.shutdown()
+    finally:
+        _restore_single_machine()
+
+
+def _restore_single_machine() -> None:
+    while _saved_single_machine:
+        previous = _saved_single_machine.pop()
+        if previous is None:
+            os.environ.pop(_SINGLE_MACHINE, None)
+        else:
+            os.environ[_SINGLE_MACHINE] = previous
+
+
+def _run_on_ray(
+    pending, out, cpus, address, collect, meta, meta_path, allow_unauthenticated=False
+) -> dict[str, float]:
+    ray = init_ray(address, allow_unauthenticated=allow_unauthenticated)
     try:
         resources = {k: float(v) for k, v in ray.cluster_resources().items() if k in ("CPU", "memory")}
         resources["nodes"] = float(len([n for n in ray.nodes() if n.get("Alive")]))
@@ -431,4 +522,4 @@ def _run_on_ray(pending, out, cpus, address, collect, meta, meta_path) -> dict[s
             raise
         return resources
     finally:
-        ray.shutdown()
+        shutdown_ray()
