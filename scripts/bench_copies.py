@@ -7,6 +7,7 @@ Builds K copies of networks/onramp.*.xml side by side (``--gap`` m apart, defaul
 coordinates, each on edges and junctions of its own; ids prefixed) with netconvert, puts ``--cars``
 cars on each copy's main road at 25 m/s (speed mode 0, lane-change mode 0, as the env does), and times
 ``simulationStep`` with one ``setSpeed`` per car per step, and apart from it the env's four getters per car.
+Each row also gives how many vehicles SUMO still held after the last step (cars × copies: no copy lost one).
 Reported per copy-step (one episode's SUMO step), so K = 1 is today's cost and the others what sharing would cost.
 """
 
@@ -75,8 +76,9 @@ def build_copies(k: int, folder: Path, gap: float = GAP_Y) -> tuple[Path, Path]:
     return net, rou
 
 
-def measure(k: int, cars: int, steps: int, folder: Path, gap: float = GAP_Y) -> tuple[float, float]:
-    """(µs of SUMO per copy-step, µs of the four getters per copy-step)."""
+def measure(k: int, cars: int, steps: int, folder: Path, gap: float = GAP_Y) -> tuple[float, float, int]:
+    """(µs of SUMO per copy-step, µs of the four getters per copy-step, vehicles SUMO held after the last step:
+    ``cars`` × ``k`` unless a copy lost cars)."""
     net, rou = build_copies(k, folder, gap)
     sumo = import_backend("libsumo")
     sumo.start(["sumo", "-n", str(net), "-r", str(rou), "--step-length", "0.067", "--lateral-resolution", "0.8",
@@ -108,9 +110,10 @@ def measure(k: int, cars: int, steps: int, folder: Path, gap: float = GAP_Y) -> 
             for vid in ids:
                 vehicle.getPosition(vid), vehicle.getLaneID(vid), vehicle.getSpeed(vid), vehicle.getAngle(vid)
         reading = time.perf_counter() - t0
+        held = sumo.vehicle.getIDCount()
     finally:
         sumo.close()
-    return stepping / steps / k * 1e6, reading / steps / k * 1e6
+    return stepping / steps / k * 1e6, reading / steps / k * 1e6, held
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -128,10 +131,10 @@ def main(argv: list[str] | None = None) -> None:
     base = rows[0][1]
     print(f"{args.cars} cars per copy, copies {args.gap:g} m apart, {args.steps} steps; µs per copy-step (one "
           "episode's SUMO step)")  # fmt: skip
-    print("| copies | SUMO step + setSpeed [µs] | × K = 1 | four getters per car [µs] |")
-    print("|---|---|---|---|")
-    for k, stepping, reading in rows:
-        print(f"| {k} | {stepping:.1f} | {stepping / base:.2f} | {reading:.1f} |")
+    print("| copies | vehicles in SUMO | SUMO step + setSpeed [µs] | × K = 1 | four getters per car [µs] |")
+    print("|---|---|---|---|---|")
+    for k, stepping, reading, held in rows:
+        print(f"| {k} | {held} | {stepping:.1f} | {stepping / base:.2f} | {reading:.1f} |")
 
 
 if __name__ == "__main__":

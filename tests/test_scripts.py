@@ -175,8 +175,9 @@ def test_bench_copies_on_a_tiny_input():
         capture_output=True, text=True, check=False, timeout=300,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
-    rows = [line for line in proc.stdout.splitlines() if line.startswith("| 1 ") or line.startswith("| 2 ")]
-    assert len(rows) == 2 and "| 1.00 |" in rows[0]
+    rows = [line.split("|")[1:-1] for line in proc.stdout.splitlines() if line.startswith(("| 1 ", "| 2 "))]
+    # the vehicles SUMO held after the last step: 2 cars on each copy of the road, none lost
+    assert [(int(row[0]), int(row[1])) for row in rows] == [(1, 2), (2, 4)], proc.stdout
 
 
 def test_compare_learners_reproduces_the_committed_comparison(tmp_path):
