@@ -1,10 +1,12 @@
 """The examples of examples/: the env in other RL libraries (issue 28), each run as a user would. ``e2e`` tier;
-each skips when its library is absent (``pip install -e ".[sumo,test,sb3]"``, ``.[rllib]``, ``.[torchrl]``)."""
+each skips when its library is absent (``pip install -e ".[sumo,test,sb3]"``, ``.[rllib]``, ``.[torchrl]``,
+``.[benchmarl]``)."""
 
 from __future__ import annotations
 
 import importlib.util
 import math
+import sys
 from pathlib import Path
 
 import pytest
@@ -17,6 +19,9 @@ EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 def _example(name: str):
     spec = importlib.util.spec_from_file_location(f"example_{name}", EXAMPLES / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = (
+        module  # as an import would: its classes pickle by reference (BenchMARL pickles its task)
+    )
     spec.loader.exec_module(module)
     return module
 
@@ -48,3 +53,11 @@ def test_torchrl_checks_the_specs_and_collects_frames():
     assert result["frames"] == 600 and result["episodes"] == 6  # 100 policy steps each, the shield: no crash
     assert 4 * 600 <= result["active_agent_steps"] <= 8 * 600  # 4 to 8 cars in an episode of moderate
     assert math.isfinite(result["mean_reward"])
+
+
+def test_benchmarl_trains_its_mappo_on_the_merge_task():
+    pytest.importorskip("benchmarl")
+    result = _example("benchmarl_mappo").main(frames=400, frames_per_batch=200)
+    assert result["frames"] == 400 and result["iterations"] == 2  # 2 batches of 200 env steps (4 episodes)
+    assert result["groups"] == {"cav": [f"cav_{i}" for i in range(8)]}  # one group, every possible agent
+    assert math.isfinite(result["mean_return"])
