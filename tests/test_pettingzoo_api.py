@@ -249,3 +249,17 @@ def test_reset_infos_have_the_step_infos_keys(make):
     assert all(
         info["intervened"] == 0 and info["crash"] is None and info["speed"] > 0 for info in infos.values()
     )
+
+
+def test_all_agents_a_recording_ends_with_the_episode_and_holds_only_its_cars(make, tmp_path):
+    env = make(load_scenario("light", ["simulation.episode_policy_steps=3"]), agents="all")
+    telemetry = tmp_path / "episode.csv"
+    env.reset(seed=1, options={"telemetry_file": str(telemetry)})  # 4 cars of 6 possible agents
+    steps = 0
+    while env.agents:
+        env.step(dict.fromkeys(env.agents, FASTER))
+        steps += 1
+    assert telemetry.exists()  # written when the episode ended, not at the next reset
+    rows = telemetry.read_text().splitlines()[1:]
+    assert {row.split(",")[1] for row in rows} == {"cav_0", "cav_1", "cav_2", "cav_3"}
+    assert len(rows) == 4 * (steps + 1)

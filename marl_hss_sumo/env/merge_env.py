@@ -221,6 +221,8 @@ class MergeEnv(ParallelEnv):
             seed = int(self._seed_rng.integers(0, 2**31 - 1))
         fcd = options.get("fcd_file")
         _, observations = self._reset_groups([seed], [options.get("spawns")], Path(fcd) if fcd else None)
+        if self.agent_set == "all":
+            self._presented = list(self.possible_agents)
         if options.get("video_file") or options.get("telemetry_file"):
             self._view().start_recording(options.get("video_file"), options.get("telemetry_file"))
         self._after_view_step()
@@ -228,7 +230,6 @@ class MergeEnv(ParallelEnv):
         present = self._episodes[0].agents
         speeds = dict(zip(present, self._cars["speed"][: len(present)].tolist(), strict=True))
         if self.agent_set == "all":
-            self._presented = list(self.possible_agents)
             blank = {a: _blank_info(speeds.get(a, 0.0)) for a in self.possible_agents}
             return self._all_agents({a: observations[i] for i, a in enumerate(present)}, None, blank)
         return {a: observations[i] for i, a in enumerate(present)}, {
@@ -270,14 +271,15 @@ class MergeEnv(ParallelEnv):
             slots, chosen
         )
         infos = self._infos(acting, slots, rows, crashed, terms, local)
-        self._after_view_step()
         obs = {agent: observations[i] for i, agent in enumerate(acting)}
         rewards = dict(zip(acting, regional.tolist(), strict=True))
         terminations = dict(zip(acting, terminated.tolist(), strict=True))
         truncations = dict(zip(acting, truncated.tolist(), strict=True))
+        out = (obs, rewards, terminations, truncations, infos)
         if self.agent_set == "all":
-            return self._step_all(acting, obs, rewards, terminations, truncations, infos)
-        return obs, rewards, terminations, truncations, infos
+            out = self._step_all(acting, *out)
+        self._after_view_step()  # after the agents are updated: a recording ends with the episode
+        return out
 
     def _all_agents(self, obs, rewards, infos):
         """agents="all": ``obs``, ``rewards`` and ``infos`` of the agents that acted, completed for every possible
