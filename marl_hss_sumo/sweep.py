@@ -30,6 +30,7 @@ import os
 import re
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -417,7 +418,9 @@ def init_ray(address: str | None, *, allow_unauthenticated: bool = False):
             "anyone who can reach its ports runs any code; unset RAY_AUTH_MODE (Ray authenticates by default "
             f"from 2.61), or pass --allow-unauthenticated-ray on a trusted private network ({SECURITY_DOC})"
         )
-    if not address:  # before Ray is imported: its constants are read then, and its processes inherit it
+    if address:
+        _check_reachable(address)
+    else:  # before Ray is imported: its constants are read then, and its processes inherit it
         _saved_single_machine.append(os.environ.get(_SINGLE_MACHINE))
         os.environ[_SINGLE_MACHINE] = "0"
     try:
@@ -465,6 +468,20 @@ def init_ray(address: str | None, *, allow_unauthenticated: bool = False):
             f"--executor local, or start a cluster as you need it and give its --address ({SECURITY_DOC})"
         )
     return ray
+
+
+def _check_reachable(address: str) -> None:
+    """A HOST:PORT where nothing listens is a SweepError at once (Ray itself retries it for minutes)."""
+    host, _, port = address.rpartition(":")
+    if not host or not port.isdigit() or "://" in address:  # auto, ray://…: Ray's own forms
+        return
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=10).close()
+    except OSError as err:
+        raise SweepError(
+            f"--address {address}: nothing answers there ({err.strerror or err}); give the head node's "
+            "HOST:PORT (its GCS port, 6379 by default) or auto"
+        ) from None
 
 
 def shutdown_ray() -> None:

@@ -14,6 +14,7 @@ import json
 import os
 import re
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -61,8 +62,19 @@ def test_an_unknown_ray_auth_mode_and_an_old_ray_are_refused(monkeypatch):
     monkeypatch.delenv("RAY_AUTH_MODE")
     monkeypatch.setattr(ray, "__version__", "2.60.1")
     with pytest.raises(sw.SweepError, match=r"Ray 2\.60\.1 does not authenticate .* pip install 'ray>=2.61'"):
-        sw.init_ray("127.0.0.1:6379")
-    assert "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER" not in os.environ
+        sw.init_ray(None)
+    assert "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER" not in os.environ  # set for the start, put back on the refusal
+
+
+def test_an_address_where_nothing_listens_is_one_line_at_once():
+    """Ray itself retries such an address for minutes."""
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]  # free again once closed
+    started = time.monotonic()
+    with pytest.raises(sw.SweepError, match=rf"--address 127.0.0.1:{port}: nothing answers there"):
+        sw.init_ray(f"127.0.0.1:{port}")
+    assert time.monotonic() - started < 15
 
 
 def test_the_sweep_offers_the_override_and_says_what_it_means():
