@@ -2,7 +2,8 @@
 # The test command of README.md: lint, then the test suite, in a fresh virtual environment.
 #   bash scripts/test.sh            SUMO 1.28 from PyPI (eclipse-sumo, libsumo) in .venv
 #   bash scripts/test.sh --debian   Debian's SUMO (install it with scripts/install_debian_sumo.sh) in .venv-debian
-# Extra arguments go to pytest, e.g. `bash scripts/test.sh -m slow`.
+# Extra arguments go to pytest, e.g. `bash scripts/test.sh -m slow`. TEST_EXTRAS adds extras of pyproject.toml to
+# the install, e.g. `TEST_EXTRAS=sb3,rllib,benchmarl bash scripts/test.sh -m e2e` runs the other libraries' examples.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 if [ "${1:-}" = "--debian" ]; then
@@ -10,11 +11,11 @@ if [ "${1:-}" = "--debian" ]; then
     venv=.venv-debian
     # Debian's libsumo is built for /usr/bin/python3 and lives in its dist-packages
     [ -x "$venv/bin/python" ] || /usr/bin/python3 -m venv --system-site-packages "$venv"
-    "$venv/bin/python" -m pip install -q -e ".[test,ray,video]"
+    "$venv/bin/python" -m pip install -q -e ".[test,ray,video${TEST_EXTRAS:+,$TEST_EXTRAS}]"
 else
     venv=.venv
     [ -x "$venv/bin/python" ] || python3 -m venv "$venv"
-    "$venv/bin/python" -m pip install -q -e ".[sumo,test,ray,video]"
+    "$venv/bin/python" -m pip install -q -e ".[sumo,test,ray,video${TEST_EXTRAS:+,$TEST_EXTRAS}]"
 fi
 "$venv/bin/ruff" check .
 "$venv/bin/ruff" format --check .
