@@ -28,6 +28,11 @@ def env_creator(config: dict[str, Any]):
 def main(iterations: int = 1, scenario: str = "moderate", batch: int = 200) -> dict[str, float]:
     """``iterations`` PPO iterations of ``batch`` env steps each (every env step is 8 agent-steps of the shared
     policy); returns what the last one reports."""
+    import os
+
+    # one machine: Ray's servers listen on the loopback address only (Ray's switch for multi-machine clusters,
+    # off; docs/reliability.md, Security), set before the cluster starts
+    os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
     import ray
     from ray.rllib.algorithms.ppo import PPOConfig
     from ray.tune.registry import register_env
