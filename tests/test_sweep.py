@@ -285,9 +285,10 @@ def test_a_sweep_joins_a_cluster_started_with_ray_start(tmp_path):
     port = _free_port()
     # a folder of its own (short: Ray's socket paths must fit 107 characters)
     ray_tmp = tempfile.mkdtemp(prefix="ray-", dir="/tmp")
-    env = {**os.environ, "RAY_TMPDIR": ray_tmp}
-    start = [str(ray_cli), "start", "--head", f"--port={port}", "--num-cpus=2", "--include-dashboard=false",
-             "--disable-usage-stats", "--block"]  # fmt: skip
+    # one machine's cluster: its servers listen on the loopback address only (docs/reliability.md, Security)
+    env = {**os.environ, "RAY_TMPDIR": ray_tmp, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
+    start = [str(ray_cli), "start", "--head", f"--port={port}", "--node-ip-address=127.0.0.1", "--num-cpus=2",
+             "--include-dashboard=false", "--disable-usage-stats", "--block"]  # fmt: skip
     # --block: the cluster lives with this process group, so stopping it cannot touch any other Ray on the machine
     head = subprocess.Popen(start, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env,
                             start_new_session=True)  # fmt: skip
