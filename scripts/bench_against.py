@@ -2,18 +2,21 @@
 
     python scripts/bench_against.py REV [--rounds 4] [--episodes 3] [--repeats 7]
 
-REV (e.g. 47c10d9) is checked out into a git worktree inside the repository (``.bench-<commit>/``, ignored,
-reused). Each round
-times ``env.step`` of this working tree, then of REV, in fresh processes, for the shielded and the unshielded env:
-random actions on the first ``--episodes`` 8-CAV moderate seeds, the best of ``--repeats`` passes, µs per SUMO step.
+REV (e.g. 47c10d9) is checked out into a git worktree in a temporary folder, never in the checkout, and removed
+afterwards (``git worktree remove --force``), so its numba kernels compile afresh on every run. Each round times
+``env.step`` of this working tree, then of REV, in fresh processes, for the shielded and the unshielded env: random
+actions on the first ``--episodes`` 8-CAV moderate seeds, the best of ``--repeats`` passes, µs per SUMO step.
 REV's package is imported from its worktree (the editable install of this tree is bypassed).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import subprocess
 import sys
+import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -49,14 +52,21 @@ print(min(one_pass() for _ in range(repeats)))
 """
 
 
-def worktree(rev: str) -> Path:
+@contextlib.contextmanager
+def worktree(rev: str) -> Iterator[Path]:
+    """REV checked out into a git worktree under a temporary folder; removed (tree and git's record) on exit."""
     commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--verify", f"{rev}^{{commit}}"],
                             capture_output=True, text=True, check=True).stdout.strip()  # fmt: skip
-    path = ROOT / f".bench-{commit[:12]}"
-    if not path.is_dir():
-        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(path), rev], check=True,
+    with tempfile.TemporaryDirectory(prefix="bench-against-") as folder:
+        path = Path(folder) / commit[:12]
+        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(path), commit], check=True,
                        capture_output=True)  # fmt: skip
-    return path
+        print(f"{rev} ({commit[:12]}) checked out in {path}, removed afterwards", file=sys.stderr)
+        try:
+            yield path
+        finally:
+            subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(path)], check=False,
+                           capture_output=True)  # fmt: skip
 
 
 def time_step(tree: str, shield: str, episodes: int, repeats: int) -> float:
@@ -74,16 +84,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--episodes", type=int, default=3)
     parser.add_argument("--repeats", type=int, default=7)
     args = parser.parse_args(argv)
-    other = str(worktree(args.rev))
-    print(f"| round | shield | this tree [µs/SUMO step] | {args.rev} [µs/SUMO step] | this / {args.rev} |")
-    print("|---|---|---|---|---|")
-    ratios: dict[str, list[float]] = {"hss": [], "none": []}
-    for round_ in range(1, args.rounds + 1):
-        for shield in ratios:
-            mine = time_step("-", shield, args.episodes, args.repeats)
-            theirs = time_step(other, shield, args.episodes, args.repeats)
-            ratios[shield].append(mine / theirs)
-            print(f"| {round_} | {shield} | {mine:.1f} | {theirs:.1f} | {mine / theirs:.3f} |", flush=True)
+    with worktree(args.rev) as tree:
+        other = str(tree)
+        print(
+            f"| round | shield | this tree [µs/SUMO step] | {args.rev} [µs/SUMO step] | this / {args.rev} |"
+        )
+        print("|---|---|---|---|---|")
+        ratios: dict[str, list[float]] = {"hss": [], "none": []}
+        for round_ in range(1, args.rounds + 1):
+            for shield in ratios:
+                mine = time_step("-", shield, args.episodes, args.repeats)
+                theirs = time_step(other, shield, args.episodes, args.repeats)
+                ratios[shield].append(mine / theirs)
+                print(
+                    f"| {round_} | {shield} | {mine:.1f} | {theirs:.1f} | {mine / theirs:.3f} |", flush=True
+                )
     for shield, values in ratios.items():
         print(
             f"{shield}: this tree / {args.rev} = {min(values):.3f} … {max(values):.3f} over {len(values)} rounds"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -76,14 +77,30 @@ def test_trajectory_digest_compares_streams(tmp_path):
 @pytest.mark.e2e
 @pytest.mark.sumo
 def test_bench_against_times_two_trees():
+    def worktrees() -> set[str]:
+        listed = subprocess.run(["git", "-C", str(ROOT), "worktree", "list", "--porcelain"], capture_output=True,
+                                text=True, check=True).stdout  # fmt: skip
+        return {line.split(" ", 1)[1] for line in listed.splitlines() if line.startswith("worktree ")}
+
+    in_checkout = set(ROOT.glob(".bench-*"))
     proc = subprocess.run(
         [sys.executable, str(ROOT / "scripts" / "bench_against.py"), "HEAD", "--rounds", "1", "--episodes", "1",
          "--repeats", "1"],
         capture_output=True, text=True, check=False, timeout=600,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
-    rows = [line for line in proc.stdout.splitlines() if line.startswith("| 1 |")]
-    assert len(rows) == 2 and all(float(row.split("|")[3]) > 0 for row in rows)
+    rows = [line.split("|")[1:-1] for line in proc.stdout.splitlines() if line.startswith("| 1 |")]
+    assert [row[1].strip() for row in rows] == ["hss", "none"], proc.stdout
+    for _, shield, mine, theirs, ratio in rows:
+        # this / REV is the quotient of the two timings, as printed to 0.1 µs (so within their rounding)
+        mine, theirs, ratio = float(mine), float(theirs), float(ratio)
+        assert (mine - 0.05) / (theirs + 0.05) - 5e-4 <= ratio <= (mine + 0.05) / (theirs - 0.05) + 5e-4
+        # one round: the summary's range is that round's ratio
+        assert f"{shield.strip()}: this tree / HEAD = {ratio:.3f} … {ratio:.3f} over 1 rounds" in proc.stdout
+    # REV's worktree was in a temporary folder, not in the checkout, and is gone from the disk and git's list
+    tree = Path(re.search(r"checked out in (\S+), removed afterwards", proc.stderr)[1])
+    assert not tree.is_relative_to(ROOT) and not tree.exists() and set(ROOT.glob(".bench-*")) == in_checkout
+    assert str(tree) not in worktrees()
 
 
 TINY = {  # every other script on a tiny input: (arguments, what its output must contain)
