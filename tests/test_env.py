@@ -14,6 +14,7 @@ from marl_hss_sumo.audit import run_audit
 from marl_hss_sumo.env import kernels
 from marl_hss_sumo.env.merge_env import FASTER, IDLE, LANE_LEFT, SLOWER, MergeEnv
 from marl_hss_sumo.scenario import Spawn, load_scenario
+from marl_hss_sumo.sumo import network as road
 from marl_hss_sumo.sumo.simulation import ACCEL, MAIN
 
 pytestmark = pytest.mark.sumo
@@ -176,12 +177,14 @@ def test_unsafe_lane_change_is_aborted_midway_and_the_car_returns(make):
     aborted_at = next(k for k, step in enumerate(trace) if step["infos"]["cav_0"]["lane_change_aborted"])
     # while it returns it still occupies the main lane: the rear car keeps braking for it
     assert trace[aborted_at + 1]["infos"]["cav_1"]["intervened"] > 0
+    # lateral positions from SUMO's sublane model, whose dynamics move between versions: bounds, not values
+    # (1.15 and 1.28 alike: the abort at -5.11 m, the peak at -4.91 m, back on -6.00 m)
     peak = max(step["cav_0"][0] for step in trace)
-    assert peak > -6.0 + 0.5  # it really had moved towards the main lane
-    assert peak > trace[aborted_at]["cav_0"][0] + 0.1  # lateral momentum: further in after the abort
-    assert peak < -4.0  # and never crossed the lane border
+    assert peak > road.ACCEL_LANE_Y + 0.5  # it really had moved towards the main lane
+    assert peak > trace[aborted_at]["cav_0"][0] + 0.1  # lateral momentum: further in after the abort (0.2 m)
+    assert peak < road.ACCEL_LANE_Y + road.LANE_WIDTH / 2  # and never crossed the lane border (half a lane)
     y, lane = trace[-1]["cav_0"]
-    assert aborted_at >= 1 and lane == ACCEL and y == pytest.approx(-6.0, abs=0.05)
+    assert aborted_at >= 1 and lane == ACCEL and y == pytest.approx(road.ACCEL_LANE_Y, abs=0.05)  # its centre
     assert env.episode_metrics()["crashes"] == 0
 
 
@@ -292,6 +295,8 @@ def test_after_an_abort_the_car_may_ask_again_at_once_and_the_rule_decides(make)
         )
         if "cav_0" in infos and infos["cav_0"]["lane_change_aborted"]:
             aborts.append(k)
+            if len(aborts) == 2:
+                returning_y = float(env.sim.snapshot().y[env.sim.names.index("cav_0")])
         if len(aborts) == 1 and k == aborts[0]:  # returning; a re-request keeps both lanes in its occupancy
             assert env.merge_possible("cav_0")  # it may ask while still returning
             env._apply_actions(np.array([env._slot["cav_0"]]), np.array([LANE_LEFT]))
@@ -300,5 +305,10 @@ def test_after_an_abort_the_car_may_ask_again_at_once_and_the_rule_decides(make)
             topo = np.empty(2, kernels.TOPOLOGY)
             kernels.neighbours(env.road_constants, env._cars, env._lane_changes, np.array([0, 1]), True, topo)
             assert topo["leader"][1] == 0  # the main-lane car behind still has it as its leader
-    assert len(aborts) >= 2 and aborts[1] == aborts[0] + 1  # asked at once, turned down midway by the rule
+    # Asked at once, turned down midway by the rule: the second abort comes within 2 policy steps of the first
+    # (1 on SUMO 1.15 and 1.28; one step of slack for SUMO's lateral dynamics, which move between versions),
+    # while the car is still between the lane centres. Had the request waited until the car was back on its lane
+    # centre, it would have come 4 or more policy steps later (-4.99 m back to -6.00 m takes 4 in this episode).
+    assert len(aborts) >= 2 and 1 <= aborts[1] - aborts[0] <= 2, aborts
+    assert road.ACCEL_LANE_Y + 0.05 < returning_y < road.MAIN_LANE_Y, returning_y
     assert env.episode_metrics()["crashes"] == 0

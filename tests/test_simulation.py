@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from marl_hss_sumo.scenario import Spawn, draw_spawns
+from marl_hss_sumo.sumo.network import LANE_WIDTH
 from marl_hss_sumo.sumo.simulation import ACCEL, MAIN, Simulation
 
 pytestmark = pytest.mark.sumo
@@ -98,16 +99,22 @@ def test_lane_change_can_be_aborted_halfway(sim):
         _run(sim, 1, speeds={"ramp": 8.0})
         if sim.snapshot().lateral_offset[0] > 1.0:
             break
+    # The numbers are geometry, not SUMO's lateral dynamics (its sublane model's speeds and accelerations move
+    # from version to version; 1.15 and 1.28 both reach 1.05 m after 12 steps): the car has moved past 1 m (the
+    # loop's stop), and its centre is short of the lane border, half the lane width from its lane's centre.
+    border = LANE_WIDTH / 2
     snap = sim.snapshot()
-    assert snap.lane[0] == ACCEL and 1.0 < snap.lateral_offset[0] < 2.0  # halfway, still on its lane
+    assert snap.lane[0] == ACCEL and 1.0 < snap.lateral_offset[0] < border  # halfway, still on its lane
     sim.move_lateral("ramp", -snap.lateral_offset[0])
     peak = snap.lateral_offset[0]
     for _ in range(60):
         _run(sim, 1, speeds={"ramp": 8.0})
         peak = max(peak, sim.snapshot().lateral_offset[0])
     snap = sim.snapshot()
-    assert snap.lane[0] == ACCEL and abs(snap.lateral_offset[0]) < 0.05  # back on its lane centre
-    assert peak < 2.0  # it never crossed into the main lane
+    # back on its lane centre, within 5 cm (1.15 and 1.28 both end within 1e-15 m of it), and its centre never
+    # crossed the border into the main lane
+    assert snap.lane[0] == ACCEL and abs(snap.lateral_offset[0]) < 0.05
+    assert peak < border
 
 
 def test_lane_change_completes_into_the_main_lane(sim):
