@@ -53,10 +53,15 @@ def make_failing_env() -> CueMatchEnv:
     return _FailingEnv()
 
 
+HANG_S = (
+    3600.0  # the hanging worker's hang: far beyond any timeout below, so only the timeout can end the batch
+)
+
+
 class _HangingEnv(CueMatchEnv):
     def reset(self, seed=None, options=None):
         if seed == 3:
-            time.sleep(60)
+            time.sleep(HANG_S)
         return super().reset(seed=seed, options=options)
 
 
@@ -217,12 +222,24 @@ def test_worker_error_is_reraised_with_its_traceback():
 def test_a_hung_worker_is_an_error_naming_it_not_a_hang():
     from marl_hss_sumo.marl.mappo import MAPPO
 
-    with RolloutWorkers(make_hanging_env, 2, task_timeout=2.0) as pool:
+    with RolloutWorkers(make_hanging_env, 2) as pool:  # the default timeout (300 s) while the workers warm up
         params = MAPPO(pool.spec, MAPPOConfig()).actor_params()
+        # A worker's first batch takes seconds on a loaded machine (2.5 s at a load of 6 on 2 cores); later ones,
+        # milliseconds. So warm both up first, then time out after 5 s: hundreds of times a warm batch, so a slow
+        # but live worker is never the one named.
+        pool.run(params, [EpisodeTask(s, (0, s)) for s in (1, 2, 4, 5)])
+        pool.task_timeout = 5.0
+        # Four one-episode chunks, two in flight per worker: worker 0 plays seeds 1 and 3, worker 1 seeds 2 and 4.
+        # Worker 0 hangs on seed 3, for far longer than the timeout: the error comes long before the hang would
+        # end, whatever the load.
         started = time.monotonic()
-        with pytest.raises(WorkerError, match=r"worker\(s\) \d sent no result for 2 s \(hung"):
+        with pytest.raises(WorkerError) as err:
             pool.run(params, [EpisodeTask(s, (0, s)) for s in (1, 2, 3, 4)])
-        assert time.monotonic() - started < 30
+        assert time.monotonic() - started < HANG_S / 10
+        assert str(err.value) == (
+            "rollout worker(s) 0 sent no result for 5 s (hung; 1 of 4 episodes of the batch outstanding)"
+        )
+        pool.close(timeout=1.0)  # the hung worker does not answer: killed after 1 s, not the default 10
 
 
 def test_a_worker_that_died_between_batches_is_an_error_naming_it():
