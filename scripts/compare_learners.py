@@ -114,9 +114,12 @@ def main(argv: list[str] | None = None) -> None:
         x, y = [h[key] for h in a], [h[key] for h in b]
         se = math.sqrt(statistics.variance(x) / len(x) + statistics.variance(y) / len(y))
         diff = statistics.mean(x) - statistics.mean(y)
+        in_se = (
+            f"{diff / se:+.1f} SE" if se > 0 else "no spread"
+        )  # every run alike: no standard error to divide by
         print(f"| {name} | {statistics.mean(x):.{digits}f} ({min(x):.{digits}f}–{max(x):.{digits}f}) "
               f"| {statistics.mean(y):.{digits}f} ({min(y):.{digits}f}–{max(y):.{digits}f}) "
-              f"| {diff:+.{digits}f} ± {se:.{digits}f} ({diff / se:+.1f} SE) |")  # fmt: skip
+              f"| {diff:+.{digits}f} ± {se:.{digits}f} ({in_se}) |")  # fmt: skip
     crashes = [int(h["crash_count"]) for h in a + b]
     print(f"| held-out crashes, all runs | {sum(crashes[: len(a)])} | {sum(crashes[len(a) :])} | |")
 

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import importlib.util
+import json
 import os
 import re
 import subprocess
 import sys
 from pathlib import Path
 
+import pandas as pd
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -197,25 +200,57 @@ def test_bench_copies_on_a_tiny_input():
     assert [(int(row[0]), int(row[1])) for row in rows] == [(1, 2), (2, 4)], proc.stdout
 
 
-def test_compare_learners_reproduces_the_committed_comparison(tmp_path):
-    script = [sys.executable, str(ROOT / "scripts" / "compare_learners.py")]
-    proc = subprocess.run(script, capture_output=True, text=True, check=False, timeout=120)
-    assert proc.returncode == 0, proc.stderr
-    assert (
-        "| avg speed [m/s] | 27.22 (26.78–27.43) | 27.15 (26.96–27.33) | +0.07 ± 0.17 (+0.4 SE) |"
-        in proc.stdout
+def _learner_run(path: Path, rewards: list[float], crashes: list[int], heldout: dict) -> Path:
+    """A run directory as compare_learners reads it: intermediate evaluations every 100 episodes, and the
+    held-out evaluation of the best checkpoint."""
+    (path / "metrics").mkdir(parents=True)
+    pd.DataFrame({"episode": [100 * (k + 1) for k in range(len(rewards))], "reward_mean": rewards,
+                  "crash_count": crashes}).to_csv(path / "metrics" / "evaluations.csv", index=False)  # fmt: skip
+    (path / "evaluation" / "best").mkdir(parents=True)
+    summary = {"checkpoint_episode": 800, "crash_count": 0, "episodes": 100, "min_time_headway_min": 0.42,
+               "reward_mean": 70.0, "reward_se": 2.0, "shield_interventions_mean": 200.0, **heldout}  # fmt: skip
+    (path / "evaluation" / "best" / "summary.json").write_text(json.dumps(summary))
+    return path
+
+
+def test_compare_learners_on_runs_whose_answer_is_known(tmp_path, capsys):
+    # in this process (its main takes argv): no interpreter and pandas to start
+    spec = importlib.util.spec_from_file_location(
+        "compare_learners", ROOT / "scripts" / "compare_learners.py"
     )
-    assert "| held-out crashes, all runs | 0 | 0 | |" in proc.stdout
-    # a run directory without its held-out evaluation: a message saying what to run, not a traceback
+    compare_learners = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(compare_learners)
+    # 10 evaluations (episodes 100 ... 1,000) with rewards 1 ... 10: five spans of 200 episodes, means 1.5 ... 9.5
+    rewards = [float(r) for r in range(1, 11)]
+    a0 = _learner_run(
+        tmp_path / "a0", rewards, [0, 1, 0, 2] + [0] * 6, {"avg_speed_mean": 27.0, "crash_count": 1}
+    )
+    a1 = _learner_run(tmp_path / "a1", rewards, [0] * 10, {"avg_speed_mean": 27.6})
+    b0 = _learner_run(tmp_path / "b0", rewards, [0] * 10, {"avg_speed_mean": 26.6})
+    b1 = _learner_run(tmp_path / "b1", rewards, [0] * 10, {"avg_speed_mean": 27.4, "crash_count": 2})
+    compare_learners.main(["--group", "a", str(a0), str(a1), "--group", "b", str(b0), str(b1)])
+    lines = capsys.readouterr().out.splitlines()
+    assert (
+        "| a, a0 | 1.5 / 3.5 / 5.5 / 7.5 / 9.5 | 3 | 800 | 1/100 | 27.00 | 0.420 | 70.0 ± 2.0 | 200 |"
+        in lines
+    )
+    # means 27.3 and 27.0; the standard error sqrt(0.6²/2/2 + 0.8²/2/2) = 0.5 (each group's variance: d²/2)
+    assert "| avg speed [m/s] | 27.30 (27.00–27.60) | 27.00 (26.60–27.40) | +0.30 ± 0.50 (+0.6 SE) |" in lines
+    assert "| reward | 70.0 (70.0–70.0) | 70.0 (70.0–70.0) | +0.0 ± 0.0 (no spread) |" in lines  # all alike
+    assert "| held-out crashes, all runs | 1 | 2 | |" in lines
+    # without --group: the committed runs behind docs/results.md, four seeds of each learner, all readable
+    compare_learners.main([])
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith(("| 5 × 2", "| 1 × 10"))]
+    assert len(rows) == 8, rows
+    # a run directory without its held-out evaluation: a message saying what to run (SystemExit prints it, no
+    # traceback)
     (tmp_path / "run" / "metrics").mkdir(parents=True)
     (tmp_path / "run" / "metrics" / "evaluations.csv").write_text(
         "episode,reward_mean,crash_count\n200,1.0,0\n"
     )
-    proc = subprocess.run([*script, "--group", "a", str(tmp_path / "run"), str(tmp_path / "run"), "--group", "b",
-                           str(tmp_path / "run"), str(tmp_path / "run")], capture_output=True, text=True,
-                          check=False, timeout=120)  # fmt: skip
-    assert proc.returncode != 0 and "marl-hss-sumo evaluate RUN" in proc.stderr
-    assert "Traceback" not in proc.stderr
+    run = str(tmp_path / "run")
+    with pytest.raises(SystemExit, match=r"summary\.json is missing; .*`marl-hss-sumo evaluate RUN`"):
+        compare_learners.main(["--group", "a", run, run, "--group", "b", run, run])
 
 
 def test_profile_shares_counts_each_frame_once_per_stack_within_the_frame(tmp_path):
