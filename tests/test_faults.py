@@ -31,13 +31,34 @@ def _train(run: Path, episodes: int) -> list[str]:
             "--out", str(run.parent), "--name", run.name]  # fmt: skip
 
 
+WAIT_S = 240  # for the episodes a fault waits for
+
+
+def _wait_for_episodes(proc: subprocess.Popen, run: Path, after: int) -> None:
+    """Until ``after`` episodes of ``run`` are logged; a run that ends first, or a deadline that passes first,
+    fails the test saying so (and the run is stopped), so a fault is never fired at the wrong moment."""
+    deadline = time.monotonic() + WAIT_S
+    while (logged := len(_rows(run / "metrics" / "episodes.csv"))) < after:
+        if proc.poll() is not None:
+            out, err = proc.communicate()
+            pytest.fail(f"the run ended (exit {proc.returncode}) after {logged} of the {after} episodes the "
+                        f"fault waits for:\n{out[-2000:]}{err[-2000:]}")  # fmt: skip
+        if time.monotonic() > deadline:
+            proc.terminate()  # SIGTERM: it stops as on Ctrl-C, its workers with it
+            try:
+                out, err = proc.communicate(timeout=120)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                out, err = proc.communicate()
+            pytest.fail(f"{logged} of the {after} episodes the fault waits for were logged in {WAIT_S} s; the run "
+                        f"was stopped, no fault fired:\n{out[-2000:]}{err[-2000:]}")  # fmt: skip
+        time.sleep(0.2)
+
+
 def _train_then(run: Path, episodes: int, after: int, fault) -> subprocess.CompletedProcess:
     """Start a training run, wait until ``after`` episodes are logged, do ``fault(process)``, let it end."""
     proc = subprocess.Popen(_train(run, episodes), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 240
-    while len(_rows(run / "metrics" / "episodes.csv")) < after and time.monotonic() < deadline:
-        assert proc.poll() is None, proc.communicate()
-        time.sleep(0.2)
+    _wait_for_episodes(proc, run, after)
     fault(proc)
     out, err = proc.communicate(timeout=120)
     return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
@@ -88,17 +109,16 @@ def test_a_concurrent_resume_on_a_running_train_is_refused(tmp_path):
     run = tmp_path / "run"
     proc = subprocess.Popen(_train(run, 400), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        deadline = time.monotonic() + 240
-        while not _rows(run / "metrics" / "episodes.csv") and time.monotonic() < deadline:
-            time.sleep(0.2)
+        _wait_for_episodes(proc, run, 1)  # the run is under way: it holds its lock
         second = subprocess.run(
             [*TRAIN[:4], "--resume", str(run)], capture_output=True, text=True, timeout=120
         )
         assert second.returncode == 2 and "is in use by pid" in second.stderr, second.stderr
         assert "Traceback" not in second.stderr
     finally:
-        proc.send_signal(signal.SIGTERM)
-        proc.communicate(timeout=120)
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            proc.communicate(timeout=120)
 
 
 def _children(pid: int) -> list[int]:
