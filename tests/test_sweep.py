@@ -318,19 +318,39 @@ def test_an_interrupted_sweep_keeps_the_checkpoint_and_resumes_from_it(tmp_path)
     args = ["sweep", "--scenarios", "light", "--shields", "hss", "--seeds", "0", "--out", str(out), "--executor",
             "local", "--set", "train.episodes=100", "--set", "train.episodes_per_update=2", "--set",
             "train.eval_every=100", "--set", "train.eval_episodes=1", "--heldout", "1", "--cpus-per-cell", "1"]  # fmt: skip
-    sweep = subprocess.Popen([*CLI, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # SIGINT as on Ctrl-C even when pytest was started with it ignored (a shell's background job is): Python keeps
+    # an ignored SIGINT, and the sweep would never see it
+    sweep = subprocess.Popen([*CLI, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # fmt: skip
+
+    from marl_hss_sumo.marl.trainer import load_checkpoint  # here: torch only for this test
+
+    def episodes_done() -> int:  # of the cell's last checkpoint; 0 before there is one (last.pt at episode 0)
+        checkpoint = next(out.glob("runs/*/checkpoints/last.pt"), None)
+        return 0 if checkpoint is None else int(load_checkpoint(checkpoint)["episodes_done"])
+
+    # interrupted after a real update (2 episodes each), not at the episode-0 checkpoint
     deadline = time.monotonic() + 300
-    while not list(out.glob("runs/*/checkpoints/last.pt")):
-        assert sweep.poll() is None and time.monotonic() < deadline, "no checkpoint appeared"
+    while episodes_done() == 0:
+        assert sweep.poll() is None, sweep.communicate()
+        assert time.monotonic() < deadline, "no checkpoint after an update in 300 s"
         time.sleep(0.5)
     sweep.send_signal(signal.SIGINT)
     _, stderr = sweep.communicate(timeout=180)
     assert sweep.returncode == 130 and "run the same command again to continue" in stderr
     run = next(out.glob("runs/*"))
     assert not (run / "cell.json").exists() and (run / "checkpoints" / "last.pt").is_file()
+    kept = episodes_done()
+    assert 0 < kept < 100 and kept % 2 == 0  # whole updates, the training unfinished
     # nothing of the cell is left running
     assert str(out) not in subprocess.run(["ps", "-eo", "args"], capture_output=True, text=True).stdout
     proc = cli(*args)
     assert proc.returncode == 0, proc.stderr
     record = json.loads((run / "cell.json").read_text())
     assert record["resumed"] and record["status"] == "done"
+    # the second session resumed from the kept checkpoint, and the log shows it ...
+    assert [r["episodes_done"] for r in json.loads((run / "manifest.json").read_text())["resumes"]] == [kept]
+    assert f"train --resume {run}" in (out / sw.LOGS / f"{run.name}.log").read_text()
+    # ... so every episode was logged once: those before the checkpoint kept, those after it played again
+    episodes = pd.read_csv(run / "metrics" / "episodes.csv")["episode"]
+    assert sorted(episodes) == list(range(100)) and episodes_done() == 100
