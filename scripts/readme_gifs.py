@@ -47,10 +47,12 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     for name, overrides, shield, seed in EPISODES:
         frames, fps = frames_of(overrides, shield, seed, args.steps)
-        frames += [frames[-1]] * int(fps)  # hold the last frame (the crash) for a second
+        steps, hold = len(frames) - 1, int(fps)
+        frames += [frames[-1]] * hold  # hold the last frame (the crash) for a second
         path = args.out / name
         write_video(frames, path, fps)
-        print(f"{path}: {len(frames)} frames, {path.stat().st_size / 1e3:.0f} kB")
+        print(f"{path}: {len(frames)} frames ({steps} policy steps + 1, the last held {hold} more), "
+              f"{path.stat().st_size / 1e3:.0f} kB")  # fmt: skip
     return 0
 
 

@@ -61,6 +61,21 @@ def test_readme_gifs_on_a_tiny_input(tmp_path):
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
     assert {p.name for p in tmp_path.glob("*.gif")} == {"shielded_merge.gif", "unsafe_crash.gif"}
+    from PIL import Image
+
+    # moderate's policy step is 3 SUMO steps of 0.067 s: 4.975 frames per second, 201 ms a frame (GIFs keep 10 ms)
+    frame_s, hold = 3 * 0.067, 4
+    for name in ("shielded_merge.gif", "unsafe_crash.gif"):
+        # both episodes outlast 3 policy steps: 4 frames, one a policy step and the first, then the last held
+        assert f"{name}: {4 + hold} frames (3 policy steps + 1, the last held {hold} more)" in proc.stdout
+        with Image.open(tmp_path / name) as gif:
+            durations = []
+            for k in range(gif.n_frames):  # Pillow merges the held copies into the last frame's duration
+                gif.seek(k)
+                durations.append(gif.info["duration"] / 1000)
+        assert len(durations) == 4, durations  # every policy step moved the cars: no two frames alike
+        assert durations[:3] == pytest.approx([frame_s] * 3, abs=0.011)
+        assert durations[3] == pytest.approx((1 + hold) * frame_s, abs=0.011)  # held for a second
 
 
 @pytest.mark.e2e
@@ -165,7 +180,15 @@ def test_learning_check_on_a_tiny_run(tmp_path):
     proc = subprocess.run([sys.executable, str(script), "--episodes", "4", "--workers", "1", "--out", str(tmp_path)],
                           capture_output=True, text=True, check=False, timeout=600)  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert (tmp_path / "summary.json").is_file()
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    # 4 training episodes: one evaluation, at the end (every 200 episodes by default), of the default 20 episodes
+    assert summary["training_episodes"] == 4 and [point["episode"] for point in summary["curve"]] == [4]
+    # the random policy played the evaluations' own seeds (the run's manifest lists them), its summary theirs
+    seeds = json.loads((tmp_path / "run" / "manifest.json").read_text())["seeds"]["eval_env_seeds"]
+    baseline = pd.read_csv(tmp_path / "random_policy.csv")
+    assert len(seeds) == 20 and list(baseline["env_seed"]) == seeds
+    assert summary["random_policy_reward_mean"] == pytest.approx(baseline["reward"].mean())
+    assert summary["random_policy_crashed_episodes"] == int((baseline["crashed"] > 0).sum())
 
 
 @pytest.mark.e2e
@@ -184,7 +207,16 @@ def test_compare_shield_on_a_tiny_schedule(tmp_path):
     proc = subprocess.run(compare, capture_output=True, text=True, check=False, timeout=900,
                           env={**os.environ, "PATH": path})  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert (tmp_path / "compare" / "training_light.png").is_file()
+    out = tmp_path / "compare"
+    assert (out / "training_light.png").is_file()
+    for shield in ("hss", "none"):  # each best checkpoint (the only one: episode 2) on the 100 held-out seeds
+        heldout = json.loads((out / f"eval-{shield}.json").read_text())
+        assert (heldout["episodes"], heldout["checkpoint_episode"]) == (100, 2), heldout
+    # the split from TensorBoard: rollouts + updates are the training time the run's log records (rounded to 0.1 s)
+    split = {k: float(v) for k, v in re.findall(r"^perf/(\w+)_s: ([0-9.]+) s$", proc.stdout, re.M)}
+    trained_s = pd.read_csv(out / "light-hss" / "metrics" / "episodes.csv")["time_s"].iloc[-1]
+    assert set(split) == {"rollout", "update", "eval"} and split["eval"] > 0, proc.stdout
+    assert split["rollout"] + split["update"] == pytest.approx(trained_s, abs=0.11)
 
 
 @pytest.mark.e2e
