@@ -121,56 +121,117 @@ def test_bench_against_times_two_trees():
     assert str(tree) not in worktrees()
 
 
-TINY = {  # every other script on a tiny input: (arguments, what its output must contain)
-    "bench_env.py": (
-        ["--repeats", "1", "--episodes", "1", "--no-cvxpy", "--no-breakdown"],
-        "(c) env, shield on",
-    ),
-    "bench_shield.py": (["--repeats", "3", "--sizes", "1", "8"], "closed"),
-    "bench_sim.py": (["--episodes", "1", "--steps", "20"], "steps"),
-    "bench_train.py": (
-        [
-            "--episodes",
-            "4",
-            "--workers",
-            "1",
-            "--cavs",
-            "2",
-            "--solvers",
-            "closed_form",
-            "cvxpy",
-            "--rss-episodes",
-            "4",
-        ],
-        "memory (1 workers",
-    ),
-    "bench_floor.py": (["--episodes", "2", "--rounds", "1", "--copies", "2"], "with 2 side by side"),
-    "bench_main_command.py": (["--", "--episodes", "4", "--workers", "1"], "memory (command + workers)"),
-    "trajectory_digest.py": (
-        ["--episodes", "1", "--set", "simulation.lateral_resolution=3.2"],
-        "paper/closed_form",
-    ),
-    "check_update_determinism.py": (
-        ["--processes", "2", "--threads", "1", "--updates", "1"],
-        "1 distinct weight",
-    ),
-    "bench_actor.py": (["--rows", "1", "8", "--repeats", "10"], "rows independent of the batch"),
-    "check_copies_independence.py": (
-        ["--copies", "2", "--stagger", "7"],
-        "every quantity: identical in every copy",
-    ),
-}
+def _numbers(line: str) -> list[float]:
+    return [float(n.replace(",", "")) for n in re.findall(r"-?\d[\d,]*\.?\d*", line)]
+
+
+def _line(out: str, pattern: str) -> re.Match:
+    match = re.search(pattern, out, re.M)
+    assert match, f"no line matching {pattern!r} in:\n{out[-3000:]}"
+    return match
+
+
+def _check_bench_env(out: str) -> None:
+    rows = {line[1]: _numbers(line[50:]) for line in out.splitlines() if re.match(r"\([abc]\) ", line)}
+    assert set(rows) == {"a", "b", "c"}, out
+    # steps/ep: bare SUMO replays the commands of the shielded episode (c), step for step
+    assert rows["a"][5] == rows["c"][5] > 0, out
+
+
+def _check_bench_shield(out: str) -> None:
+    rows = [line for line in out.splitlines() if re.match(r"(paper|braking) +\d+ ", line)]
+    assert len(rows) == 2 * 2 * 5, out  # both barriers, both sizes, the five methods
+
+
+def _check_bench_sim(out: str) -> None:
+    _line(out, r"8 CAVs, 1 episodes$")
+    step_us = float(_line(out, r"^sim step +median +([\d.]+) µs")[1])
+    steps_per_s = float(_line(out, r"^sim steps/s \(median\): ([\d,]+)$")[1].replace(",", ""))
+    assert abs(steps_per_s - 1e6 / step_us) <= 1, out  # the median step, inverted (to its rounding)
+
+
+def _check_bench_train(out: str) -> None:
+    labels = [
+        line.split("|")[1].strip()
+        for line in out.splitlines()
+        if re.match(r"\| (2, 1|closed_form|cvxpy) \|", line)
+    ]
+    assert labels == ["2, 1", "closed_form", "cvxpy"], out
+    _line(out, r"^memory \(1 workers, trainer \+ workers\): .* MB at 4 \(")  # the memory run trained its 4
+
+
+def _check_bench_floor(out: str) -> None:
+    bare_us = float(_line(out, r"^\| bare SUMO \| ([\d.]+) µs per SUMO step \|")[1])
+    schedule = _line(out, r"^the schedule: ([\d,]+) episodes × (\d+) SUMO steps = .* on (\d+) cores:$")
+    episodes, steps, cores = (int(g.replace(",", "")) for g in schedule.groups())
+    sumo_s = float(_line(out, r"^  SUMO alone +(\d+) s")[1])
+    updates_s = float(_line(out, r"^  updates alone +(\d+) s")[1])
+    floor_s = float(_line(out, r"^  floor \(SUMO \+ updates\) +(\d+) s")[1])
+    assert abs(sumo_s - episodes * steps * bare_us / 1e6 / cores) <= 1, (
+        out
+    )  # the schedule's steps at bare cost
+    assert abs(floor_s - (sumo_s + updates_s)) <= 1, out
+
+
+def _check_bench_main_command(out: str) -> None:
+    wall = float(_line(out, r"^wall ([\d.]+) s for 4 episodes$")[1])  # the run's own count of its episodes
+    split = _numbers(_line(out, r"^split: .*$")[0])
+    assert sum(split[:3]) <= wall, out  # rollouts, updates and evaluations within the command's wall time
+
+
+def _check_trajectory_digest(out: str) -> None:
+    streams = json.loads(out)
+    assert len(streams) == 5, list(streams)  # the script's five streams, each with its four digests
+    assert all(set(d) == {"observations", "rewards", "shield", "trajectory"} for d in streams.values())
+
+
+def _check_update_determinism(out: str) -> None:
+    _line(out, r"^torch threads 1: 1 distinct weight digest\(s\) over 2 processes \([0-9a-f]+: 2\)")
+
+
+def _check_bench_actor(out: str) -> None:
+    _line(out, r"^\| NumpyActor, row by row \(compiled\) \| [\d.]+ \| [\d.]+ \| yes \|$")  # a time per size
+    assert float(_line(out, r"^largest difference between the two: (\S+) ")[1]) < 1e-5, out  # the same actor
+
+
+def _check_copies_independence(out: str) -> None:
+    from marl_hss_sumo.scenario import draw_spawns, load_scenario
+
+    traffic = load_scenario("moderate").traffic
+    rows = [line.split("|")[1:-1] for line in out.splitlines() if re.match(r"\| \d+ \| \d+ \| \d+ \|", line)]
+    # each copy held its seed's cars (as drawn), and every quantity was identical to that seed alone
+    assert [(int(r[0]), int(r[1]), int(r[2])) for r in rows] == [
+        (i, i, len(draw_spawns(traffic, i))) for i in (0, 1)
+    ]
+    assert all(cell.strip() == "identical" for row in rows for cell in row[4:]), out
+
+
+TINY = {  # every other script on a tiny input: (arguments, a check of what it must get right on it)
+    "bench_env.py": (["--repeats", "1", "--episodes", "1", "--no-cvxpy", "--no-breakdown"], _check_bench_env),
+    "bench_shield.py": (["--repeats", "3", "--sizes", "1", "8"], _check_bench_shield),
+    "bench_sim.py": (["--episodes", "1", "--steps", "20"], _check_bench_sim),
+    "bench_train.py": (["--episodes", "4", "--workers", "1", "--cavs", "2", "--solvers", "closed_form", "cvxpy",
+                        "--rss-episodes", "4"], _check_bench_train),
+    "bench_floor.py": (["--episodes", "2", "--rounds", "1", "--copies", "2"], _check_bench_floor),
+    "bench_main_command.py": (["--", "--episodes", "4", "--workers", "1"], _check_bench_main_command),
+    "trajectory_digest.py": (["--episodes", "1", "--set", "simulation.lateral_resolution=3.2"],
+                             _check_trajectory_digest),
+    "check_update_determinism.py": (["--processes", "2", "--threads", "1", "--updates", "1"],
+                                    _check_update_determinism),
+    "bench_actor.py": (["--rows", "1", "8", "--repeats", "10"], _check_bench_actor),
+    "check_copies_independence.py": (["--copies", "2", "--stagger", "7"], _check_copies_independence),
+}  # fmt: skip
 
 
 @pytest.mark.e2e
 @pytest.mark.sumo
 @pytest.mark.parametrize("script", sorted(TINY))
 def test_every_script_runs_on_a_tiny_input(script, tmp_path):
-    arguments, expected = TINY[script]
+    arguments, check = TINY[script]
     proc = subprocess.run([sys.executable, str(ROOT / "scripts" / script), *arguments], capture_output=True,
                           text=True, check=False, timeout=600, cwd=tmp_path)  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert expected.lower() in proc.stdout.lower(), proc.stdout[-2000:]
+    check(proc.stdout)
 
 
 @pytest.mark.e2e
