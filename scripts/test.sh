@@ -25,4 +25,7 @@ fi
 # one shielded episode: in a fresh checkout this compiles the kernels into numba's disk cache (about 20 s), as
 # any first command does, so no test pays it
 "$venv/bin/marl-hss-sumo" stress --episodes 1 > /dev/null
+# one shielded episode: in a fresh checkout this compiles the kernels into numba's disk cache (about 20 s), as
+# any first command does, so no test pays it
+"$venv/bin/marl-hss-sumo" stress --episodes 1 > /dev/null
 "$venv/bin/python" -m pytest "$@"
