@@ -6,25 +6,20 @@
 # the install, e.g. `TEST_EXTRAS=sb3,rllib,benchmarl bash scripts/test.sh -m e2e` runs the other libraries' examples.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-# --no-compile: pip's bytecode pass over every installed file costs about 45 s of a 98 s install here; Python
-# compiles what is imported, once
 if [ "${1:-}" = "--debian" ]; then
     shift
     venv=.venv-debian
     # Debian's libsumo is built for /usr/bin/python3 and lives in its dist-packages
     [ -x "$venv/bin/python" ] || /usr/bin/python3 -m venv --system-site-packages "$venv"
-    "$venv/bin/python" -m pip install -q --no-compile -e ".[test,ray,video${TEST_EXTRAS:+,$TEST_EXTRAS}]"
+    "$venv/bin/python" -m pip install -q -e ".[test,ray,video${TEST_EXTRAS:+,$TEST_EXTRAS}]"
 else
     venv=.venv
     [ -x "$venv/bin/python" ] || python3 -m venv "$venv"
-    "$venv/bin/python" -m pip install -q --no-compile -e ".[sumo,test,ray,video${TEST_EXTRAS:+,$TEST_EXTRAS}]"
+    "$venv/bin/python" -m pip install -q -e ".[sumo,test,ray,video${TEST_EXTRAS:+,$TEST_EXTRAS}]"
 fi
 "$venv/bin/ruff" check .
 "$venv/bin/ruff" format --check .
 "$venv/bin/marl-hss-sumo" doctor
-# one shielded episode: in a fresh checkout this compiles the kernels into numba's disk cache (about 20 s), as
-# any first command does, so no test pays it
-"$venv/bin/marl-hss-sumo" stress --episodes 1 > /dev/null
 # one shielded episode: in a fresh checkout this compiles the kernels into numba's disk cache (about 20 s), as
 # any first command does, so no test pays it
 "$venv/bin/marl-hss-sumo" stress --episodes 1 > /dev/null
