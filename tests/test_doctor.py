@@ -76,3 +76,13 @@ def test_sumo_home_set_by_importing_libsumo_is_looked_past(monkeypatch, tmp_path
         assert install.source != "SUMO_HOME"
     finally:
         locate.find_sumo.cache_clear()
+
+
+def test_a_sumo_module_that_prints_at_import_leaves_stdout_to_the_json(tmp_path, monkeypatch, capsys):
+    # libsumo 1.28 prints a pyarrow version warning on stdout when ray[rllib]'s pyarrow is installed
+    (tmp_path / "noisy_sumo_module.py").write_text("print('Warning! pyarrow is installed with version 26')\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    module = locate._import_with_sumo_tools("noisy_sumo_module")
+    out = capsys.readouterr()
+    assert module.__name__ == "noisy_sumo_module"
+    assert out.out == "" and "Warning! pyarrow" in out.err

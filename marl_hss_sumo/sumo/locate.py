@@ -6,6 +6,7 @@ Search order (first hit wins): ``$SUMO_HOME``, the PyPI wheel (``eclipse-sumo``)
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import importlib
 import os
@@ -124,10 +125,17 @@ def find_sumo() -> SumoInstall:
     )
 
 
+def _import_quietly(name: str) -> ModuleType:
+    """Import with what the module prints sent to stderr: libsumo 1.28 prints a pyarrow version warning on stdout
+    when another pyarrow is installed (ray[rllib] brings one), which broke every ``--json`` output."""
+    with contextlib.redirect_stdout(sys.stderr):
+        return importlib.import_module(name)
+
+
 def _import_with_sumo_tools(name: str) -> ModuleType:
     """Import a SUMO Python module, adding ``$SUMO_HOME/tools`` to sys.path if it is not importable as is."""
     try:
-        return importlib.import_module(name)
+        return _import_quietly(name)
     except ImportError:
         pass
     install = find_sumo()
@@ -135,7 +143,7 @@ def _import_with_sumo_tools(name: str) -> ModuleType:
     if tools and tools.is_dir() and str(tools) not in sys.path:
         sys.path.append(str(tools))
         try:
-            return importlib.import_module(name)
+            return _import_quietly(name)
         except ImportError:
             pass
     hint = (
