@@ -135,23 +135,21 @@ class EpisodeRecord:
 
 
 class CommandProbe:
-    """Records the accelerations commanded to SUMO (after the shield) by wrapping ``Simulation.set_speeds``: the
+    """Records the accelerations commanded to SUMO (after the shield), as one of the env's command listeners: the
     audit's comfort measure, without a cost in the env's own step."""
 
     def __init__(self, env: MergeEnv) -> None:
         self.sim = env.sim
-        self.inner = env.sim.set_speeds
-        env.sim.set_speeds = self  # type: ignore[method-assign]
+        env.add_command_listener(self)
         self.reset()
 
     def reset(self) -> None:
         self.last: dict[str, float] = {}
         self.max_decel, self.jerk_sq_sum, self.jerk_count = 0.0, 0.0, 0
 
-    def __call__(self, names: list[str], speeds: np.ndarray) -> None:
-        current = self.sim.kinematics()  # what the env read this step (cached)
+    def __call__(self, names: list[str], speeds: np.ndarray, current: np.ndarray) -> None:
         dt = self.sim.dt
-        accel = ((np.asarray(speeds, dtype=float) - current.speed) / dt).tolist()
+        accel = ((np.asarray(speeds, dtype=float) - current) / dt).tolist()
         for name, a in zip(names, accel, strict=True):
             self.max_decel = min(self.max_decel, a)
             previous = self.last.get(name)
@@ -160,7 +158,6 @@ class CommandProbe:
                 self.jerk_sq_sum += jerk * jerk
                 self.jerk_count += 1
             self.last[name] = a
-        self.inner(names, speeds)
 
 
 def _initial_h(env: MergeEnv) -> float:

@@ -15,12 +15,17 @@ import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from PIL import Image, ImageDraw
 
 from marl_hss_sumo.sumo import network as road
 from marl_hss_sumo.sumo.simulation import LANE_NAMES
+
+if TYPE_CHECKING:
+    from marl_hss_sumo.env.view import EpisodeView
+    from marl_hss_sumo.sumo.simulation import RoadGeometry
 
 # a car's state in one policy step, most important first (a crashed car that also intervened is drawn crashed)
 CRASHED, REFUSED, CHANGING, INTERVENED, NORMAL = range(5)
@@ -205,6 +210,26 @@ def _atomic(path: Path, write) -> None:
         tmp.unlink(missing_ok=True)
 
 
+def frame_state(view: EpisodeView, geometry: RoadGeometry) -> FrameState:
+    """What a frame of ``view`` shows: every car still on the road or crashed in the last step, in world
+    coordinates (``geometry``: the simulation's :class:`~marl_hss_sumo.sumo.simulation.RoadGeometry`), with its state
+    in the last policy step."""
+    slots = view.on_road_or_crashed()
+    cars, counts = view.cars, view.counts
+    state = np.full(len(slots), NORMAL)
+    state[counts["intervened"][slots] > 0] = INTERVENED
+    state[view.changing_lane()[slots]] = CHANGING
+    state[(counts["refused"][slots] + counts["aborted"][slots]) > 0] = REFUSED
+    state[np.isin(slots, [view.slot(a) for a in view.crashed])] = CRASHED
+    x, lane, alive = cars["x"][slots], cars["lane"][slots], cars["alive"][slots]
+    return FrameState(
+        time=view.time, x=x, y=geometry.world_lateral(x, cars["y"][slots], lane), heading=cars["heading"][slots],
+        length=cars["length"][slots], state=state, labels=[view.agents[s] for s in slots], slots=slots,
+        mean_speed=float(cars["speed"][slots][alive].mean()) if alive.any() else 0.0,
+        min_time_headway=view.min_time_headway, interventions=int(view.totals["intervened"]),
+    )  # fmt: skip
+
+
 class Viewer:
     """A ``MergeEnv``'s views: its frames, its live sumo-gui, its recordings. It reads the env's per-slot records;
     the env calls :meth:`record_step` after each reset and step."""
@@ -218,26 +243,7 @@ class Viewer:
     def frame_state(self) -> FrameState:
         """Every car of the episode still on the road or crashed in the last step, in world coordinates, with its
         state in the last policy step."""
-        env = self.env
-        counts, crashed = env._last_step
-        cars, changes = env._cars, env._lane_changes
-        slots = np.array(
-            [env._slot[a] for a in env.possible_agents if cars["alive"][env._slot[a]] or a in crashed],
-            dtype=np.int64,
-        )
-        state = np.full(len(slots), NORMAL)
-        state[counts["intervened"][slots] > 0] = INTERVENED
-        state[changes["goal"][slots] == changes["goal"][slots]] = CHANGING
-        state[(counts["refused"][slots] + counts["aborted"][slots]) > 0] = REFUSED
-        state[np.isin(slots, [env._slot[a] for a in crashed])] = CRASHED
-        x, lane, alive = cars["x"][slots], cars["lane"][slots], cars["alive"][slots]
-        return FrameState(
-            time=env._policy_steps * env.scenario.simulation.policy_period * env.dt,
-            x=x, y=env.sim.geometry.world_lateral(x, cars["y"][slots], lane), heading=cars["heading"][slots],
-            length=cars["length"][slots], state=state, labels=[env.possible_agents[s] for s in slots], slots=slots,
-            mean_speed=float(cars["speed"][slots][alive].mean()) if alive.any() else 0.0,
-            min_time_headway=env._min_th, interventions=int(env._totals["intervened"]),
-        )  # fmt: skip
+        return frame_state(self.env.view(), self.env.sim.geometry)
 
     def frame(self) -> np.ndarray:
         if self.top_down is None:
@@ -250,11 +256,11 @@ class Viewer:
         frame = self.frame_state()
         for name, state in zip(frame.labels, frame.state.tolist(), strict=True):
             if name in sim.names:
-                sim.api.vehicle.setColor(sim._sumo_id[name], (*STATE_COLOURS[state], 255))
+                sim.api.vehicle.setColor(sim.sumo_id(name), (*STATE_COLOURS[state], 255))
         follow = env.follow or (env.agents[0] if env.agents else None)
         if follow in sim.names:
-            sim.api.gui.trackVehicle("View #0", sim._sumo_id[follow])
-        if env._policy_steps == 0:
+            sim.api.gui.trackVehicle("View #0", sim.sumo_id(follow))
+        if env.view().policy_steps == 0:
             sim.api.gui.setZoom("View #0", 600.0)  # about 200 m of road around the followed car
             self.wall_start = time.perf_counter()
         ahead = (
@@ -270,20 +276,20 @@ class Viewer:
         """This step's frame and telemetry rows into the recording, if one was asked for; written at the end."""
         if self.recorder is None:
             return
-        env = self.env
-        frame = self.frame_state()
-        counts, crashed = env._last_step
+        view = self.env.view()
+        frame = frame_state(view, self.env.sim.geometry)
+        cars, counts, changing, crashed = view.cars, view.counts, view.changing_lane(), set(view.crashed)
         rows = []
         for i, (name, slot) in enumerate(zip(frame.labels, frame.slots.tolist(), strict=True)):
             count = counts[slot]
             rows.append((
-                frame.time, name, float(frame.x[i]), float(frame.y[i]), LANE_NAMES[int(env._cars["lane"][slot])],
-                float(env._cars["speed"][slot]), float(count["min_th"]) if env._policy_steps else math.nan,
+                frame.time, name, float(frame.x[i]), float(frame.y[i]), LANE_NAMES[int(cars["lane"][slot])],
+                float(cars["speed"][slot]), float(count["min_th"]) if view.policy_steps else math.nan,
                 int(count["intervened"]), int(count["infeasible"]), int(count["aborted"]), int(count["refused"]),
-                not math.isnan(env._lane_changes["goal"][slot]), env._crash_kind[slot] if name in crashed else "",
+                bool(changing[slot]), view.crash_kinds[slot] if name in crashed else "",
             ))  # fmt: skip
         self.recorder.add(self.frame() if self.recorder.video else None, rows)
-        if not env.agents:
+        if not view.active:
             self.finish_recording()
 
     def finish_recording(self) -> None:

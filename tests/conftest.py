@@ -1,5 +1,6 @@
 """Shared fixtures. Tests that need a real SUMO are marked ``sumo`` and skipped with a reason when it is missing.
 
+- ``make``: MergeEnvs that are closed after the test (libsumo runs one simulation per process);
 - ``invoke``: the CLI in this process (``cli.run()``, its error net included), for ``--help`` and bad input;
 - ``tiny_run``: one tiny training run, trained once per session, for every test that needs *a* run directory
   (copy it with ``tiny_run_copy`` to change it);
@@ -128,3 +129,22 @@ def tiny_run(tmp_path_factory) -> Path:
 def tiny_run_copy(tiny_run, tmp_path) -> Path:
     """A private copy of ``tiny_run`` that a test may change."""
     return Path(shutil.copytree(tiny_run, tmp_path / "run"))
+
+
+@pytest.fixture
+def make():
+    """``make(scenario="moderate", shield="hss", overrides=(), **MergeEnv_kwargs)``: a MergeEnv closed after the
+    test; ``scenario`` a name (loaded with ``overrides``) or a Scenario."""
+    from marl_hss_sumo.env import MergeEnv
+
+    envs = []
+
+    def build(scenario="moderate", shield="hss", overrides=(), **kwargs):
+        config = load_scenario(scenario, list(overrides)) if isinstance(scenario, str) else scenario
+        env = MergeEnv(config, shield=shield, **kwargs)
+        envs.append(env)
+        return env
+
+    yield build
+    for env in envs:
+        env.close()

@@ -22,21 +22,6 @@ pytestmark = pytest.mark.sumo
 TAU = 0.5
 
 
-@pytest.fixture
-def make():
-    """Build envs that are closed after the test (libsumo allows one simulation per process)."""
-    envs = []
-
-    def build(scenario="light", shield="hss", overrides=(), **kwargs):
-        env = MergeEnv(load_scenario(scenario, list(overrides)), shield=shield, **kwargs)
-        envs.append(env)
-        return env
-
-    yield build
-    for env in envs:
-        env.close()
-
-
 @pytest.mark.parametrize("scenario", ["light", "moderate"])
 @pytest.mark.parametrize("shield", ["hss", "none"])
 def test_pettingzoo_parallel_api(make, scenario, shield):
@@ -312,3 +297,42 @@ def test_after_an_abort_the_car_may_ask_again_at_once_and_the_rule_decides(make)
     assert len(aborts) >= 2 and 1 <= aborts[1] - aborts[0] <= 2, aborts
     assert road.ACCEL_LANE_Y + 0.05 < returning_y < road.MAIN_LANE_Y, returning_y
     assert env.episode_metrics()["crashes"] == 0
+
+
+@pytest.mark.sumo
+def test_the_episode_view_is_read_only_and_agrees_with_the_step_infos(make):
+    env = make("light", "hss")
+    env.reset(seed=3)
+    view = env.view()
+    assert view.policy_steps == 0 and view.time == 0.0 and view.active == tuple(env.agents)
+    for _ in range(5):
+        _, _, _, _, infos = env.step(dict.fromkeys(env.agents, FASTER))
+    view = env.view()
+    assert view.policy_steps == 5 and view.time == pytest.approx(5 * 3 * env.dt)
+    for agent, info in infos.items():
+        slot = view.slot(agent)
+        assert view.cars["speed"][slot] == info["speed"]
+        assert view.counts["intervened"][slot] == info["intervened"]
+    assert view.totals["intervened"] >= int(view.counts["intervened"].sum())  # the last step is a part of it
+    with pytest.raises(ValueError, match="read-only"):
+        view.cars["speed"][0] = 0.0
+    env.step(dict.fromkeys(env.agents, FASTER))  # the env itself still writes its records
+    assert env.view().policy_steps == 6
+
+
+@pytest.mark.sumo
+def test_command_listeners_see_every_speed_the_shield_commands_within_its_limits(make):
+    env = make("light", "hss", ("shield.barrier=braking",))
+    seen = []
+    env.add_command_listener(
+        lambda names, commanded, now: seen.append((list(names), commanded.copy(), now.copy()))
+    )
+    env.reset(seed=1)
+    for _ in range(4):
+        env.step(dict.fromkeys(env.agents, FASTER))
+    assert len(seen) == 4 * env.scenario.simulation.policy_period
+    a_min, a_max = env.scenario.shield.a_min, env.scenario.shield.a_max
+    for names, commanded, current in seen:
+        assert len(names) == len(commanded) == len(current) > 0
+        accel = (commanded - current) / env.dt
+        assert (accel >= a_min - 1e-6).all() and (accel <= a_max + 1e-6).all()

@@ -19,20 +19,6 @@ pytestmark = pytest.mark.sumo
 FALLBACK = "runs on traci instead"
 
 
-@pytest.fixture
-def make():
-    envs = []
-
-    def build(*args, **kwargs):
-        env = MergeEnv(*args, **kwargs)
-        envs.append(env)
-        return env
-
-    yield build
-    for env in envs:
-        env.close()
-
-
 # -- PettingZoo's tests, with the defaults ------------------------------------------------------------------
 @pytest.mark.parametrize("agents", ["episode", "all"])
 def test_parallel_api_test_passes_with_the_defaults(make, agents):

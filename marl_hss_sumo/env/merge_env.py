@@ -22,7 +22,7 @@ import functools
 import math
 import warnings
 from collections import Counter
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, get_args
@@ -35,6 +35,7 @@ from marl_hss_sumo.batch_api import BatchStep
 from marl_hss_sumo.env import kernels
 from marl_hss_sumo.env import observation as obs_mod
 from marl_hss_sumo.env.kernels import CAR, COUNTS, LANE_CHANGE, NONE, REWARD, ROAD
+from marl_hss_sumo.env.view import EpisodeView, episode_view
 from marl_hss_sumo.jit import record
 from marl_hss_sumo.scenario import RewardConfig, Scenario, ShieldMode, Spawn, draw_spawns, load_scenario
 from marl_hss_sumo.shield.barriers import RESULT, certify_rows
@@ -54,6 +55,9 @@ AgentSet = Literal["episode", "all"]  # MergeEnv(agents=...): the paper's varyin
 CRASH_KINDS = (None, "rear-end", "side", "lane-end")  # agents="all": an info's crash is an index into these
 _ALL_ACTIONS = np.ones(len(ACTION_NAMES), np.int8)  # agents="all": the action masks of an active agent
 _IDLE_ONLY = np.eye(len(ACTION_NAMES), dtype=np.int8)[IDLE]  # and of an inactive one
+
+
+CommandListener = Callable[[list[str], np.ndarray, np.ndarray], None]
 
 
 @dataclass
@@ -166,6 +170,7 @@ class MergeEnv(ParallelEnv):
             "render_fps": 1.0 / (cfg.step_length * cfg.simulation.policy_period),
         }
         self._viewer = None  # frames, the live view and recordings (marl_hss_sumo.render), made on first use
+        self._command_listeners: list[CommandListener] = []
         self._target_speeds = np.asarray(cfg.motion.target_speeds, dtype=float)
         self._seed_rng = np.random.default_rng(seed)
         self._reward = reward_constants(cfg.reward)
@@ -400,6 +405,24 @@ class MergeEnv(ParallelEnv):
             self._view().show_live()
         return None
 
+    def view(self) -> EpisodeView:
+        """The episode being played (the batch's first) after the last reset or step, read-only: its cars, their
+        lane-change states, the shield's counters, the crashes (:class:`~marl_hss_sumo.env.view.EpisodeView`)."""
+        self._check_started("view")
+        episode, pool = self._episodes[0], self._pool
+        counts, crashed = episode.last_step
+        return episode_view(
+            self.possible_agents, self._cars[:pool], self._lane_changes[:pool], counts[:pool], crashed,
+            self._crash_kind[:pool], episode.agents, episode.policy_steps,
+            self.scenario.simulation.policy_period, self.dt, episode.min_th, episode.totals,
+        )  # fmt: skip
+
+    def add_command_listener(self, listener: CommandListener) -> None:
+        """Call ``listener(names, commanded, current)`` in every SUMO step with the speeds commanded to SUMO
+        (after the shield) and the speeds the cars have now, both per name (m/s): for comfort measures and
+        recorders. A listener must not change the arrays."""
+        self._command_listeners.append(listener)
+
     def frame_state(self):
         """What the renderers show now (:meth:`marl_hss_sumo.render.Viewer.frame_state`)."""
         return self._view().frame_state()
@@ -588,6 +611,8 @@ class MergeEnv(ParallelEnv):
             else:  # the same kernels, with the solver between them: one problem per episode
                 commands = self._solved_substep(counts, idx, starts, snap, cos_heading)
             self._actuate(snap.names, *commands)
+            for listener in self._command_listeners:
+                listener(snap.names, commands[0], snap.speed)
             events = sim.step(snap)
             ending = set()
             for crash in events.crashes:
@@ -746,12 +771,6 @@ class MergeEnv(ParallelEnv):
         self._no_counts = np.zeros(n, COUNTS)  # a policy step's counters before it starts
         self._no_counts["min_th"] = np.inf
         self._episodes = [_Episode(self._no_counts) for _ in range(self.copies)]
-
-    # the first episode's totals, under the names the views read
-    _last_step = property(lambda self: self._episodes[0].last_step)
-    _policy_steps = property(lambda self: self._episodes[0].policy_steps)
-    _min_th = property(lambda self: self._episodes[0].min_th)
-    _totals = property(lambda self: self._episodes[0].totals)
 
     def _name_of(self, slot: int) -> str:
         return self._group_names[slot // self._pool][slot % self._pool]

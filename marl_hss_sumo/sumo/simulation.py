@@ -475,6 +475,10 @@ class Simulation:
     def names(self) -> list[str]:
         return list(self._sumo_id)
 
+    def sumo_id(self, name: str) -> str:
+        """SUMO's vehicle id of the car ``name`` in this episode (for calls to :attr:`api` by hand)."""
+        return self._sumo_id[name]
+
     @property
     def time(self) -> float:
         return float(self.api.simulation.getTime())
