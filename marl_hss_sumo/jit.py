@@ -12,14 +12,91 @@ uncompiled implementation to keep in step.
 
 from __future__ import annotations
 
+import ast
+import contextlib
+import hashlib
 from collections.abc import Callable
+from functools import cache
+from pathlib import Path
 
 import numba
 import numpy as np
 from numba import njit
+from numba.core import caching
 
 from marl_hss_sumo.paths import private_temp_folder
 
+_PACKAGE = Path(__file__).resolve().parent
+
+
+def _module_file(dotted: str) -> Path | None:
+    """The package file of ``marl_hss_sumo.a.b`` (a module or a package's __init__), or None."""
+    path = _PACKAGE.joinpath(*dotted.split(".")[1:])
+    for candidate in (path.with_suffix(".py"), path / "__init__.py"):
+        if candidate.is_file():
+            return candidate
+    return None
+
+
+def _imports(path: Path) -> set[Path]:
+    """The package files that the module at ``path`` imports (absolute or relative; a module or names from it)."""
+    package = ["marl_hss_sumo", *path.parent.relative_to(_PACKAGE).parts]
+    dotted_names = []
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+        if isinstance(node, ast.Import):
+            dotted_names += [alias.name for alias in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                base = ".".join(filter(None, [*package[: len(package) - node.level + 1], base]))
+            dotted_names += [base, *(f"{base}.{alias.name}" for alias in node.names)]
+    return {
+        file
+        for dotted in dotted_names
+        if dotted.startswith("marl_hss_sumo") and (file := _module_file(dotted)) is not None
+    }
+
+
+@cache
+def kernel_sources_digest() -> str:
+    """sha256 over the source of every package module that defines a kernel or that such a module imports,
+    transitively. numba invalidates a cached kernel when its own file changes, not when a kernel or a constant
+    it uses from another file does; this digest in every kernel's cache stamp makes any such change recompile."""
+    seeds = {path for path in _PACKAGE.rglob("*.py") if "@jit" in path.read_text(encoding="utf-8")}
+    seen, todo = set(), list(seeds)
+    while todo:
+        path = todo.pop()
+        if path not in seen:
+            seen.add(path)
+            todo += _imports(path) - seen
+    digest = hashlib.sha256()
+    for path in sorted(seen):
+        digest.update(path.relative_to(_PACKAGE).as_posix().encode() + b"\0" + path.read_bytes() + b"\0")
+    return digest.hexdigest()
+
+
+class _PackageStamp:
+    """A cache locator whose source stamp also holds :func:`kernel_sources_digest`."""
+
+    def get_source_stamp(self):
+        return (super().get_source_stamp(), kernel_sources_digest())  # type: ignore[misc]
+
+
+class UserProvidedLocator(_PackageStamp, caching.UserProvidedCacheLocator):
+    """numba's ``$NUMBA_CACHE_DIR`` locator, with the package's stamp."""
+
+
+class InTreeLocator(_PackageStamp, caching.InTreeCacheLocator):
+    """numba's ``__pycache__``-next-to-the-module locator, with the package's stamp."""
+
+
+class UserWideLocator(_PackageStamp, caching.UserWideCacheLocator):
+    """numba's user-wide cache locator (``~/.cache/numba``), with the package's stamp."""
+
+
+_LOCATORS = ",".join(
+    f"{__name__}.{cls.__name__}" for cls in (UserProvidedLocator, InTreeLocator, UserWideLocator)
+)
 _CACHED = njit(cache=True)
 _UNCACHED = njit(cache=False)
 # every kernel built here: its qualified name -> (the folder numba caches it in, or None; how it got there)
@@ -31,7 +108,8 @@ def jit(func: Callable) -> Callable:
     folder (``paths.private_temp_folder``), else compiled without a cache (never an error at import)."""
     name = f"{func.__module__}.{func.__qualname__}"
     try:
-        kernel = _CACHED(func)
+        with _numba_config(CACHE_LOCATOR_CLASSES=numba.config.CACHE_LOCATOR_CLASSES or _LOCATORS):
+            kernel = _CACHED(func)
         how = "cache"
     except RuntimeError as err:  # numba: "cannot cache function …: no locator available for file …"
         if "no locator available" not in str(err):
@@ -46,18 +124,25 @@ def _without_a_writable_cache(func: Callable) -> tuple[Callable, str]:
     if folder is not None:
         # numba's user-provided cache folder (NUMBA_CACHE_DIR) and its default locators, for this kernel only:
         # numba reads them when the kernel's cache is set up, here, and they are put back at once
-        chosen = {"CACHE_DIR": folder, "CACHE_LOCATOR_CLASSES": ""}
-        saved = {key: getattr(numba.config, key) for key in chosen if hasattr(numba.config, key)}
-        for key in saved:
-            setattr(numba.config, key, chosen[key])
         try:
-            return _CACHED(func), "temporary"
+            with _numba_config(CACHE_DIR=folder, CACHE_LOCATOR_CLASSES=f"{__name__}.UserProvidedLocator"):
+                return _CACHED(func), "temporary"
         except RuntimeError:
             pass
-        finally:
-            for key, value in saved.items():
-                setattr(numba.config, key, value)
     return _UNCACHED(func), "none"
+
+
+@contextlib.contextmanager
+def _numba_config(**values: str):
+    """numba's configuration values set while a kernel's cache is set up (numba reads them then), put back at once."""
+    saved = {key: getattr(numba.config, key) for key in values}
+    for key, value in values.items():
+        setattr(numba.config, key, value)
+    try:
+        yield
+    finally:
+        for key, value in saved.items():
+            setattr(numba.config, key, value)
 
 
 def cache_status() -> dict[str, object]:
