@@ -7,7 +7,7 @@ BenchMARL runs its tasks through TorchRL: :class:`MergeTask` wraps ``merge_v0.pa
 agents in every episode, ``agents="all"``; the absent and departed cars masked to IDLE with reward 0) in
 ``PettingZooWrapper``, with the global state for MAPPO's centralised critic. A frame is one policy step of the
 whole env (8 agent-steps). The defaults are a smoke run; a comparison with this repository's MAPPO at equal
-environment steps is still to be made (issue 28).
+environment steps is still to be made.
 """
 
 from __future__ import annotations

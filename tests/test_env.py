@@ -223,7 +223,7 @@ def test_rewards_and_metrics_are_reported(make):
 
 def test_second_libsumo_simulation_in_one_process_is_a_clear_error(make):
     make("light", "hss").reset(seed=0)
-    with pytest.raises(Exception, match="one simulation per process"):  # named; left out, traci (issue 28)
+    with pytest.raises(Exception, match="one simulation per process"):
         make("light", "hss", backend="libsumo").reset(seed=0)
 
 

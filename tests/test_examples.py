@@ -1,4 +1,4 @@
-"""The examples of examples/: the env in other RL libraries (issue 28), each run as a user would. ``e2e`` tier;
+"""The examples of examples/: the env in other RL libraries, each run as a user would. ``e2e`` tier;
 each skips when its library is absent (``pip install -e ".[sumo,test,sb3]"``, ``.[rllib]``, ``.[torchrl]``,
 ``.[benchmarl]``)."""
 

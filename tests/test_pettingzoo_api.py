@@ -1,5 +1,5 @@
 """PettingZoo's own test kit with the env's defaults, the fixed agent set for other libraries (``agents="all"``)
-and clear errors for a step that cannot be played (issue 28)."""
+and clear errors for a step that cannot be played."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Envs and shields survive pickling (issue 28): vector envs and spawned workers copy an env with cloudpickle.
+"""Envs and shields survive pickling: vector envs and spawned workers copy an env with cloudpickle.
 
 A copy is the env as built (its constructor's arguments and its seed generator): it plays every episode as the
 original does, to the bit."""

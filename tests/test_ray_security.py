@@ -1,4 +1,4 @@
-"""What a sweep's Ray cluster lets others do (issue 32): the cluster a sweep starts listens on the loopback address
+"""What a sweep's Ray cluster lets others do: the cluster a sweep starts listens on the loopback address
 only and refuses a client without its token; a sweep refuses, in one line naming Ray's setting, to start or join a
 cluster without token authentication unless --allow-unauthenticated-ray.
 

@@ -1,4 +1,4 @@
-"""Read-only filesystems (issue 33): where numba can cache a kernel nowhere, it is cached in a private temporary
+"""Read-only filesystems: where numba can cache a kernel nowhere, it is cached in a private temporary
 folder, or compiled without a cache; `doctor` says which; no command dies.
 
 The first tests build one small kernel in this process, with its module's ``__pycache__`` and the user's cache
@@ -49,7 +49,9 @@ def nowhere_to_cache(tmp_path, monkeypatch):
         monkeypatch.setattr(numba.config, "CACHE_LOCATOR_CLASSES", "")
     namespace: dict = {}
     exec(compile("def probe(x):\n    return x\n", str(source), "exec"), namespace)
-    with pytest.raises(RuntimeError, match="no locator available"):  # the failure of issue 33, here
+    with pytest.raises(
+        RuntimeError, match="no locator available"
+    ):  # what numba alone does on a read-only package folder
         njit(cache=True)(namespace["probe"])
     return source
 

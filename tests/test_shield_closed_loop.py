@@ -18,7 +18,7 @@ PAPER = HybridSafetyShield(ShieldParams(barrier="paper"))
 BRAKING = HybridSafetyShield(ShieldParams(barrier="braking"))  # at its default decay rate
 BRAKING_ETAS = (0.0325, 0.3, 0.6, 1.0)  # the paper's rate and the sweep of docs/results.md
 TAU = 0.5
-TH_TOLERANCE = 0.01  # s, for the discretisation (issue 3)
+TH_TOLERANCE = 0.01  # s: the barrier holds at the policy's dt, not between SUMO steps
 
 # A leader programme: up to 6 segments of constant acceleration, each 1-100 steps, always ending with a
 # braking-to-a-stop segment often enough (a_min is drawn with extra weight).

@@ -16,7 +16,7 @@ from marl_hss_sumo.shield.cvxpy_qp import LongitudinalProgram, solve_rebuilding
 pytest.importorskip("cvxpy")
 
 DT = 0.067
-AGREEMENT = 1e-6  # m/s, issue 3
+AGREEMENT = 1e-6  # m/s: the two solvers agree to the QP's tolerance, far below SUMO's speed resolution
 
 
 def shields(barrier: str, mode: str) -> tuple[HybridSafetyShield, HybridSafetyShield]:

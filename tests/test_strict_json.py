@@ -1,5 +1,5 @@
 """Every JSON the tool writes or prints is strict JSON (RFC 8259): ``null`` where a value is not finite, never
-``NaN`` or ``Infinity``, which ``jq`` and JavaScript's ``JSON.parse`` reject (issue 33). Each output is parsed by
+``NaN`` or ``Infinity``, which ``jq`` and JavaScript's ``JSON.parse`` reject. Each output is parsed by
 a reader that refuses those constants; the commands run in this process on tiny inputs."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Observations (paper §II-B, reference §3): the ego and its nearest vehicles, normalised, flattened.
+"""Observations (paper §II-B): the ego and its nearest vehicles, normalised, flattened.
 
 Rows are [ego, nearest 1..k within the perception range, sorted by |Δx|]; features are
 [present, x, y, vx, vy, heading]. The ego row is absolute, the others are relative to the ego (x, y, vx, vy);

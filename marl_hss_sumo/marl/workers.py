@@ -59,7 +59,9 @@ def usable_cpus() -> int:
     return max(1, len(os.sched_getaffinity(0)))
 
 
-MAX_AUTO_COPIES = 16  # the most episodes a worker plays side by side unless told (docs/results.md, issue 12)
+MAX_AUTO_COPIES = (
+    16  # the most episodes a worker plays side by side unless told (measured in docs/results/speed/copies/)
+)
 
 
 def default_copies(batch_episodes: int, workers: int) -> int:

@@ -50,7 +50,7 @@ def stack(rows: Sequence[tuple[np.ndarray, float]]) -> tuple[np.ndarray, np.ndar
 def longitudinal_system(
     gap: float, v_ego: float, cos_heading: float, tau: float, x_buff: float, dt: float
 ) -> tuple[AffineBarrier, np.ndarray, np.ndarray, np.ndarray]:
-    """The paper's longitudinal pair (Eq. 14, 17-19) with Δt made explicit (reference note §9.5).
+    """The paper's longitudinal pair (Eq. 14, 17-19) with Δt made explicit (docs/shield.md).
 
     State s = [x_e, x_o] (front of the ego, rear of the observed vehicle; only the difference matters, so the ego
     sits at 0), input u = [v_e, v_o], f(s) = s, g(s) = diag(cos(psi + beta)·dt, dt),

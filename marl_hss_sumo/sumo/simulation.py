@@ -1,6 +1,6 @@
 """One SUMO simulation run: start, seeded reset, step, read a numpy snapshot, actuate, close.
 
-SUMO does not protect anyone here (DESIGN §3.3): every CAV runs with speed mode 0 and lane-change mode 0, so an
+SUMO does not protect anyone here (docs/architecture.md): every CAV runs with speed mode 0 and lane-change mode 0, so an
 unsafe controller really crashes. Collisions are physical contact (``--collision.mingap-factor 0``), and reaching
 the dead end of the acceleration lane, which SUMO would silently stop at, is reported as a crash.
 Lateral motion uses the sublane model and ``changeSublane``: the only lateral command that can be aborted midway.
