@@ -13,19 +13,16 @@ from pathlib import Path
 
 from marl_hss_sumo.audit import CommandProbe
 from marl_hss_sumo.env.merge_env import env_from_config
-from marl_hss_sumo.marl.mappo import MAPPO, MAPPOConfig
-from marl_hss_sumo.marl.rollout import EnvSpec, NumpyActor, run_episode
-from marl_hss_sumo.marl.trainer import heldout_seeds, load_checkpoint, read_run_config
+from marl_hss_sumo.marl.rollout import EnvSpec, run_episode
+from marl_hss_sumo.marl.trainer import heldout_seeds, load_actor, read_run_config
 
 
 def comfort(run: Path, checkpoint: str = "best", episodes: int = 100) -> dict[str, float]:
     run_config = read_run_config(run)["run"]
-    ckpt = load_checkpoint(run / "checkpoints" / f"{checkpoint}.pt")
-    spec = EnvSpec(**{**ckpt["env_spec"], "agents": tuple(ckpt["env_spec"]["agents"])})
-    agent = MAPPO(spec, MAPPOConfig.from_dict(ckpt["mappo_config"]))
-    agent.actor.load_state_dict(ckpt["agent"]["actor"])
-    actor = NumpyActor(agent.actor_params())
+    trained = load_actor(run / "checkpoints" / f"{checkpoint}.pt", run_config)
+    actor = trained.numpy_actor()
     env = env_from_config(run_config["scenario"], run_config["shield"])
+    spec = EnvSpec.from_env(env)
     probe = CommandProbe(env)
     max_decel, jerk_sq, jerk_n, speeds = 0.0, 0.0, 0, []
     try:
@@ -38,7 +35,7 @@ def comfort(run: Path, checkpoint: str = "best", episodes: int = 100) -> dict[st
     finally:
         env.close()
     return {
-        "checkpoint_episode": int(ckpt["episodes_done"]),
+        "checkpoint_episode": trained.episodes_done,
         "episodes": episodes,
         "avg_speed": sum(speeds) / len(speeds),
         "max_decel": max_decel,

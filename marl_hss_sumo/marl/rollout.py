@@ -151,6 +151,68 @@ class NumpyActor:
         return _choose(self.log_probs(obs), uniforms, deterministic)
 
 
+# The observation settings that give a feature its meaning (``marl_hss_sumo.env.observation.kinematics`` divides
+# by them): an actor trained with one value reads another as other numbers. ``neighbours`` sets the observation's
+# size (checked as such); ``perception_range`` only decides which cars are seen, so it may differ.
+FEATURE_SCALES = ("x_scale", "y_scale", "v_scale", "heading_scale")
+
+
+@dataclass(frozen=True, eq=False)
+class TrainedActor:
+    """What playing a checkpoint's shared actor needs, and nothing of its critic: its weights as numpy arrays, the
+    sizes of its input and output, and the observation settings it trained on. Built by
+    :func:`marl_hss_sumo.marl.trainer.load_actor`; picklable without torch (worker processes get it as it is).
+
+    Each CAV acts on its own observation, so the actor drives any number of cars: an env fits it when its
+    observation size and action count are the actor's, and its feature scales the training's (:meth:`check`).
+    The agent count, the density and the spawn grid may differ."""
+
+    source: str  # the checkpoint's path, for messages
+    params: tuple[np.ndarray, ...]  # [W0, b0, W1, b1, ...] as MAPPO.actor_params() gives them
+    obs_dim: int
+    n_actions: int
+    observation: dict[str, Any] | None  # the training scenario's ``observation`` section, when known
+    deterministic: bool  # the run's evaluation mode (TrainConfig.eval_deterministic)
+    seed: int  # the run's seed (stochastic evaluation samples from SeedSequence([seed, 1, i]))
+    episodes_done: int  # training episodes behind the checkpoint
+
+    def numpy_actor(self) -> NumpyActor:
+        return NumpyActor(self.params)
+
+    def check(self, obs_dim: int, n_actions: int, observation: dict[str, Any] | None = None) -> None:
+        """ValueError naming what differs when an env with these spaces (and this ``observation`` section of its
+        scenario) does not fit the actor."""
+        trained = self.observation or {}
+        here = observation or {}
+        problems = []
+        if obs_dim != self.obs_dim:
+            hint = ""
+            if (
+                "neighbours" in trained
+                and "neighbours" in here
+                and trained["neighbours"] != here["neighbours"]
+            ):
+                hint = f" (observation.neighbours = {here['neighbours']} here, {trained['neighbours']} in training)"
+            problems.append(
+                f"observation has {obs_dim} features, the checkpoint's actor takes {self.obs_dim}{hint}"
+            )
+        if n_actions != self.n_actions:
+            problems.append(
+                f"the env has {n_actions} actions, the checkpoint's actor chooses among {self.n_actions}"
+            )
+        for key in FEATURE_SCALES:
+            if key in trained and key in here and float(trained[key]) != float(here[key]):
+                problems.append(
+                    f"observation.{key} = {here[key]!r} here, {trained[key]!r} in training (the features would "
+                    f"mean other numbers; --set observation.{key}={trained[key]!r})"
+                )
+        if problems:
+            raise ValueError(
+                f"the scenario does not fit the actor of {self.source}: {'; '.join(problems)} (the agent count, "
+                "density and spawn grid may differ from the training's; the observation and the actions may not)"
+            )
+
+
 def run_episode(
     env: Any,
     policy: NumpyActor,

@@ -58,8 +58,8 @@ import torch
 
 from marl_hss_sumo import strict_json
 
-from .mappo import MAPPO, MAPPOConfig
-from .rollout import EnvSpec
+from .mappo import MAPPO, MAPPOConfig, mlp
+from .rollout import EnvSpec, TrainedActor
 from .workers import EnvFactory, EpisodeTask, RolloutWorkers
 
 TRAIN_SEED_STRIDE = 1_000_000
@@ -830,6 +830,70 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     return ckpt
 
 
+def checkpoint_run(path: str | Path) -> tuple[Path, Path | None]:
+    """``(checkpoint file, its run directory or None)`` for a run directory (its ``checkpoints/best.pt``) or a
+    checkpoint file (its run: the folder above ``checkpoints/`` when that has a ``config.json``)."""
+    path = Path(path)
+    if path.is_dir():
+        if not (path / "config.json").is_file():
+            raise ValueError(
+                f"{path} is not a run directory (no config.json); give the folder `train` created"
+            )
+        best = path / "checkpoints" / "best.pt"
+        if not best.is_file():
+            raise ValueError(f"{path} has no checkpoints/best.pt yet: it never finished an evaluation")
+        return best, path
+    if not path.is_file():
+        raise ValueError(f"{path} is neither a run directory nor a checkpoint file")
+    run = path.parent.parent
+    return path, run if path.parent.name == "checkpoints" and (run / "config.json").is_file() else None
+
+
+def load_actor(path: str | Path, run_config: Mapping[str, Any] | None = None) -> TrainedActor:
+    """A checkpoint's actor (:class:`~marl_hss_sumo.marl.rollout.TrainedActor`): what ``evaluate``, ``stress
+    --checkpoint``, ``audit --policies trained:RUN`` and the scripts play, and nothing of the critic.
+
+    ``path``: a checkpoint file, or a run directory (its best checkpoint). ``run_config``: RUN/config.json's ``run``
+    part of the run the checkpoint belongs to; by default the run directory's own, when the checkpoint lies in
+    one (:func:`checkpoint_run`). A checkpoint trained on another scenario, shield or barrier than that run's is
+    refused (:func:`check_provenance`), and the run scenario's ``observation`` section gives the actor's feature
+    scales (None, unchecked, when no run is known)."""
+    path, run = checkpoint_run(path)
+    if run_config is None and run is not None:
+        try:
+            run_config = read_run_config(run).get("run", {})
+        except (json.JSONDecodeError, UnicodeDecodeError, AttributeError) as err:
+            raise ValueError(f"{run}/config.json is not a marl-hss-sumo run config ({err})") from None
+    ckpt = load_checkpoint(path)
+    if run_config is not None:
+        check_provenance(ckpt, run_config, path)
+    try:
+        spec, tcfg = ckpt["env_spec"], TrainConfig.from_dict(ckpt["train_config"])
+        obs_dim, n_actions = int(spec["obs_dim"]), int(spec["n_actions"])
+        hidden = MAPPOConfig.from_dict(ckpt["mappo_config"]).actor_hidden
+        state, episodes_done = ckpt["agent"]["actor"], int(ckpt["episodes_done"])
+    except (KeyError, ValueError, TypeError, AttributeError) as err:
+        raise ValueError(f"{path} holds no actor this code can read ({type(err).__name__}: {err})") from None
+    # the network's initial weights, replaced at once, draw from a copy of torch's generator
+    with torch.random.fork_rng(devices=[]):
+        actor = mlp(obs_dim, hidden, n_actions, out_gain=0.01)
+    try:
+        actor.load_state_dict(state)
+    except RuntimeError as err:
+        first_line = (str(err).strip().splitlines() or [""])[0][:160]
+        raise ValueError(
+            f"{path}: the actor's weights do not fit its env_spec ({obs_dim} features, {n_actions} actions) and "
+            f"mappo_config: the file is damaged ({first_line})"
+        ) from None
+    scenario = (run_config or {}).get("scenario")
+    observation = scenario.get("observation") if isinstance(scenario, Mapping) else None
+    return TrainedActor(
+        source=str(path), params=tuple(p.detach().numpy().copy() for p in actor.parameters()), obs_dim=obs_dim,
+        n_actions=n_actions, observation=dict(observation) if isinstance(observation, Mapping) else None,
+        deterministic=tcfg.eval_deterministic, seed=tcfg.seed, episodes_done=episodes_done,
+    )  # fmt: skip
+
+
 def evaluate_checkpoint(
     checkpoint_path: str | Path,
     env_factory: EnvFactory,
@@ -841,6 +905,7 @@ def evaluate_checkpoint(
     options: Callable[[int, int], dict[str, Any] | None] | None = None,
     sampling_seed: int | None = None,
     run_config: Mapping[str, Any] | None = None,
+    observation: Mapping[str, Any] | None = None,
 ) -> tuple[pd.DataFrame, dict[str, float]]:
     """Evaluate a checkpoint's actor: one episode per env seed; returns (per-episode DataFrame, ``summarize`` dict).
 
@@ -848,30 +913,23 @@ def evaluate_checkpoint(
     ``options(i, seed)`` gives the ``env.reset`` options of episode ``i`` (e.g. ``{"fcd_file": ...}`` for the first
     K) or None. ``sampling_seed`` (default the run's seed) seeds stochastic evaluation: ``SeedSequence([s, 1, i])``.
     DataFrame columns: eval_episode, env_seed, reward, length, n_agents, then the env's ``episode_metrics()`` keys.
-    ``run_config`` (RUN/config.json's ``run`` part, which built ``env_factory``): a checkpoint trained on another
-    scenario, shield or barrier is refused.
+    ``run_config``: RUN/config.json's ``run`` part of the run the checkpoint belongs to; a checkpoint trained on
+    another scenario, shield or barrier is refused. Only the actor plays: ``env_factory`` may build another
+    scenario (more or fewer CAVs, another density or spawn grid) when its observation size and action count are
+    the actor's, and ``observation`` (that scenario's ``observation`` section) has the training's feature scales.
     """
-    ckpt = load_checkpoint(checkpoint_path)
-    if run_config is not None:
-        check_provenance(ckpt, run_config, checkpoint_path)
-    tcfg = TrainConfig.from_dict(ckpt["train_config"])
-    spec = EnvSpec(**{**ckpt["env_spec"], "agents": tuple(ckpt["env_spec"]["agents"])})
-    agent = MAPPO(spec, MAPPOConfig.from_dict(ckpt["mappo_config"]), seed=tcfg.seed)
-    agent.actor.load_state_dict(ckpt["agent"]["actor"])
+    actor = load_actor(checkpoint_path, run_config)
     seeds = list(heldout_seeds(100) if seeds is None else seeds)
     with RolloutWorkers(env_factory, workers, copies=copies) as pool:
-        if pool.spec != spec:
-            raise ValueError(
-                f"the env differs from the one the checkpoint was trained on: {pool.spec} vs {spec}"
-            )
+        actor.check(pool.spec.obs_dim, pool.spec.n_actions, dict(observation) if observation else None)
         df = _evaluate(
             pool,
-            agent.actor_params(),
+            actor.params,
             seeds,
-            deterministic=tcfg.eval_deterministic if deterministic is None else deterministic,
-            sampling_seed=tcfg.seed if sampling_seed is None else sampling_seed,
+            deterministic=actor.deterministic if deterministic is None else deterministic,
+            sampling_seed=actor.seed if sampling_seed is None else sampling_seed,
             options=options,
         )
     summary = summarize(df)
-    summary["checkpoint_episode"] = float(ckpt["episodes_done"])
+    summary["checkpoint_episode"] = float(actor.episodes_done)
     return df, summary
