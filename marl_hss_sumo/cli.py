@@ -731,12 +731,24 @@ def evaluate(
         list[str] | None,
         typer.Option(
             "--set",
-            help="Evaluate on a changed scenario, e.g. --set traffic.spawn_noise=6 (repeatable; written to "
-            "evaluation/<checkpoint>-set-<hash>/).",
+            help="Evaluate on a changed scenario, e.g. --set traffic.spawn_noise=6 or --set "
+            "'traffic.cav_count_draws=[[5,6],[5,6]]' (repeatable; written to evaluation/<checkpoint>-set-<hash>/).",
+        ),
+    ] = None,
+    scenario: Annotated[
+        str | None,
+        typer.Option(
+            "--scenario",
+            "-s",
+            help="Evaluate on this scenario (name or .toml; --set applies to it) instead of the run's own: any "
+            "whose observation and actions are the training's (written to evaluation/<checkpoint>-on-<name>-<hash>/).",
         ),
     ] = None,
 ) -> None:
-    """The paper's policy evaluation: average speed, crashes, min time headway, shield interventions, merges."""
+    """The paper's policy evaluation: average speed, crashes, min time headway, shield interventions, merges.
+
+    Only the checkpoint's actor plays, so the scenario may have more or fewer CAVs, another density or spawn grid
+    than the training's (--set, --scenario); its observation size, actions and feature scales must be the same."""
     from marl_hss_sumo.marl import trainer as tr
 
     _refuse_training_keys(overrides or [])
@@ -748,7 +760,12 @@ def evaluate(
         digest = hashlib.sha256(str(path.resolve()).encode()).hexdigest()[:8]
         label = f"ext-{path.parent.parent.name}-{path.stem}-{digest}"
     env_scenario = cfg["scenario"]
-    if overrides:  # the env changes; provenance still checks the checkpoint against its own run
+    # the env changes; provenance still checks the checkpoint against its own run
+    if scenario is not None:
+        env_scenario = scenario_or_exit(scenario, overrides).to_dict()
+        resolved = json.dumps(env_scenario, sort_keys=True).encode()
+        label += f"-on-{env_scenario['name']}-{hashlib.sha256(resolved).hexdigest()[:8]}"
+    elif overrides:
         env_scenario = _changed_scenario(cfg["scenario"], overrides, run)
         label += "-set-" + hashlib.sha256(" ".join(overrides).encode()).hexdigest()[:8]
     out_dir = run / "evaluation" / label
@@ -771,14 +788,15 @@ def evaluate(
         frame, summary = tr.evaluate_checkpoint(
             path, _env_factory(env_scenario, cfg["shield"]), tr.heldout_seeds(episodes),
             n_workers, copies=_copies(copies, episodes, n_workers), deterministic=False if stochastic else None,
-            options=options, run_config=cfg,
+            options=options, run_config=cfg, observation=env_scenario.get("observation"),
         )  # fmt: skip
     except (SumoError, ValueError, WorkerError) as err:
         raise fail(_short(err)) from None
     out_dir.mkdir(parents=True, exist_ok=True)
     _atomic_write(out_dir / "episodes.csv", frame.to_csv(index=False))
+    on = {"scenario": env_scenario["name"]} if scenario is not None else {}
     summary = strict_json.finite_or_null(
-        {"checkpoint": str(path), **summary, "episodes": episodes, "set": list(overrides or [])}
+        {"checkpoint": str(path), **summary, "episodes": episodes, **on, "set": list(overrides or [])}
     )
     _atomic_write(out_dir / "summary.json", strict_json.dumps(summary, indent=2))
     if as_json:
