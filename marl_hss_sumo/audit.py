@@ -5,6 +5,8 @@
   worker processes (``marl-hss-sumo audit``) and locates, per case, the moment of the smallest time headway:
   seed, step, car, position, lane, speed and leader. Episodes that start with a barrier value h < 0 (possible
   only when a scenario's spawns allow it) are counted apart from the guarantee.
+- A policy is a built-in one, by name (:data:`POLICIES`), or a checkpoint's actor (:class:`TrainedPolicy`,
+  ``stress --checkpoint RUN``, ``audit --policies trained:RUN``), which plays each car on its own observation.
 """
 
 from __future__ import annotations
@@ -18,7 +20,10 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from marl_hss_sumo.env.kernels import NONE, snapshot_neighbours
-from marl_hss_sumo.env.merge_env import FASTER, LANE_LEFT, SLOWER, MergeEnv
+from marl_hss_sumo.env.merge_env import ACTION_NAMES, FASTER, LANE_LEFT, SLOWER, MergeEnv
+from marl_hss_sumo.env.observation import observation_space
+from marl_hss_sumo.marl.rollout import NumpyActor, TrainedActor
+from marl_hss_sumo.scenario import Scenario
 from marl_hss_sumo.shield.barriers import leader_constraint
 from marl_hss_sumo.strict_json import finite_or_null
 from marl_hss_sumo.sumo.simulation import LANE_NAMES
@@ -79,11 +84,87 @@ POLICY_FACTORIES: dict[str, Callable[[], Policy]] = {
 POLICIES: tuple[str, ...] = tuple(POLICY_FACTORIES)
 
 
-def make_policy(name: str) -> Policy:
-    """A fresh policy for one episode."""
-    if name not in POLICY_FACTORIES:
-        raise ValueError(f"unknown policy {name!r}; use one of {', '.join(POLICIES)}")
-    return POLICY_FACTORIES[name]()
+class ActorPolicy:
+    """A trained actor driving every car on its own observation (that of the step before): greedy, or sampled
+    with the episode's generator (one uniform per car and step, in ``env.agents`` order)."""
+
+    def __init__(self, actor: NumpyActor, deterministic: bool) -> None:
+        self.actor, self.deterministic = actor, deterministic
+
+    def __call__(
+        self, env: MergeEnv, rng: np.random.Generator, observations: dict[str, np.ndarray]
+    ) -> dict[str, int]:
+        agents = list(env.agents)
+        actions, _ = self.actor.act(np.stack([observations[a] for a in agents]), rng, self.deterministic)
+        return dict(zip(agents, actions.tolist(), strict=True))
+
+
+@dataclass(frozen=True, eq=False)
+class TrainedPolicy:
+    """A checkpoint's actor as an audit policy, named as the tables show it (``trained:RUN``, ``:stochastic`` when
+    it samples; :func:`trained_policy`). Its weights are numpy arrays: it pickles into the grid's workers."""
+
+    name: str
+    actor: TrainedActor
+    deterministic: bool = True
+
+    def __call__(self) -> ActorPolicy:
+        return ActorPolicy(self.actor.numpy_actor(), self.deterministic)
+
+    def describe(self) -> str:
+        mode = "greedy" if self.deterministic else "stochastic"
+        return (
+            f"{self.name}: {self.actor.source} (after {self.actor.episodes_done} training episodes, {mode})"
+        )
+
+
+AnyPolicy = str | TrainedPolicy  # a built-in policy's name, or a trained one
+
+TRAINED = "trained:"  # how a trained policy's name starts
+
+
+def trained_policy(name: str) -> TrainedPolicy:
+    """The policy ``trained:PATH[:stochastic]``: the actor of a run directory's best checkpoint, or of a checkpoint
+    file inside a run directory (``RUN/checkpoints/last.pt``), greedy or sampling (``:stochastic``). The run's
+    config.json gives the observation settings the actor was trained on; ValueError when there is none."""
+    from marl_hss_sumo.marl.trainer import load_actor  # here: torch only for a trained policy
+
+    if not name.startswith(TRAINED):
+        raise ValueError(f"{name!r} is not a trained policy: write trained:RUN or trained:RUN:stochastic")
+    path, stochastic = name[len(TRAINED) :], name.endswith(":stochastic")
+    path = path.removesuffix(":stochastic") if stochastic else path
+    if not path:
+        raise ValueError(f"{name!r}: give a run directory or a checkpoint, e.g. trained:runs/RUN")
+    actor = load_actor(path)
+    if actor.observation is None:
+        raise ValueError(
+            f"{path} lies in no run directory (RUN/checkpoints/ beside RUN/config.json), so the observation it was "
+            "trained on is unknown: give the run directory, or a checkpoint inside its checkpoints/ folder"
+        )
+    return TrainedPolicy(name, actor, deterministic=not stochastic)
+
+
+def policy_name(policy: AnyPolicy) -> str:
+    return policy.name if isinstance(policy, TrainedPolicy) else policy
+
+
+def make_policy(policy: AnyPolicy) -> Policy | ActorPolicy:
+    """A fresh policy for one episode: a built-in one (``act(env, rng)``), or a trained one's
+    :class:`ActorPolicy` (``act(env, rng, observations)``)."""
+    if isinstance(policy, TrainedPolicy):
+        return policy()
+    if policy not in POLICY_FACTORIES:
+        raise ValueError(f"unknown policy {policy!r}; use one of {', '.join(POLICIES)}")
+    return POLICY_FACTORIES[policy]()
+
+
+def check_fits(actor: TrainedActor, scenario: Scenario) -> None:
+    """ValueError naming what differs when ``scenario``'s observation size, actions or feature scales are not
+    the actor's (``TrainedActor.check``), before any env is built."""
+    actor.check(
+        int(observation_space(scenario.observation).shape[0]), len(ACTION_NAMES),
+        scenario.observation.model_dump(),
+    )  # fmt: skip
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -189,20 +270,25 @@ def _moment(env: MergeEnv, before, seed: int, step: int, car: str, th: float) ->
 
 
 def run_episode(
-    env: MergeEnv, policy: str, seed: int, probe: CommandProbe | None = None, options: dict | None = None
+    env: MergeEnv,
+    policy: AnyPolicy,
+    seed: int,
+    probe: CommandProbe | None = None,
+    options: dict | None = None,
 ) -> EpisodeRecord:
     """One seeded episode: env seed ``seed``, policy randomness ``default_rng([seed])``; ``options`` go to
     ``env.reset`` (e.g. a ``video_file``)."""
     act = make_policy(policy)
     rng = np.random.default_rng([seed])
-    env.reset(seed=seed, options=options)
+    observations, _ = env.reset(seed=seed, options=options)
     initial_h = _initial_h(env)
     if probe is not None:
         probe.reset()
     worst_th, worst, worst_moment, first_infeasible, step = math.inf, None, None, None, 0
     while env.agents:
         before = env.sim.kinematics()
-        _, _, _, _, infos = env.step(act(env, rng))
+        actions = act(env, rng, observations) if isinstance(act, ActorPolicy) else act(env, rng)
+        observations, _, _, _, infos = env.step(actions)
         for agent, info in infos.items():
             if info["time_headway"] < worst_th:
                 worst_th, worst = info["time_headway"], (step, agent)
@@ -322,7 +408,7 @@ def summarise(
 
 def run_audit(
     env: MergeEnv,
-    policy: str,
+    policy: AnyPolicy,
     episodes: int,
     seed: int = 0,
     comfort: bool = False,
@@ -331,6 +417,8 @@ def run_audit(
     """``episodes`` seeded episodes (seeds ``seed`` ... ``seed + episodes - 1``) of one env and policy;
     ``options(k, seed)``: the ``env.reset`` options of episode k (e.g. a video for the first few), or None."""
     make_policy(policy)  # an unknown name fails before any episode
+    if isinstance(policy, TrainedPolicy):  # and an actor the env does not fit
+        check_fits(policy.actor, env.scenario)
     probe = CommandProbe(env) if comfort else None
     start = time.perf_counter()
     records = [
@@ -339,7 +427,7 @@ def run_audit(
     ]
     return summarise(
         records, scenario=env.scenario.name, shield=env.shield_mode,
-        barrier=env.scenario.shield.barrier if env.shield_mode == "hss" else "-", policy=policy,
+        barrier=env.scenario.shield.barrier if env.shield_mode == "hss" else "-", policy=policy_name(policy),
         elapsed=time.perf_counter() - start,
     )  # fmt: skip
 
@@ -391,8 +479,11 @@ def grid(
 _WORKER_ENV: tuple[tuple, MergeEnv, CommandProbe] | None = None
 
 
-def _run_chunk(scenario: str, case: AuditCase, overrides: list[str], seeds: list[int]) -> list[EpisodeRecord]:
-    """Worker: the episodes ``seeds`` of ``case`` (the env is kept while the case stays the same)."""
+def _run_chunk(
+    scenario: str, case: AuditCase, overrides: list[str], seeds: list[int], policy: AnyPolicy | None = None
+) -> list[EpisodeRecord]:
+    """Worker: the episodes ``seeds`` of ``case`` (the env is kept while the case stays the same); ``policy``: the
+    trained policy that ``case.policy`` names, or None for a built-in one."""
     global _WORKER_ENV
     from marl_hss_sumo.scenario import load_scenario
 
@@ -403,7 +494,7 @@ def _run_chunk(scenario: str, case: AuditCase, overrides: list[str], seeds: list
         env = MergeEnv(load_scenario(scenario, overrides), shield=case.shield)
         _WORKER_ENV = (key, env, CommandProbe(env))
     _, env, probe = _WORKER_ENV
-    return [run_episode(env, case.policy, seed, probe) for seed in seeds]
+    return [run_episode(env, policy or case.policy, seed, probe) for seed in seeds]
 
 
 def run_grid(
@@ -416,20 +507,33 @@ def run_grid(
     extra_overrides: Iterable[str] = (),
     chunk: int = 25,
     progress: Callable[[int, int], None] | None = None,
+    trained: Iterable[TrainedPolicy] = (),
 ) -> tuple[list[AuditResult], dict[str, list[EpisodeRecord]]]:
     """Every case runs the same seeds ``seed`` ... ``seed + episodes - 1`` (the same initial states for the
-    shielded and the unshielded cars). Returns the per-case results and the episode records per case label."""
+    shielded and the unshielded cars). Returns the per-case results and the episode records per case label.
+    ``trained``: the trained policies that cases name (``TrainedPolicy.name``) beside the built-in ones."""
     import multiprocessing
 
-    from marl_hss_sumo.scenario import ScenarioError
+    from marl_hss_sumo.scenario import ScenarioError, load_scenario
 
     extra = list(extra_overrides)
+    by_name = {p.name: p for p in trained}
     plans = []
-    for case in cases:  # every case's scenario is valid before any worker starts
+    for case in cases:  # every case's scenario is valid, and fits its trained actor, before any worker starts
+        if case.policy not in POLICY_FACTORIES and case.policy not in by_name:
+            raise ValueError(
+                f"case {case.label}: unknown policy {case.policy!r}; use one of {', '.join(POLICIES)} or a "
+                "trained policy given with it"
+            )
         try:
-            plans.append((case, case.overrides(scenario, extra)))
+            overrides = case.overrides(scenario, extra)
+            if case.policy in by_name:
+                check_fits(by_name[case.policy].actor, load_scenario(scenario, overrides))
         except ScenarioError as err:
             raise ScenarioError(f"case {case.label}: {err}") from None
+        except ValueError as err:
+            raise ValueError(f"case {case.label}: {err}") from None
+        plans.append((case, overrides))
     tasks = [
         (case, overrides, list(range(seed + start, seed + min(start + chunk, episodes))))
         for case, overrides in plans
@@ -441,7 +545,7 @@ def run_grid(
     context = multiprocessing.get_context("spawn")  # a fresh interpreter: one libsumo per worker process
     with ProcessPoolExecutor(max_workers=max(1, workers), mp_context=context) as pool:
         futures = [
-            (case, pool.submit(_run_chunk, scenario, case, overrides, seeds))
+            (case, pool.submit(_run_chunk, scenario, case, overrides, seeds, by_name.get(case.policy)))
             for case, overrides, seeds in tasks
         ]
         for case, future in futures:  # in submission order: each case's records come in seed order

@@ -224,12 +224,23 @@ def stress(
     scenario: ScenarioOpt = "moderate",
     overrides: SetOpt = None,
     policy: Annotated[
-        str,
+        str | None,
         typer.Option(
-            help="Built-in policy: random; aggressive (always faster, merge asap); adversarial (hard braking at "
-            "random moments, lane changes whenever possible, faster/slower in alternation)."
+            help="Built-in policy: random; aggressive (always faster, merge asap; the default); adversarial (hard "
+            "braking at random moments, lane changes whenever possible, faster/slower in alternation)."
         ),
-    ] = "aggressive",
+    ] = None,
+    checkpoint: Annotated[
+        str | None,
+        typer.Option(
+            help="Drive the cars with a trained actor instead: a run directory (its best checkpoint) or a "
+            "checkpoint in one (RUN/checkpoints/last.pt). The scenario may have other CAV counts, densities or "
+            "spawn grids than the training's; its observation and actions must be the same."
+        ),
+    ] = None,
+    stochastic: Annotated[
+        bool, typer.Option(help="With --checkpoint: sample actions instead of the greedy policy.")
+    ] = False,
     episodes: Annotated[int, typer.Option(min=1, help="Number of seeded episodes.")] = 50,
     shield: Annotated[
         ShieldMode, typer.Option(help="hss (Hybrid Safety Shield) or none (unsafe baseline).")
@@ -245,17 +256,29 @@ def stress(
     video_format: VideoFormatOpt = "gif",
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
 ) -> None:
-    """Safety audit of one case: seeded episodes with a built-in policy; collisions, headways, interventions,
-    comfort, and the worst moment (seed, step, car, place, leader)."""
-    from marl_hss_sumo.audit import POLICIES, run_audit
+    """Safety audit of one case: seeded episodes with a built-in policy or a trained actor; collisions, headways,
+    interventions, comfort, and the worst moment (seed, step, car, place, leader)."""
+    from marl_hss_sumo.audit import POLICIES, TRAINED, run_audit, trained_policy
     from marl_hss_sumo.env.merge_env import MergeEnv
 
-    if policy not in POLICIES:
+    if checkpoint is not None and policy is not None:
+        raise fail("give --policy or --checkpoint, not both")
+    if stochastic and checkpoint is None:
+        raise fail("--stochastic samples a trained actor's actions: give --checkpoint too")
+    if checkpoint is None and (policy or "aggressive") not in POLICIES:
         raise fail(f"--policy {policy!r}: use one of {', '.join(POLICIES)}")
     if barrier is not None:
         overrides = [*(overrides or []), f"shield.barrier={barrier}"]
     config = scenario_or_exit(scenario, overrides)
-    case = f"{config.name}-{shield}-{config.shield.barrier if shield == 'hss' else 'unshielded'}-{policy}"
+    chosen = policy or "aggressive"
+    if checkpoint is not None:
+        try:
+            chosen = trained_policy(f"{TRAINED}{checkpoint}{':stochastic' if stochastic else ''}")
+        except ValueError as err:
+            raise fail(f"--checkpoint: {_short(err)}") from None
+    name = chosen if isinstance(chosen, str) else chosen.name
+    label = re.sub(r"[^A-Za-z0-9_.+-]+", "-", name).strip("-")  # a file name's part
+    case = f"{config.name}-{shield}-{config.shield.barrier if shield == 'hss' else 'unshielded'}-{label}"
 
     def options(k: int, episode_seed: int) -> dict | None:
         if k >= video:
@@ -265,8 +288,10 @@ def stress(
 
     try:
         env = MergeEnv(config, shield=shield)
-        result = run_audit(env, policy, episodes, seed, comfort=True, options=options)
-        env.close()
+        try:
+            result = run_audit(env, chosen, episodes, seed, comfort=True, options=options)
+        finally:
+            env.close()
     except (SumoError, ValueError) as err:
         raise fail(_short(err)) from None
     if video:
@@ -276,7 +301,9 @@ def stress(
     if as_json:
         print(strict_json.dumps(result.as_dict()))
         return
-    table = Table(title=f"stress: {config.name}, shield {shield}, policy {policy}, {episodes} episodes")
+    if not isinstance(chosen, str):
+        console.print(chosen.describe(), highlight=False)
+    table = Table(title=f"stress: {config.name}, shield {shield}, policy {name}, {episodes} episodes")
     table.add_column("metric")
     table.add_column("value", justify="right")
     for key, value in result.as_dict().items():
@@ -286,11 +313,12 @@ def stress(
     console.print(table)
 
 
-def _audit_markdown(results, episodes: int, seed: int, elapsed: float, command: str) -> str:
+def _audit_markdown(results, episodes: int, seed: int, elapsed: float, command: str, trained=()) -> str:
     lines = [
         f"`{command}`: {len(results)} cases × {episodes} episodes (seeds {seed}–{seed + episodes - 1}), "
         f"{elapsed:.0f} s wall.",
         "",
+        *([*(f"- {policy.describe()}" for policy in trained), ""] if trained else []),
         "| case | collisions (rear-end/side/lane-end) | episodes with a collision | min TH [s] | infeasible QPs "
         "| unsafe starts | LC steps past the border despite a failed check | speed [m/s] | merge rate | max decel [m/s²] "
         "| RMS jerk [m/s³] | worst moment |",
@@ -335,7 +363,11 @@ def audit(
         str, typer.Option(help="Comma-separated: paper, braking, none (the unshielded baseline).")
     ] = "paper,braking,none",
     policies: Annotated[
-        str, typer.Option(help="Comma-separated: random, aggressive, adversarial.")
+        str,
+        typer.Option(
+            help="Comma-separated: random, aggressive, adversarial, and trained:RUN (a run directory's best "
+            "checkpoint, or trained:RUN/checkpoints/last.pt; greedy, or sampling with trained:RUN:stochastic)."
+        ),
     ] = "random,aggressive,adversarial",
     workers: Annotated[
         int | None, typer.Option(min=1, help="Worker processes (default: the CPUs this process may use).")
@@ -349,21 +381,31 @@ def audit(
     """Safety audit over a grid: density × barrier × policy, with initial speeds of 20-30 m/s and the largest spawn
     noise the scenario allows. Per case: collisions by kind, min time headway (episodes that start with h >= 0;
     the others are counted apart), infeasible QPs, comfort, and the worst moment."""
-    from marl_hss_sumo.audit import BARRIERS, DENSITIES, POLICIES, grid, run_grid
+    from marl_hss_sumo.audit import BARRIERS, DENSITIES, POLICIES, TRAINED, grid, run_grid, trained_policy
 
     chosen = {}
     for option, text, allowed in (
         ("--densities", densities, tuple(DENSITIES)),
         ("--barriers", barriers, BARRIERS),
-        ("--policies", policies, POLICIES),
+        ("--policies", policies, (*POLICIES, f"{TRAINED}RUN")),
     ):
-        items = [item.strip() for item in text.split(",") if item.strip()]
-        bad = [item for item in items if item not in allowed]
+        items = list(dict.fromkeys(item.strip() for item in text.split(",") if item.strip()))
+        trained_ok = option == "--policies"
+        bad = [
+            item for item in items if item not in allowed and not (trained_ok and item.startswith(TRAINED))
+        ]
         if bad or not items:
             raise fail(f"{option} {text!r}: use a comma-separated list of {', '.join(allowed)}")
         chosen[option] = items
-    cases = grid(chosen["--densities"], chosen["--barriers"], chosen["--policies"])
     scenario_or_exit(scenario, overrides)  # a bad scenario or --set fails here, with its message
+    trained = []
+    for item in chosen["--policies"]:
+        if item.startswith(TRAINED):
+            try:
+                trained.append(trained_policy(item))
+            except ValueError as err:
+                raise fail(f"--policies {item}: {_short(err)}") from None
+    cases = grid(chosen["--densities"], chosen["--barriers"], chosen["--policies"])
     n_workers = _workers(workers)
     start = time.perf_counter()
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -376,13 +418,13 @@ def audit(
         try:
             results, records = run_grid(
                 scenario, cases, episodes, seed=seed, workers=n_workers, extra_overrides=overrides or [],
-                progress=lambda done, total: bar.update(task, completed=done),
+                progress=lambda done, total: bar.update(task, completed=done), trained=trained,
             )  # fmt: skip
-        except (SumoError, ScenarioError) as err:  # a case's scenario fails before any worker starts
+        except (SumoError, ScenarioError, ValueError) as err:  # a case fails before any worker starts
             raise fail(str(err)) from None
     elapsed = time.perf_counter() - start
     command = "marl-hss-sumo audit " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["audit"] else "audit"
-    markdown = _audit_markdown(results, episodes, seed, elapsed, command.strip())
+    markdown = _audit_markdown(results, episodes, seed, elapsed, command.strip(), trained)
     if out is not None:
         _write_audit(out, results, records, markdown)
     if as_json:
