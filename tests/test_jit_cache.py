@@ -26,7 +26,7 @@ def test_the_digest_follows_the_kernels_imports_and_nothing_else(package_copy):
     (package_copy / "cli.py").write_text("# not imported by any kernel module\n", encoding="utf-8")
     jit_module.kernel_sources_digest.cache_clear()
     assert jit_module.kernel_sources_digest() == before
-    # shield/params.py defines no kernel; shield/barriers.py's kernels use its constants
+    # shield/params.py defines no kernel; shield/barriers/certify.py's kernels use its constants
     params = package_copy / "shield" / "params.py"
     params.write_text(params.read_text(encoding="utf-8") + "\n# changed\n", encoding="utf-8")
     jit_module.kernel_sources_digest.cache_clear()
@@ -34,7 +34,7 @@ def test_the_digest_follows_the_kernels_imports_and_nothing_else(package_copy):
 
 
 def test_relative_and_absolute_imports_are_both_followed():
-    barriers = jit_module._PACKAGE / "shield" / "barriers.py"
+    barriers = jit_module._PACKAGE / "shield" / "barriers" / "certify.py"
     found = {path.relative_to(jit_module._PACKAGE).as_posix() for path in jit_module._imports(barriers)}
     assert "shield/params.py" in found
 

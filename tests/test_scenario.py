@@ -64,7 +64,8 @@ def test_out_of_range_value_names_file_key_and_range():
 def test_bad_choice_names_allowed_values():
     with pytest.raises(ScenarioError) as err:
         load_scenario("light", ["shield.barrier=strong"])
-    assert "shield.barrier" in str(err.value) and "'paper' or 'braking'" in str(err.value)
+    message = str(err.value)
+    assert "shield.barrier" in message and "'paper'" in message and "'braking'" in message
 
 
 def test_malformed_file_and_unknown_key_in_file(tmp_path):

@@ -25,7 +25,7 @@ DT = 0.067
         ("a_min", 1.0, "less than 0"),
         ("a_max", -1.0, "greater than 0"),
         ("slack_weight", 1e18, "less than or equal to 1000000000000"),
-        ("barrier", "cbf", "'paper' or 'braking'"),
+        ("barrier", "cbf", "'paper'"),
         ("solver", "osqp", "'closed_form' or 'cvxpy'"),
         ("cvxpy_mode", "fast", "'compiled' or 'problem'"),
     ],

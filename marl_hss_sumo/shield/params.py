@@ -10,7 +10,9 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-Barrier = Literal["paper", "braking"]
+from .barriers import registry
+
+Barrier = Literal[registry.NAMES]  # type: ignore[valid-type]  # the registered barriers' names
 Solver = Literal["closed_form", "cvxpy"]
 CvxpyMode = Literal["compiled", "problem"]
 
@@ -42,7 +44,10 @@ class ShieldParams(BaseModel):
     a_max: float = Field(
         6.0, gt=0.0, le=50.0, description="ego acceleration limit, the target-rear car's worst case [m/s²]"
     )
-    barrier: Barrier = Field("paper", description="paper: Eq. 17-19; braking: adds the stopping distance")
+    barrier: Barrier = Field(
+        "paper",
+        description="paper: Eq. 17-19; braking: adds the stopping distance (shield/barriers/registry.py)",
+    )
     solver: Solver = Field(
         "closed_form", description="closed_form: the exact clip; cvxpy: the QP by Clarabel"
     )
@@ -64,7 +69,7 @@ class ShieldParams(BaseModel):
     @property
     def decay(self) -> float:
         """The decay rate of the selected barrier: ``eta`` (paper) or ``braking_eta`` (braking)."""
-        return self.eta if self.barrier == "paper" else self.braking_eta
+        return registry.barrier(self.barrier).decay(self)
 
     @property
     def brake(self) -> float:

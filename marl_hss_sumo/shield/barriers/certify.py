@@ -1,17 +1,13 @@
-"""The shield's math, written once: scalar compiled functions of one vehicle and one obstacle.
+"""The shield over any barrier: scalar compiled functions of one vehicle and its obstacles.
 
 Every longitudinal invariance condition h(t+1) + (eta - 1)·h(t) >= 0 of this shield is one inequality on the
 ego's next-step speed v (the only decision variable), of the form
 
     g(v) = k·v + beta·max(0, v² - w²)  <=  K                                            (*)
 
-- ``paper`` (Eq. 17-19): h = Δx - tau·v_e - x_buff with the offset held over the step, so beta = 0 and
-  (*) is c·dt·v <= eta·h + dt·w: the reference's clip.
-- ``braking`` (our extension): H = Δx - tau·v_e - x_buff - max(0, v_e² - v_o²)/(2|a_min|), evaluated at the
-  *true* next state (v, w), so k = c·dt + tau and beta = 1/(2|a_min|). g is convex and increasing on v >= 0,
-  so (*) is an interval [0, v_cbf] with a closed form, and the program stays convex for cvxpy.
-
-Here c = cos(psi + beta) of the ego, w = max(0, v_o + a_min·dt) the leader's worst-case next speed.
+with c = cos(psi + beta) of the ego and w = max(0, v_o + a_min·dt) the leader's worst-case next speed. Each
+barrier (:mod:`.paper`, :mod:`.braking`; :mod:`.registry` lists them) gives its own k, K, g and v_cbf, and its
+target-rear row for the lateral rule; :mod:`.dispatch` picks the one the constants record names.
 
 A car may have several obstacles ahead (its leader, a lane's dead end, the leaders of both lanes while it moves
 between them): one *row* each. Each row's feasible set is an interval below its v_cbf, so the exact minimiser
@@ -29,15 +25,17 @@ import numpy as np
 
 from marl_hss_sumo.jit import jit, record, record_dtype
 
-from .params import ShieldParams
-
-BIG = 1e30  # stands in for +inf where a formula would otherwise compute inf/inf
+from ..params import ShieldParams
+from . import braking, registry
+from .common import _max, _min
+from .dispatch import barrier_speed, leader_row, lhs, rear_row
 
 CONSTANTS = np.dtype([
     ("dt", "f8"), ("decay", "f8"), ("tau", "f8"), ("x_buff", "f8"), ("a_min", "f8"), ("a_max", "f8"),
-    ("brake", "f8"), ("beta", "f8"), ("tolerance", "f8"),
+    ("brake", "f8"), ("beta", "f8"), ("tolerance", "f8"), ("barrier", "i8"),
 ])  # fmt: skip
-"""The scalars of one shield at one step length, as a numba record (:func:`constants`)."""
+"""The scalars of one shield at one step length, as a numba record (:func:`constants`); ``barrier`` is the
+barrier's code (:func:`.registry.code`)."""
 
 RESULT = record_dtype([
     ("v_safe", "f8"), ("v_ref", "f8"), ("v_barrier", "f8"), ("h_lead", "f8"), ("h_lead_next", "f8"),
@@ -54,18 +52,8 @@ def constants(params: ShieldParams, dt: float) -> np.record:
     return record(
         CONSTANTS, dt=dt, decay=params.decay, tau=params.tau, x_buff=params.x_buff(dt), a_min=params.a_min,
         a_max=params.a_max, brake=params.brake, tolerance=params.tolerance,
-        beta=1.0 / (2.0 * params.brake) if params.barrier == "braking" else 0.0,
+        beta=registry.barrier(params.barrier).beta(params), barrier=registry.code(params.barrier),
     )  # fmt: skip
-
-
-@jit
-def _max(a, b):  # np.maximum(a, b) without NaN
-    return a if a >= b else b
-
-
-@jit
-def _min(a, b):  # np.minimum(a, b) without NaN
-    return a if a <= b else b
 
 
 @jit
@@ -78,73 +66,9 @@ def limits(s, v, v_ll):
 
 
 @jit
-def _stopping_excess(s, v_follower, v_leader):
-    """max(0, v_f² - v_l²)/(2|a_min|): how much further the follower needs to stop when both brake at a_min."""
-    return _max(v_follower * v_follower - v_leader * v_leader, 0.0) / (2.0 * s.brake)
-
-
-@jit
-def leader_row(s, gap, v, lead_v, c):
-    """(k, w, K, h(t)) of (*) w.r.t. a vehicle ``gap`` ahead at speed ``lead_v`` (gap = +inf: none, K = +inf)."""
-    w = _max(lead_v + s.a_min * s.dt, 0.0)
-    if s.beta == 0.0:  # paper
-        h_now = gap - s.tau * v - s.x_buff
-        return c * s.dt, w, s.decay * h_now + s.dt * w, h_now
-    reserve = s.tau * v + _stopping_excess(s, v, lead_v)  # the speed-dependent part of x_safe now
-    # K = Δx + dt·w - x_buff - (1 - eta)·H(t), regrouped so that Δx = +inf gives K = +inf (not inf - inf)
-    bound = s.decay * (gap - s.x_buff) + s.dt * w + (1.0 - s.decay) * reserve
-    return c * s.dt + s.tau, w, bound, gap - s.x_buff - reserve
-
-
-@jit
-def lhs(s, k, w, v):
-    """g(v) of (*)."""
-    if s.beta == 0.0:
-        return k * v
-    return k * v + s.beta * _max(0.0, v * v - w * w)
-
-
-@jit
-def barrier_speed(s, k, w, bound):
-    """v_cbf: the largest v >= 0 with g(v) <= K (negative when none, +inf when unconstrained)."""
-    v_linear = bound / k
-    if s.beta == 0.0:
-        return v_linear
-    if math.isinf(bound):
-        return math.inf
-    # g is linear below w and quadratic above; the quadratic root is >= v_linear exactly when v_linear <= w
-    # (g <= its linear part there), so the answer is the smaller of the two
-    constant = 2.0 * (s.beta * w * w + _min(bound, BIG))
-    discriminant = _max(k * k + 2.0 * s.beta * constant, 0.0)
-    return _min(v_linear, constant / (k + math.sqrt(discriminant)))  # cancellation-free root form
-
-
-@jit
 def next_barrier(s, h_now, decay):
     """h(t+1) = (1 - eta)·h(t) + [h(t+1) + (eta - 1)·h(t)] (+inf when nobody is there)."""
     return math.inf if math.isinf(h_now) else (1.0 - s.decay) * h_now + decay
-
-
-@jit
-def rear_row(s, gap, v_rear, v, c, v_next):
-    """(h(t), h(t+1), h(t+1) + (eta - 1)·h(t)) of the target-rear vehicle ``gap`` behind the ego, the ego moving
-    at ``v_next``. Its worst case is accelerating at a_max; ``paper`` uses that speed in x_safe (Eq. 21 as the
-    reference reads it), ``braking`` evaluates the barrier at the present and the worst-case next state."""
-    v_rear_next = v_rear + s.a_max * s.dt
-    closing = s.dt * (c * v_next - v_rear_next)  # change of the gap over the step
-    if s.beta == 0.0:
-        h_now = gap - s.tau * v_rear_next - s.x_buff
-        return h_now, h_now + closing, s.decay * h_now + closing
-    excess_now = _stopping_excess(s, v_rear, v)
-    excess_next = _stopping_excess(s, v_rear_next, v_next)
-    h_now = gap - s.tau * v_rear - s.x_buff - excess_now
-    h_next = gap + closing - s.tau * v_rear_next - s.x_buff - excess_next
-    # regrouped so that gap = +inf gives +inf, not inf - inf
-    decay = (
-        s.decay * (gap - s.x_buff) + closing - s.tau * v_rear_next - excess_next
-        + (1.0 - s.decay) * (s.tau * v_rear + excess_now)
-    )  # fmt: skip
-    return h_now, h_next, decay
 
 
 @jit
@@ -226,6 +150,8 @@ class SpeedConstraint:
     """K of (*): +inf where nobody is ahead."""
     h_now: np.ndarray | None = None
     v_cbf: np.ndarray | None = None
+    barrier: str = "paper"
+    """The barrier's name (the cvxpy program's rows are the barrier's)."""
 
     def max_speed(self) -> np.ndarray:
         """v_cbf: the largest v >= 0 with g(v) <= K (negative when none, +inf when unconstrained)."""
@@ -256,10 +182,10 @@ def leader_constraint(
         np.array(a, dtype=float).reshape(-1) for a in np.broadcast_arrays(gap, v_ego, v_leader, cos_heading)
     )  # fmt: skip
     k, w, bound, h_now, v_cbf = _leader_rows(s, gap, v_ego, v_leader, cos_heading)
-    return SpeedConstraint(k, float(s["beta"]), w, bound, h_now, v_cbf)
+    return SpeedConstraint(k, float(s["beta"]), w, bound, h_now, v_cbf, params.barrier)
 
 
 def stopping_excess(v_follower, v_leader, params: ShieldParams):
-    """:func:`_stopping_excess` for arrays or scalars."""
+    """:func:`.braking.stopping_excess` for arrays or scalars."""
     s = constants(params, 1.0)
-    return np.vectorize(lambda a, b: _stopping_excess(s, a, b), otypes=[float])(v_follower, v_leader)
+    return np.vectorize(lambda a, b: braking.stopping_excess(s, a, b), otypes=[float])(v_follower, v_leader)
