@@ -94,7 +94,7 @@ def test_slack_absorbs_exactly_the_infeasibility(barrier: str) -> None:
     lead_v = np.array([0.0, 25.0, 20.0])
     constraint = leader_constraint(params, DT, gap, v, lead_v, np.ones(3))
     v_min, v_max = np.maximum(v - 12.5 * DT, 0), v + 6.0 * DT
-    program = LongitudinalProgram(3, params.slack_weight, barrier == "braking")
+    program = LongitudinalProgram(3, params.slack_weight, barrier)
     # the compiled closed form's shortfall at its answer (v_min where infeasible)
     closed_form = HybridSafetyShield(params).certify(
         NeighbourState(v, lead_gap=gap, lead_v=lead_v), v_max, DT

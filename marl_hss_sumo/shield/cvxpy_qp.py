@@ -1,7 +1,7 @@
 """The longitudinal program of all N vehicles as one cvxpy problem (DPP, Clarabel).
 
     minimise    Σ_i (v_i - v_ref_i)² + K_eps·Σ_i eps_i
-    subject to  k_i·v_i + beta·max(0, v_i² - w_i²) <= K_i + eps_i      (invariance, see barriers.py)
+    subject to  k_i·v_i + beta·max(0, v_i² - w_i²) <= K_i + eps_i      (invariance, see barriers/certify.py)
                 v_min_i <= v_i <= v_max_i,   eps_i >= 0
 
 v_ref is the request clipped to the control limits (moved 0.5 m/s beyond a limit it sits on): the same
@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from .barriers import SpeedConstraint
+from .barriers import SpeedConstraint, registry
 
 # "AlmostSolved" is only ~5e-5 accurate: treated as a failure (the closed form answers, flagged).
 _ACCEPTED = frozenset({"Solved"})
@@ -44,20 +44,20 @@ def _clarabel_settings(clarabel: Any) -> Any:
 
 
 class LongitudinalProgram:
-    """One cvxpy problem for N vehicles and one barrier family (``quadratic``: the braking barrier).
+    """One cvxpy problem for N vehicles and one barrier (its name): the linear part k·v <= K of (*), which every
+    barrier has, and the barrier's own rows beyond it (its ``cvxpy_rows``).
 
     The decision variable is y = v - v_min (the speed above the braking limit), and each barrier row is divided
     by dt: an affine change of variables and a row scaling, so the minimiser is the same, but every number the
     solver sees is O(1) (y in [0, (a_max - a_min)·dt]); with v itself the second-order cone of v² is badly
-    conditioned (v² ≈ 900 against a gap of 1e-4) and Clarabel stalls. The braking row g(v) = k·v +
-    beta·max(0, v² - w²) <= K is the pair {k·v <= K, k·v + beta·(v² - w²) <= K}, both rewritten in y.
+    conditioned (v² ≈ 900 against a gap of 1e-4) and Clarabel stalls.
     """
 
-    def __init__(self, n: int, slack_weight: float, quadratic: bool) -> None:
+    def __init__(self, n: int, slack_weight: float, barrier: str) -> None:
         import cvxpy as cp
 
         self.n = n
-        self.quadratic = quadratic
+        self.barrier = barrier
         self.y = cp.Variable(n, name="y")
         self.slack = cp.Variable(n, name="eps")
         self.target = cp.Parameter(n, name="y_ref")
@@ -71,15 +71,9 @@ class LongitudinalProgram:
             self.y <= self.span,
         ]
         self._parameters = [self.target, self.span, self.linear_coefficient, self.linear_bound]
-        if quadratic:
-            self.square_coefficient = cp.Parameter(n, name="beta", nonneg=True)
-            self.quadratic_linear = cp.Parameter(n, name="a", nonneg=True)
-            self.quadratic_bound = cp.Parameter(n, name="K2")
-            quadratic_lhs = cp.multiply(self.square_coefficient, cp.square(self.y)) + cp.multiply(
-                self.quadratic_linear, self.y
-            )
-            constraints.append(quadratic_lhs <= self.quadratic_bound + self.slack)
-            self._parameters += [self.square_coefficient, self.quadratic_linear, self.quadratic_bound]
+        self.rows = registry.barrier(barrier).cvxpy_rows(self)
+        constraints += self.rows.constraints
+        self._parameters += self.rows.parameters
         objective = cp.Minimize(cp.sum_squares(self.y - self.target) + slack_weight * cp.sum(self.slack))
         self.problem = cp.Problem(objective, constraints)
         if not self.problem.is_dpp():
@@ -109,15 +103,8 @@ class LongitudinalProgram:
             self.linear_coefficient: k,
             self.linear_bound: linear_bound,
         }
-        if self.quadratic:
-            beta = constraint.beta / dt
-            w = constraint.w
-            linear = k + 2.0 * beta * v_min
-            # g(v) = k·v + beta·(v² - w²) with v = v_min + y, its value at y = 0 moved to the right-hand side
-            offset = (constraint.bound - constraint.k * v_min) / dt - beta * (v_min * v_min - w * w)
-            values[self.square_coefficient] = np.full_like(v_min, beta)
-            values[self.quadratic_linear] = linear
-            values[self.quadratic_bound] = np.minimum(offset, beta * span * span + linear * span + 1.0)
+        if self.rows.values is not None:
+            values.update(self.rows.values(constraint, v_min, span, dt))
         return values
 
     # -- Problem.solve path -----------------------------------------------------------------------------------
@@ -244,5 +231,5 @@ def solve_rebuilding(
     slack_weight: float,
 ) -> tuple[np.ndarray, np.ndarray] | None:
     """What a naive user would write: build and solve a fresh problem each call (benchmark baseline)."""
-    program = LongitudinalProgram(v_ref.shape[0], slack_weight, constraint.beta > 0.0)
+    program = LongitudinalProgram(v_ref.shape[0], slack_weight, constraint.barrier)
     return program.solve_problem(constraint, v_ref, v_min, v_max, dt)

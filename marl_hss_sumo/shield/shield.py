@@ -98,11 +98,12 @@ class HybridSafetyShield:
         k, w, bound, v_min, v_max, v_ref = program_rows(s, v, c, v_ll, owner, gap, lead_v)
         program = self._programs.get(owner.shape[0])
         if program is None:
-            program = LongitudinalProgram(owner.shape[0], self.params.slack_weight, s["beta"] > 0.0)
+            program = LongitudinalProgram(owner.shape[0], self.params.slack_weight, self.params.barrier)
             self._programs[owner.shape[0]] = program
         assert isinstance(program, LongitudinalProgram)
         solve = program.solve_compiled if self.params.cvxpy_mode == "compiled" else program.solve_problem
-        answer = solve(SpeedConstraint(k, s["beta"], w, bound), v_ref, v_min, v_max, s["dt"])
+        constraint = SpeedConstraint(k, s["beta"], w, bound, barrier=self.params.barrier)
+        answer = solve(constraint, v_ref, v_min, v_max, s["dt"])
         if answer is None:  # Clarabel gave no answer: the exact closed form answers instead (flagged)
             return CLOSED_FORM, True
         solved = np.full(v.shape[0], np.inf)
