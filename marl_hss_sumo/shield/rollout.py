@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .barriers import registry
 from .shield import HybridSafetyShield
 from .state import NeighbourState
 
@@ -90,11 +91,7 @@ def equilibrium_gap(shield: HybridSafetyShield, v: float, dt: float) -> float:
     leader's worst case w = max(0, v + a_min·dt):
       paper:   eta·h_eq = dt·(v - w)
       braking: eta·h_eq = dt·(v - w) + (v² - w²)/(2|a_min|)
-    and gap_eq = tau·v + x_buff + h_eq. See docs/shield.md for the derivation.
+    and gap_eq = tau·v + x_buff + h_eq: each barrier's ``equilibrium_gap``. See docs/shield.md for the derivation.
     """
     params = shield.params
-    w = max(0.0, v + params.a_min * dt)
-    shortfall = dt * (v - w)
-    if params.barrier == "braking":
-        shortfall += (v * v - w * w) / (2.0 * params.brake)
-    return params.tau * v + params.x_buff(dt) + shortfall / params.decay
+    return registry.barrier(params.barrier).equilibrium_gap(params, v, dt)
