@@ -20,6 +20,7 @@ import numpy as np
 from marl_hss_sumo.env.kernels import NONE, snapshot_neighbours
 from marl_hss_sumo.env.merge_env import FASTER, LANE_LEFT, SLOWER, MergeEnv
 from marl_hss_sumo.shield.barriers import leader_constraint
+from marl_hss_sumo.shield.barriers import registry as barrier_registry
 from marl_hss_sumo.strict_json import finite_or_null
 from marl_hss_sumo.sumo.simulation import LANE_NAMES
 
@@ -351,14 +352,14 @@ DENSITIES: dict[str, list[str]] = {
     "moderate": [],  # the scenario's own counts (moderate: 4-8 CAVs)
     "dense": ["traffic.cav_count_draws=[[5, 6], [5, 6]]"],  # 10-12 CAVs: a queue on the ramp
 }
-BARRIERS = ("paper", "braking", "none")  # none: the unshielded baseline
+BARRIERS = (*barrier_registry.NAMES, "none")  # every registered barrier; none: the unshielded baseline
 AUDIT_INITIAL_SPEED = "traffic.initial_speed=[20.0, 30.0]"
 
 
 @dataclass(frozen=True)
 class AuditCase:
     density: str
-    barrier: str  # paper, braking or none (no shield)
+    barrier: str  # a registered barrier, or none (no shield)
     policy: str
 
     @property

@@ -19,6 +19,7 @@ from rich.table import Table
 from marl_hss_sumo import strict_json
 from marl_hss_sumo.marl.workers import MAX_AUTO_COPIES, WorkerError, default_copies, usable_cpus
 from marl_hss_sumo.scenario import TRAINING_SECTIONS, ScenarioError, ShieldMode, load_scenario
+from marl_hss_sumo.shield.barriers.registry import NAMES as BARRIER_NAMES
 from marl_hss_sumo.shield.params import Barrier
 from marl_hss_sumo.sumo.locate import SumoError, backend_available, find_sumo
 
@@ -235,7 +236,8 @@ def stress(
         ShieldMode, typer.Option(help="hss (Hybrid Safety Shield) or none (unsafe baseline).")
     ] = "hss",
     barrier: Annotated[
-        Barrier | None, typer.Option(help="Shield barrier: paper or braking (default: the scenario's).")
+        Barrier | None,
+        typer.Option(help=f"Shield barrier: {' or '.join(BARRIER_NAMES)} (default: the scenario's)."),
     ] = None,
     seed: Annotated[int, typer.Option(help="Episode k uses seed SEED + k.")] = 0,
     video: Annotated[
@@ -332,8 +334,9 @@ def audit(
         str, typer.Option(help="Comma-separated: moderate (the scenario's counts), dense (10-12 CAVs).")
     ] = "moderate,dense",
     barriers: Annotated[
-        str, typer.Option(help="Comma-separated: paper, braking, none (the unshielded baseline).")
-    ] = "paper,braking,none",
+        str,
+        typer.Option(help=f"Comma-separated: {', '.join(BARRIER_NAMES)}, none (the unshielded baseline)."),
+    ] = ",".join((*BARRIER_NAMES, "none")),
     policies: Annotated[
         str, typer.Option(help="Comma-separated: random, aggressive, adversarial.")
     ] = "random,aggressive,adversarial",
