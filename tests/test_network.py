@@ -102,3 +102,16 @@ def test_copies_refuse_an_input_that_names_elements_they_would_share(tmp_path):
     edges.write_text('<edges>\n    <roundabout nodes="a b" edges="e f"/>\n</edges>\n')
     with pytest.raises(road.SumoError, match=r"nodes="):
         road._copied(edges, copies=2)
+
+
+def test_spaced_copies_move_every_coordinate_of_a_copy_and_nothing_else(tmp_path):
+    nodes = tmp_path / "onramp.nod.xml"
+    nodes.write_text('<nodes>\n    <node id="a" x="5" y="-1.5" shape="1,2 3,4.5,7"/>\n</nodes>\n')
+    assert road._copied(nodes, copies=2, spacing=0.0) == road._copied(nodes, copies=2)  # the env's network
+    spaced = road._copied(nodes, copies=3, spacing=10.0)
+    assert '<node id="a" x="5" y="-1.5" shape="1,2 3,4.5,7"/>' in spaced  # copy 0 as the XML has it
+    assert '<node id="c1_a" x="5" y="-11.5" shape="1,-8.0000 3,-5.5000,7"/>' in spaced  # 10 m to the right
+    assert '<node id="c2_a" x="5" y="-21.5" shape="1,-18.0000 3,-15.5000,7"/>' in spaced
+    built = road.build_network(copies=2, spacing=10.0)
+    assert built.net_file != road.build_network(copies=2).net_file  # cached apart from the env's
+    assert road.build_network(copies=1, spacing=10.0).net_file == road.build_network().net_file  # one copy: no gap

@@ -33,6 +33,8 @@ _ID_ATTRIBUTE = re.compile(r'\b(id|from|to)\s*=\s*(["\'])(.*?)\2')
 _UNCOPIED_REFERENCE = re.compile(
     r'\b(tl|via|controlledInner|nodes|edges|prohibitor|prohibited|oppositeID|lane)\s*=\s*["\']'
 )
+_Y_ATTRIBUTE = re.compile(r'\by\s*=\s*(["\'])([-+0-9.eE]+)\1')
+_SHAPE_ATTRIBUTE = re.compile(r'\bshape\s*=\s*(["\'])(.*?)\1')
 
 
 def copy_id(sumo_id: str, copy: int) -> str:
@@ -65,10 +67,9 @@ def network_inputs(name: str = NETWORK_NAME) -> list[Path]:
     return files
 
 
-def _cache_key(inputs: list[Path], sumo_version: str, copies: int) -> str:
-    digest = hashlib.sha256(
-        f"{sumo_version} copies={copies}".encode() if copies > 1 else sumo_version.encode()
-    )
+def _cache_key(inputs: list[Path], sumo_version: str, copies: int, spacing: float = 0.0) -> str:
+    key = f"{sumo_version} copies={copies}" if copies > 1 else sumo_version
+    digest = hashlib.sha256((f"{key} spacing={spacing!r}" if spacing else key).encode())
     digest.update(" ".join(NETCONVERT_OPTIONS).encode())
     for path in inputs:
         digest.update(path.name.encode())
@@ -76,10 +77,25 @@ def _cache_key(inputs: list[Path], sumo_version: str, copies: int) -> str:
     return digest.hexdigest()[:16]
 
 
-def _copied(path: Path, copies: int) -> str:
+def _shifted(xml: str, dy: float) -> str:
+    """``xml`` with every node's ``y`` and every shape point moved by ``dy`` m (nothing changes for 0)."""
+    if not dy:
+        return xml
+
+    def point(p: str) -> str:
+        x, y, *z = p.split(",")
+        return ",".join([x, f"{float(y) + dy:.4f}", *z])
+
+    xml = _SHAPE_ATTRIBUTE.sub(lambda m: f"shape={m[1]}{' '.join(map(point, m[2].split()))}{m[1]}", xml)
+    return _Y_ATTRIBUTE.sub(lambda m: f"y={m[1]}{float(m[2]) + dy}{m[1]}", xml)
+
+
+def _copied(path: Path, copies: int, spacing: float = 0.0) -> str:
     """The XML of ``path`` with its elements repeated for each copy, ids, sources and targets renamed by
-    :func:`copy_id`, coordinates unchanged: the copies lie on top of each other, each with its own edges and
-    junctions, so that SUMO computes every copy's geometry from the same numbers (docs/architecture.md §4)."""
+    :func:`copy_id`. With ``spacing`` 0 the coordinates are unchanged: the copies lie on top of each other, each
+    with its own edges and junctions, so that SUMO computes every copy's geometry from the same numbers
+    (docs/architecture.md §4). ``spacing`` > 0 moves copy c ``spacing``·c m to the right, for a benchmark to
+    compare with (the env's geometry assumes 0)."""
     text = re.sub(r"<!--.*?-->", "", path.read_text(), flags=re.S)
     match = re.search(r"<(nodes|edges|connections)>(.*)</\1>", text, re.S)
     if match is None:
@@ -92,28 +108,38 @@ def _copied(path: Path, copies: int) -> str:
             "(only id, from and to are renamed per copy): extend sumo/network.py's _copied, or use copies=1"
         )
     copied = (
-        _ID_ATTRIBUTE.sub(lambda m, c=c: f"{m[1]}={m[2]}{copy_id(m[3], c)}{m[2]}", inner)
+        _shifted(
+            _ID_ATTRIBUTE.sub(lambda m, c=c: f"{m[1]}={m[2]}{copy_id(m[3], c)}{m[2]}", inner), -spacing * c
+        )
         for c in range(copies)
     )
     return f"<{tag}>{''.join(copied)}</{tag}>\n"
 
 
 def build_network(
-    name: str = NETWORK_NAME, *, copies: int = 1, force: bool = False, install: SumoInstall | None = None
+    name: str = NETWORK_NAME,
+    *,
+    copies: int = 1,
+    spacing: float = 0.0,
+    force: bool = False,
+    install: SumoInstall | None = None,
 ) -> BuiltNetwork:
     """Return the built ``.net.xml``, running netconvert only when the inputs or SUMO changed.
 
     ``copies`` > 1: that many copies of the road in one network (:func:`_copied`), for several episodes in one
-    simulation. The result is written to a temporary file and renamed, so parallel workers never read half a
-    network.
+    simulation; ``spacing``: copy c lies ``spacing``·c m to the right of copy 0 (default 0: all on the same
+    coordinates, as the env needs). The result is written to a temporary file and renamed, so parallel workers
+    never read half a network.
     """
     if copies < 1:
         raise ValueError(f"copies must be >= 1, got {copies}")
+    spacing = float(spacing) if copies > 1 else 0.0
     install = install or find_sumo()
     inputs = network_inputs(name)
     version = install.version_string
-    label = f"{name}-x{copies}" if copies > 1 else name
-    target = cache_dir() / "networks" / f"{label}-{version}-{_cache_key(inputs, version, copies)}.net.xml"
+    label = (f"{name}-x{copies}" + (f"-{spacing:g}m" if spacing else "")) if copies > 1 else name
+    key = _cache_key(inputs, version, copies, spacing)
+    target = cache_dir() / "networks" / f"{label}-{version}-{key}.net.xml"
     if target.is_file() and not force:
         return BuiltNetwork(target, version, from_cache=True)
     target.parent.mkdir(parents=True, exist_ok=True)
@@ -121,7 +147,7 @@ def build_network(
         if copies > 1:
             sources = [Path(folder) / f"{label}.{path.name.split('.')[1]}.xml" for path in inputs]
             for source, path in zip(sources, inputs, strict=True):
-                source.write_text(_copied(path, copies))
+                source.write_text(_copied(path, copies, spacing))
         else:
             sources = inputs
         nod, edg, con = sources
