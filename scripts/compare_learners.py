@@ -1,4 +1,4 @@
-"""Two learners over training seeds: each run's row, then the means over seeds and their difference (issue 12).
+"""Two learners over training seeds: each run's row, then the means over seeds and their difference.
 
     python scripts/compare_learners.py [--group LABEL RUN [RUN ...]] [--group ...] [--blocks 5]
 

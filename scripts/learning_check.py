@@ -1,4 +1,4 @@
-"""Learning check (issue 5): train MARL-HSS on `light` for 2,000 episodes, then compare its evaluations with a
+"""Learning check: train MARL-HSS on `light` for 2,000 episodes, then compare its evaluations with a
 uniformly random policy on the same 20 evaluation seeds. Writes the curve and a summary next to the run.
 
     python scripts/learning_check.py [--episodes 2000] [--workers 2] [--out runs/learning-check]

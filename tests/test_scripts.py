@@ -81,6 +81,7 @@ def test_readme_gifs_on_a_tiny_input(tmp_path):
 @pytest.mark.e2e
 @pytest.mark.sumo
 def test_trajectory_digest_compares_streams(tmp_path):
+    # the path that running processes and other commands name: it runs scripts/dev/trajectory_digest.py
     script = [sys.executable, str(ROOT / "scripts" / "trajectory_digest.py"), "--episodes", "1"]
     first = subprocess.run(
         [*script, "--out", str(tmp_path / "d.json")], capture_output=True, text=True, timeout=300
@@ -102,7 +103,7 @@ def test_bench_against_times_two_trees():
 
     in_checkout = set(ROOT.glob(".bench-*"))
     proc = subprocess.run(
-        [sys.executable, str(ROOT / "scripts" / "bench_against.py"), "HEAD", "--rounds", "1", "--episodes", "1",
+        [sys.executable, str(ROOT / "scripts" / "bench.py"), "against", "HEAD", "--rounds", "1", "--episodes", "1",
          "--repeats", "1"],
         capture_output=True, text=True, check=False, timeout=600,
     )  # fmt: skip
@@ -206,20 +207,20 @@ def _check_copies_independence(out: str) -> None:
     assert all(cell.strip() == "identical" for row in rows for cell in row[4:]), out
 
 
-TINY = {  # every other script on a tiny input: (arguments, a check of what it must get right on it)
-    "bench_env.py": (["--repeats", "1", "--episodes", "1", "--no-cvxpy", "--no-breakdown"], _check_bench_env),
-    "bench_shield.py": (["--repeats", "3", "--sizes", "1", "8"], _check_bench_shield),
-    "bench_sim.py": (["--episodes", "1", "--steps", "20"], _check_bench_sim),
-    "bench_train.py": (["--episodes", "4", "--workers", "1", "--cavs", "2", "--solvers", "closed_form", "cvxpy",
+TINY = {  # every other script (under scripts/) and benchmark on a tiny input: (arguments, a check of its output)
+    "bench.py env": (["--repeats", "1", "--episodes", "1", "--no-cvxpy", "--no-breakdown"], _check_bench_env),
+    "bench.py shield": (["--repeats", "3", "--sizes", "1", "8"], _check_bench_shield),
+    "bench.py sim": (["--episodes", "1", "--steps", "20"], _check_bench_sim),
+    "bench.py train": (["--episodes", "4", "--workers", "1", "--cavs", "2", "--solvers", "closed_form", "cvxpy",
                         "--rss-episodes", "4"], _check_bench_train),
-    "bench_floor.py": (["--episodes", "2", "--rounds", "1", "--copies", "2"], _check_bench_floor),
-    "bench_main_command.py": (["--", "--episodes", "4", "--workers", "1"], _check_bench_main_command),
-    "trajectory_digest.py": (["--episodes", "1", "--set", "simulation.lateral_resolution=3.2"],
-                             _check_trajectory_digest),
-    "check_update_determinism.py": (["--processes", "2", "--threads", "1", "--updates", "1"],
-                                    _check_update_determinism),
-    "bench_actor.py": (["--rows", "1", "8", "--repeats", "10"], _check_bench_actor),
-    "check_copies_independence.py": (["--copies", "2", "--stagger", "7"], _check_copies_independence),
+    "bench.py floor": (["--episodes", "2", "--rounds", "1", "--copies", "2"], _check_bench_floor),
+    "bench.py main-command": (["--", "--episodes", "4", "--workers", "1"], _check_bench_main_command),
+    "dev/trajectory_digest.py": (["--episodes", "1", "--set", "simulation.lateral_resolution=3.2"],
+                                 _check_trajectory_digest),
+    "dev/check_update_determinism.py": (["--processes", "2", "--threads", "1", "--updates", "1"],
+                                        _check_update_determinism),
+    "bench.py actor": (["--rows", "1", "8", "--repeats", "10"], _check_bench_actor),
+    "dev/check_copies_independence.py": (["--copies", "2", "--stagger", "7"], _check_copies_independence),
 }  # fmt: skip
 
 
@@ -228,7 +229,8 @@ TINY = {  # every other script on a tiny input: (arguments, a check of what it m
 @pytest.mark.parametrize("script", sorted(TINY))
 def test_every_script_runs_on_a_tiny_input(script, tmp_path):
     arguments, check = TINY[script]
-    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / script), *arguments], capture_output=True,
+    path, *command = script.split()
+    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / path), *command, *arguments], capture_output=True,
                           text=True, check=False, timeout=600, cwd=tmp_path)  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]
     check(proc.stdout)
@@ -284,7 +286,8 @@ def test_compare_shield_on_a_tiny_schedule(tmp_path):
 @pytest.mark.sumo
 def test_bench_copies_on_a_tiny_input():
     proc = subprocess.run(
-        [sys.executable, str(ROOT / "scripts" / "bench_copies.py"), "--copies", "1,2", "--cars", "2", "--steps", "5"],
+        [sys.executable, str(ROOT / "scripts" / "bench.py"), "copies", "--copies", "1,2", "--cars", "2", "--steps",
+         "5"],
         capture_output=True, text=True, check=False, timeout=300,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
@@ -353,7 +356,7 @@ def test_profile_shares_counts_each_frame_once_per_stack_within_the_frame(tmp_pa
         "<module> (a.py:1);step (libsumo.so);simulationStep (libsumo.so);f (x);f (x) 1\n"
         "<module> (a.py:1);other (a.py:9) 6\n"
     )
-    script = [sys.executable, str(ROOT / "scripts" / "profile_shares.py"), str(raw)]
+    script = [sys.executable, str(ROOT / "scripts" / "dev" / "profile_shares.py"), str(raw)]
     proc = subprocess.run(script, capture_output=True, text=True, check=False, timeout=60)
     assert proc.returncode == 0, proc.stderr
     assert "4 samples through 'simulationStep'" in proc.stdout

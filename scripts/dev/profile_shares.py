@@ -1,8 +1,8 @@
 """Inclusive shares of frames in a py-spy raw profile, among the samples that pass through one frame.
 
-    py-spy record --native -r 200 -f raw -o bare.txt -- python scripts/bench_env.py --repeats 3 --episodes 10 \
+    py-spy record --native -r 200 -f raw -o bare.txt -- python scripts/bench.py env --repeats 3 --episodes 10 \
         --no-cvxpy --no-breakdown
-    python scripts/profile_shares.py bare.txt [--within simulationStep] [--top 25]
+    python scripts/dev/profile_shares.py bare.txt [--within simulationStep] [--top 25]
 
 ``-f raw`` writes one line per distinct stack: ``frame;frame;...;frame COUNT``. A sample counts for a frame when
 the frame is anywhere on its stack (inclusive time); only samples whose stack holds a frame whose name contains

@@ -1,6 +1,6 @@
 """Reset time per episode and SUMO step time for 8 CAVs, with whichever SUMO this interpreter finds.
 
-    python scripts/bench_sim.py [--episodes 31]
+    python scripts/bench.py sim [--episodes 31] [--steps 300]
 
 Run it once in the PyPI-wheel venv (SUMO 1.28) and once in the Debian venv (SUMO 1.15) to compare builds.
 Reports medians (and minima: the better estimate on a loaded machine) of:
@@ -12,7 +12,6 @@ Reports medians (and minima: the better estimate on a loaded machine) of:
 
 from __future__ import annotations
 
-import argparse
 import statistics
 import time
 
@@ -26,32 +25,26 @@ EIGHT_CARS = [Spawn(False, x, 25.0) for x in (10.0, 60.0, 110.0, 160.0)] + [
 ]
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("--episodes", type=int, default=31)
-    parser.add_argument("--steps", type=int, default=300)
-    args = parser.parse_args()
+def run(episodes: int = 31, steps: int = 300) -> None:
     scenario = load_scenario("moderate")
     sim = Simulation(scenario)
     cars = [(f"cav_{i}", s) for i, s in enumerate(EIGHT_CARS)]
     resets, bare, full = [], [], []
-    for episode in range(args.episodes):
+    for episode in range(episodes):
         t0 = time.perf_counter()
         sim.reset(cars, seed=episode)
         resets.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
-        for _ in range(args.steps):
+        for _ in range(steps):
             snap = sim.snapshot()
             sim.set_speeds(snap.names, np.full(len(snap), 25.0))
             sim.step(snap)
-        full.append((time.perf_counter() - t0) / args.steps)
+        full.append((time.perf_counter() - t0) / steps)
         sim.reset(cars, seed=episode)
         t0 = time.perf_counter()
-        for _ in range(args.steps):
+        for _ in range(steps):
             sim.api.simulationStep()
-        bare.append((time.perf_counter() - t0) / args.steps)
+        bare.append((time.perf_counter() - t0) / steps)
     version = sim.install.version_string
     sim.close()
 
@@ -60,14 +53,8 @@ def main() -> None:
             f"{label:<11} median {statistics.median(values) * 1e6:8.1f} µs   min {min(values) * 1e6:8.1f} µs"
         )
 
-    print(
-        f"SUMO {version} ({sim.install.source}), backend {sim.backend_name}, 8 CAVs, {args.episodes} episodes"
-    )
+    print(f"SUMO {version} ({sim.install.source}), backend {sim.backend_name}, 8 CAVs, {episodes} episodes")
     print(row("reset", resets))
     print(row("bare step", bare))
     print(row("sim step", full))
     print(f"sim steps/s (median): {1 / statistics.median(full):,.0f}")
-
-
-if __name__ == "__main__":
-    main()

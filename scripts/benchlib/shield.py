@@ -1,6 +1,6 @@
 """Microseconds per shield step (all N vehicles of one simulation step), closed form vs cvxpy + Clarabel.
 
-    PYTHONPATH=. python scripts/bench_shield.py [--repeats 300] [--sizes 1 8 32]
+    python scripts/bench.py shield [--repeats 300] [--sizes 1 8 32]
 
 Methods, each for both barriers:
 - closed form: the exact clip, vectorised numpy (the training default); 20 % of the vehicles change lanes,
@@ -15,10 +15,9 @@ before this project), i.e. ≈ 3 ms for 8 vehicles.
 
 from __future__ import annotations
 
-import argparse
 import statistics
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import replace
 
 import numpy as np
@@ -87,13 +86,8 @@ def rebuild_call(params: ShieldParams) -> Callable[[NeighbourState, np.ndarray],
     return call
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("--repeats", type=int, default=300, help="timed steps per cell (median reported)")
-    parser.add_argument("--sizes", type=int, nargs="+", default=[1, 8, 32], help="vehicles per step")
-    args = parser.parse_args()
+def run(repeats: int = 300, sizes: Sequence[int] = (1, 8, 32)) -> None:
+    """``repeats``: timed steps per cell (median reported); ``sizes``: vehicles per step."""
 
     header = (
         f"{'barrier':8} {'N':>3} {'method':19} {'µs/step':>10} {'× closed':>9} {'speed-up vs ref':>16}  "
@@ -102,7 +96,7 @@ def main() -> None:
     print(header)
     print("-" * len(header))
     for barrier in ("paper", "braking"):
-        for n in args.sizes:
+        for n in sizes:
             states = scenario_states(n, 64, seed=n)
             straight = [(replace(state, lane_change=None), v_ll) for state, v_ll in states]
             base = ShieldParams(barrier=barrier)
@@ -121,7 +115,7 @@ def main() -> None:
                 name: (
                     lambda state, v_ll, c=certify: c(state, v_ll, DT),
                     straight if name.endswith("no LC") else states,
-                    args.repeats if name != "cvxpy rebuild" else max(20, args.repeats // 10),
+                    repeats if name != "cvxpy rebuild" else max(20, repeats // 10),
                 )
                 for name, certify in methods.items()
             }
@@ -132,7 +126,3 @@ def main() -> None:
                 faster = f"{reference_lo / us:.1f}-{reference_hi / us:.1f}x"
                 print(f"{barrier:8} {n:>3} {name:19} {us:>10.1f} {us / closed:>8.1f}x {faster:>16}")
         print()
-
-
-if __name__ == "__main__":
-    main()

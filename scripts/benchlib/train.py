@@ -1,7 +1,7 @@
 """Training throughput and how it scales: episodes/s against the CAV count and the worker count, the cost of the
 cvxpy solver against the closed form, and the slope of the memory over a long run.
 
-    python scripts/bench_train.py [--episodes 400] [--workers 1 2] [--cavs 2 4 8 12] [--solvers closed_form cvxpy]
+    python scripts/bench.py train [--episodes 400] [--workers 1 2] [--cavs 2 4 8 12] [--solvers closed_form cvxpy]
                                   [--rss-episodes 0] [--scenario moderate] [--copies K]
 
 Each measurement is a real `train()` run on the paper's schedule (SUMO, shield, MAPPO updates, an evaluation of
@@ -17,44 +17,19 @@ compare rows of one run.
 
 from __future__ import annotations
 
-import argparse
 import functools
-import os
 import tempfile
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
+from benchlib.runs import PERF_TAGS, perf_split, tree_rss_mb
 from marl_hss_sumo.env.merge_env import env_from_config
 from marl_hss_sumo.marl.trainer import TrainConfig, train
 from marl_hss_sumo.marl.workers import default_copies
 from marl_hss_sumo.scenario import load_scenario
 
 PAPER_EPISODES = 20_000
-PERF_TAGS = ("perf/rollout_s", "perf/update_s", "perf/eval_s")
-
-
-def perf_split(run_dir: Path) -> dict[str, float]:
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-    events = EventAccumulator(str(run_dir / "tb"))
-    events.Reload()
-    return {tag: sum(e.value for e in events.Scalars(tag)) for tag in PERF_TAGS}
-
-
-def tree_rss_mb(pid: int | None = None) -> float:
-    """Resident memory of a process and all its descendants, from /proc (MB)."""
-    pid = pid or os.getpid()
-    total, todo = 0, [pid]
-    while todo:
-        p = todo.pop()
-        try:
-            with open(f"/proc/{p}/status") as f:
-                total += next(int(line.split()[1]) for line in f if line.startswith("VmRSS:"))
-            with open(f"/proc/{p}/task/{p}/children") as f:
-                todo += [int(c) for c in f.read().split()]
-        except (FileNotFoundError, ProcessLookupError, StopIteration):
-            continue
-    return total / 1024
 
 
 def measure(
@@ -99,54 +74,42 @@ HEADER = ("| {what} | episodes/s | × first row | projected 20k schedule | per 2
           "evaluations [s] | run took |\n|---|---|---|---|---|---|")  # fmt: skip
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("--episodes", type=int, default=400, help="training episodes per measurement")
-    parser.add_argument("--workers", type=int, nargs="+", default=[1, 2])
-    parser.add_argument(
-        "--cavs", type=int, nargs="*", default=[2, 4, 8, 12], help="CAVs per episode (none: drawn)"
-    )
-    parser.add_argument("--solvers", nargs="*", default=["closed_form", "cvxpy"])
-    parser.add_argument("--rss-episodes", type=int, default=0, help="episodes of the memory run (0: none)")
-    parser.add_argument("--scenario", default="moderate")
-    parser.add_argument("--copies", type=int, help="episodes side by side per worker (default: as train)")
-    args = parser.parse_args(argv)
-    print(
-        f"{args.scenario}, shield hss, {args.episodes} training episodes per measurement, evaluations included\n"
-    )
+def run(
+    episodes: int = 400,
+    workers: Sequence[int] = (1, 2),
+    cavs: Sequence[int] = (2, 4, 8, 12),
+    solvers: Sequence[str] = ("closed_form", "cvxpy"),
+    rss_episodes: int = 0,
+    scenario: str = "moderate",
+    copies: int | None = None,
+) -> None:
+    """``cavs`` empty: the scenario's own draw; ``copies`` None: as ``train`` (its share of a batch)."""
+    print(f"{scenario}, shield hss, {episodes} training episodes per measurement, evaluations included\n")
 
     print(HEADER.format(what="CAVs, workers"))
     base = None
-    for cavs in args.cavs or [None]:
-        for workers in args.workers:
+    for n in cavs or [None]:
+        for w in workers:
             start = time.perf_counter()
-            rate, split = measure(args.scenario, workers, args.episodes, cavs, copies=args.copies)
+            rate, split = measure(scenario, w, episodes, n, copies=copies)
             base = base or rate
-            label = f"{cavs or 'drawn'}, {workers}"
-            print(row(label, rate, base, split, args.episodes, time.perf_counter() - start), flush=True)
+            label = f"{n or 'drawn'}, {w}"
+            print(row(label, rate, base, split, episodes, time.perf_counter() - start), flush=True)
 
-    if len(args.solvers) > 1 or args.solvers != ["closed_form"]:
-        print("\n" + HEADER.format(what=f"shield.solver ({max(args.workers)} workers)"))
+    if len(solvers) > 1 or list(solvers) != ["closed_form"]:
+        print("\n" + HEADER.format(what=f"shield.solver ({max(workers)} workers)"))
         base = None
-        for solver in args.solvers:
+        for solver in solvers:
             start = time.perf_counter()
-            rate, split = measure(
-                args.scenario, max(args.workers), args.episodes, solver=solver, copies=args.copies
-            )
+            rate, split = measure(scenario, max(workers), episodes, solver=solver, copies=copies)
             base = base or rate
-            print(row(solver, rate, base, split, args.episodes, time.perf_counter() - start), flush=True)
+            print(row(solver, rate, base, split, episodes, time.perf_counter() - start), flush=True)
 
-    if args.rss_episodes:
+    if rss_episodes:
         samples: list[tuple[int, float]] = []
-        measure(args.scenario, max(args.workers), args.rss_episodes, rss=samples, copies=args.copies)
-        early = next(mb for done, mb in samples if done >= args.rss_episodes // 10)
-        peak_late = max(mb for done, mb in samples if done >= args.rss_episodes // 10)
-        print(f"\nmemory ({max(args.workers)} workers, trainer + workers): {early:.0f} MB at episode "
-              f"{args.rss_episodes // 10:,}, peak {peak_late:.0f} MB after it, {samples[-1][1]:.0f} MB at "
+        measure(scenario, max(workers), rss_episodes, rss=samples, copies=copies)
+        early = next(mb for done, mb in samples if done >= rss_episodes // 10)
+        peak_late = max(mb for done, mb in samples if done >= rss_episodes // 10)
+        print(f"\nmemory ({max(workers)} workers, trainer + workers): {early:.0f} MB at episode "
+              f"{rss_episodes // 10:,}, peak {peak_late:.0f} MB after it, {samples[-1][1]:.0f} MB at "
               f"{samples[-1][0]:,} ({(peak_late / early - 1) * 100:+.1f} %)")  # fmt: skip
-
-
-if __name__ == "__main__":
-    main()

@@ -1,13 +1,13 @@
 """The floor under the 20,000-episode schedule on this machine: what SUMO alone and the MAPPO updates alone cost.
 
-    python scripts/bench_floor.py [--episodes 10] [--rounds 3] [--cores 2] [--learner 2x5 ...] [--copies 10 ...]
+    python scripts/bench.py floor [--episodes 10] [--rounds 3] [--cores 2] [--learner 2x5 ...] [--copies 10 ...]
 
 In one process, alternating over ``--rounds`` (the machine's speed drifts; the best round of each is reported):
 
-  bare SUMO   the SUMO commands of shielded episodes replayed through libsumo with nothing else (bench_env's (a)),
+  bare SUMO   the SUMO commands of shielded episodes replayed through libsumo with nothing else (``bench env``'s (a)),
               µs per SUMO step; and the same with ``simulation.lateral_resolution`` = the lane width (one sublane
-              per lane), which leaves every trajectory as it is (``scripts/trajectory_digest.py --set``)
-  env         ``MergeEnv`` with the shield, the same episodes with random actions (bench_env's (c))
+              per lane), which leaves every trajectory as it is (``scripts/dev/trajectory_digest.py --set``)
+  env         ``MergeEnv`` with the shield, the same episodes with random actions (``bench env``'s (c))
   rollout     ``run_episode`` with the untrained actor: env + policy + trajectory, what a worker does one episode
               at a time; and with each ``--copies`` K, ``run_batch`` playing K of the episodes side by side in one
               SUMO (what a worker does with ``train --copies K``)
@@ -27,12 +27,13 @@ seldom crashes, so 300 steps per episode is what the schedule costs.
 
 from __future__ import annotations
 
-import argparse
 import time
+from collections.abc import Sequence
 
 import torch
-from bench_env import record_commands, run_bare, run_env_episodes
 
+from benchlib.episodes import run_env_episodes
+from benchlib.replay import record_commands, replay_bare
 from marl_hss_sumo.env import MergeEnv
 from marl_hss_sumo.marl.mappo import MAPPO, MAPPOConfig
 from marl_hss_sumo.marl.rollout import EnvSpec, NumpyActor, run_batch
@@ -102,34 +103,27 @@ def products_cost(agent: MAPPO, rows: int, threads: int, repeats: int = 5) -> tu
     return best, flops
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("--episodes", type=int, default=10, help="episodes per measurement of the step costs")
-    parser.add_argument("--rounds", type=int, default=3)
-    parser.add_argument("--cores", type=int, default=2)
-    parser.add_argument(
-        "--learner", nargs="*", default=["2x5"], metavar="ExM",
-        help="cheaper updates to price: epochs x minibatches (default 2x5; none: --learner)",
-    )  # fmt: skip
-    parser.add_argument(
-        "--copies", nargs="*", type=int, default=[10], metavar="K",
-        help="episodes side by side to price the rollout at (default 10; none: --copies)",
-    )  # fmt: skip
-    args = parser.parse_args(argv)
-    learners = [parse_learner(text) for text in args.learner]
+def run(
+    episodes: int = 10,
+    rounds: int = 3,
+    cores: int = 2,
+    learner: Sequence[str] = ("2x5",),
+    copies: Sequence[int] = (10,),
+) -> None:
+    """``learner``: cheaper updates to price, EPOCHSxMINIBATCHES; ``copies``: episodes side by side to price the
+    rollout at."""
+    learners = [parse_learner(text) for text in learner]
     scenario = load_scenario("moderate")
-    seeds = list(range(args.episodes))
+    seeds = list(range(episodes))
     commands = record_commands(scenario, seeds)
     batch_seeds = list(range(1000, 1000 + TRAIN.episodes_per_update))
     coarse = load_scenario("moderate", [LANE_WIDTH_RESOLUTION])
-    batched = [f"rollout_x{k}" for k in args.copies]
+    batched = [f"rollout_x{k}" for k in copies]
     best = dict.fromkeys(("bare", "bare_coarse", "env", "rollout", *batched), float("inf"))
-    for _ in range(args.rounds):
-        bare = run_bare(scenario, seeds, commands)
+    for _ in range(rounds):
+        bare = replay_bare(scenario, seeds, commands)
         best["bare"] = min(best["bare"], bare["step_s"] / bare["sim_steps"])
-        bare = run_bare(coarse, seeds, commands)
+        bare = replay_bare(coarse, seeds, commands)
         best["bare_coarse"] = min(best["bare_coarse"], bare["step_s"] / bare["sim_steps"])
         env = MergeEnv(scenario, shield="hss")
         shielded = run_env_episodes(env, seeds)
@@ -137,14 +131,14 @@ def main(argv: list[str] | None = None) -> None:
         best["env"] = min(best["env"], shielded["step_s"] / shielded["sim_steps"])
         seconds, steps, _, _ = rollout_cost(seeds)
         best["rollout"] = min(best["rollout"], seconds / steps)
-        for k, key in zip(args.copies, batched, strict=True):
+        for k, key in zip(copies, batched, strict=True):
             seconds, steps, _, _ = rollout_cost(seeds, k)
             best[key] = min(best[key], seconds / steps)
     _, _, batch, spec = rollout_cost(batch_seeds)
     update = {threads: update_cost(spec, batch, threads) for threads in (TRAIN.torch_threads, 1)}
     cheaper = [
-        (learner, update_cost(spec, batch, TRAIN.torch_threads, config=MAPPOConfig(**learner)))
-        for learner in learners
+        (parsed, update_cost(spec, batch, TRAIN.torch_threads, config=MAPPOConfig(**parsed)))
+        for parsed in learners
     ]
     samples = sum(int(t.alive.sum()) for t in batch)
     default = MAPPOConfig()
@@ -155,19 +149,19 @@ def main(argv: list[str] | None = None) -> None:
     products_s, products_flops = passes * pass_s, passes * pass_flops
 
     us = {key: value * 1e6 for key, value in best.items()}
-    print(f"moderate, drawn CAV counts, best of {args.rounds} rounds of {args.episodes} episodes\n")
+    print(f"moderate, drawn CAV counts, best of {rounds} rounds of {episodes} episodes\n")
     print("| part | cost | × bare SUMO |\n|---|---|---|")
     rows = (("bare", "bare SUMO"), ("bare_coarse", f"bare SUMO, {LANE_WIDTH_RESOLUTION}"),
             ("env", "env with the shield"), ("rollout", "rollout (env + policy + trajectory)"),
-            *((key, f"rollout, {k} episodes side by side") for k, key in zip(args.copies, batched, strict=True)))  # fmt: skip
+            *((key, f"rollout, {k} episodes side by side") for k, key in zip(copies, batched, strict=True)))  # fmt: skip
     for key, label in rows:
         print(f"| {label} | {us[key]:.1f} µs per SUMO step | {us[key] / us['bare']:.2f} |")
     print(f"| update, {TRAIN.torch_threads} threads | {update[TRAIN.torch_threads] * 1e3:.0f} ms per batch of "
           f"{TRAIN.episodes_per_update} episodes ({samples:,} samples) | |")  # fmt: skip
     print(f"| update, 1 thread | {update[1] * 1e3:.0f} ms ({update[1] / update[TRAIN.torch_threads]:.2f}× the "
           f"{TRAIN.torch_threads}-thread time) | |")  # fmt: skip
-    for learner, seconds in cheaper:
-        print(f"| update, {learner_label(learner)} | {seconds * 1e3:.0f} ms "
+    for parsed, seconds in cheaper:
+        print(f"| update, {learner_label(parsed)} | {seconds * 1e3:.0f} ms "
               f"({seconds / update[TRAIN.torch_threads]:.2f}× the default's) | |")  # fmt: skip
     print(f"| the default update's matrix products alone, {TRAIN.torch_threads} threads | {products_s * 1e3:.0f} ms "
           f"({products_flops / 1e9:.1f} GFLOP at {products_flops / products_s / 1e9:.0f} GFLOP/s; the update takes "
@@ -175,12 +169,12 @@ def main(argv: list[str] | None = None) -> None:
     print()
 
     sumo_steps = SCHEDULE_EPISODES * STEPS_PER_EPISODE
-    sumo_s = sumo_steps * best["bare"] / args.cores
-    rollout_s = sumo_steps * best["rollout"] / args.cores
+    sumo_s = sumo_steps * best["bare"] / cores
+    rollout_s = sumo_steps * best["rollout"] / cores
     updates_s = UPDATES * update[TRAIN.torch_threads]
     print(f"the schedule: {SCHEDULE_EPISODES:,} episodes × {STEPS_PER_EPISODE} SUMO steps = {sumo_steps / 1e6:.1f} M "
-          f"SUMO steps, {UPDATES:,} updates, on {args.cores} cores:")  # fmt: skip
-    coarse_s = sumo_steps * best["bare_coarse"] / args.cores
+          f"SUMO steps, {UPDATES:,} updates, on {cores} cores:")  # fmt: skip
+    coarse_s = sumo_steps * best["bare_coarse"] / cores
     print(f"  SUMO alone                {sumo_s:7.0f} s  ({coarse_s:.0f} s with {LANE_WIDTH_RESOLUTION})")
     print(f"  updates alone             {updates_s:7.0f} s  (their matrix products alone "
           f"{UPDATES * products_s:.0f} s)")  # fmt: skip
@@ -192,14 +186,14 @@ def main(argv: list[str] | None = None) -> None:
           "learner's arithmetic at this machine's GEMM rate, with nothing else)")  # fmt: skip
     print(f"  at this code's costs      {rollout_s + updates_s:7.0f} s  (rollouts {rollout_s:.0f} s + updates; no "
           "process start-up, logging or waiting)")  # fmt: skip
-    for k, key in zip(args.copies, batched, strict=True):
-        side_s = sumo_steps * best[key] / args.cores
+    for k, key in zip(copies, batched, strict=True):
+        side_s = sumo_steps * best[key] / cores
         print(
             f"  with {k} side by side      {side_s + updates_s:7.0f} s  (rollouts {side_s:.0f} s + updates)"
         )
-    for learner, seconds in cheaper:
+    for parsed, seconds in cheaper:
         floor = sumo_s + UPDATES * seconds
-        print(f"  floor with {learner_label(learner)}: {floor:.0f} s ({floor / 300:.2f}× the target); at this "
+        print(f"  floor with {learner_label(parsed)}: {floor:.0f} s ({floor / 300:.2f}× the target); at this "
               f"code's costs {rollout_s + UPDATES * seconds:.0f} s")  # fmt: skip
 
 
@@ -214,7 +208,3 @@ def parse_learner(text: str) -> dict[str, int]:
 
 def learner_label(learner: dict[str, int]) -> str:
     return f"epochs={learner['epochs']} minibatches={learner['minibatches']}"
-
-
-if __name__ == "__main__":
-    main()

@@ -1,17 +1,17 @@
 """Is the env's step slower than at another commit? Both timed alternately, on the same machine state.
 
-    python scripts/bench_against.py REV [--rounds 4] [--episodes 3] [--repeats 7]
+    python scripts/bench.py against REV [--rounds 4] [--episodes 3] [--repeats 7]
 
 REV (e.g. 47c10d9) is checked out into a git worktree in a temporary folder, never in the checkout, and removed
 afterwards (``git worktree remove --force``), so its numba kernels compile afresh on every run. Each round times
 ``env.step`` of this working tree, then of REV, in fresh processes, for the shielded and the unshielded env: random
 actions on the first ``--episodes`` 8-CAV moderate seeds, the best of ``--repeats`` passes, µs per SUMO step.
-REV's package is imported from its worktree (the editable install of this tree is bypassed).
+REV's package is imported from its worktree (the editable install of this tree is bypassed); both trees run the
+same timing code, ``benchlib.episodes`` of this tree.
 """
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import subprocess
 import sys
@@ -19,34 +19,27 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
+SCRIPTS = ROOT / "scripts"
 
 TIMING = r"""
-import sys, time
-tree = sys.argv[1]
+import sys
+tree, scripts = sys.argv[1], sys.argv[2]
 if tree != "-":  # import that tree's package, not the editable install
     sys.meta_path[:] = [f for f in sys.meta_path if "editable" not in repr(f).lower()]
     sys.path.insert(0, tree)
-import numpy as np
+sys.path.append(scripts)  # this tree's benchlib, after that tree's package
 import marl_hss_sumo
 assert tree == "-" or marl_hss_sumo.__file__.startswith(tree), marl_hss_sumo.__file__
+from benchlib.episodes import eight_cav_seeds, run_env_episodes
 from marl_hss_sumo.env import MergeEnv
-from marl_hss_sumo.scenario import draw_spawns, load_scenario
-shield, episodes, repeats = sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
+from marl_hss_sumo.scenario import load_scenario
+shield, episodes, repeats = sys.argv[3], int(sys.argv[4]), int(sys.argv[5])
 env = MergeEnv(load_scenario("moderate"), shield=shield)
-seeds = [s for s in range(200) if len(draw_spawns(env.scenario.traffic, s)) == 8][:episodes]
+seeds = eight_cav_seeds(env.scenario.traffic, episodes)
 def one_pass():
-    seconds = steps = 0.0
-    for seed in seeds:
-        env.reset(seed=seed)
-        rng, start = np.random.default_rng(seed), env.sim.time
-        while env.agents:
-            actions = {a: int(v) for a, v in zip(env.agents, rng.integers(0, 5, len(env.agents)))}
-            t0 = time.perf_counter()
-            env.step(actions)
-            seconds += time.perf_counter() - t0
-        steps += round((env.sim.time - start) / env.dt)
-    return seconds / steps * 1e6
+    timed = run_env_episodes(env, seeds)
+    return timed["step_s"] / timed["sim_steps"] * 1e6
 one_pass()  # compile and warm up
 print(min(one_pass() for _ in range(repeats)))
 """
@@ -70,41 +63,29 @@ def worktree(rev: str) -> Iterator[Path]:
 
 
 def time_step(tree: str, shield: str, episodes: int, repeats: int) -> float:
-    proc = subprocess.run([sys.executable, "-c", TIMING, tree, shield, str(episodes), str(repeats)],
+    proc = subprocess.run([sys.executable, "-c", TIMING, tree, str(SCRIPTS), shield, str(episodes), str(repeats)],
                           capture_output=True, text=True, check=False, cwd=ROOT)  # fmt: skip
     if proc.returncode != 0:
         raise SystemExit(f"timing {tree} failed:\n{proc.stderr[-2000:]}")
     return float(proc.stdout.strip().splitlines()[-1])
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("rev", help="the commit to compare with")
-    parser.add_argument("--rounds", type=int, default=4)
-    parser.add_argument("--episodes", type=int, default=3)
-    parser.add_argument("--repeats", type=int, default=7)
-    args = parser.parse_args(argv)
-    with worktree(args.rev) as tree:
+def run(rev: str, rounds: int = 4, episodes: int = 3, repeats: int = 7) -> int:
+    with worktree(rev) as tree:
         other = str(tree)
-        print(
-            f"| round | shield | this tree [µs/SUMO step] | {args.rev} [µs/SUMO step] | this / {args.rev} |"
-        )
+        print(f"| round | shield | this tree [µs/SUMO step] | {rev} [µs/SUMO step] | this / {rev} |")
         print("|---|---|---|---|---|")
         ratios: dict[str, list[float]] = {"hss": [], "none": []}
-        for round_ in range(1, args.rounds + 1):
+        for round_ in range(1, rounds + 1):
             for shield in ratios:
-                mine = time_step("-", shield, args.episodes, args.repeats)
-                theirs = time_step(other, shield, args.episodes, args.repeats)
+                mine = time_step("-", shield, episodes, repeats)
+                theirs = time_step(other, shield, episodes, repeats)
                 ratios[shield].append(mine / theirs)
                 print(
                     f"| {round_} | {shield} | {mine:.1f} | {theirs:.1f} | {mine / theirs:.3f} |", flush=True
                 )
     for shield, values in ratios.items():
         print(
-            f"{shield}: this tree / {args.rev} = {min(values):.3f} … {max(values):.3f} over {len(values)} rounds"
+            f"{shield}: this tree / {rev} = {min(values):.3f} … {max(values):.3f} over {len(values)} rounds"
         )
     return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -1,6 +1,6 @@
 """The README's main command, timed end to end: wall time, where it went, and the memory of the whole process tree.
 
-    python scripts/bench_main_command.py [--out DIR] [-- extra train arguments, e.g. --episodes 2000]
+    python scripts/bench.py main-command [--out DIR] [-- extra train arguments, e.g. --episodes 2000]
 
 Runs ``marl-hss-sumo train --scenario moderate`` (the defaults: 20,000 episodes, evaluations, 2 workers on this
 machine) as a subprocess, exactly as a user types it, and samples the resident memory of the command and all its
@@ -11,16 +11,16 @@ peak after it (the target: within 10 %). The memory samples go to ``RUN/rss.csv`
 
 from __future__ import annotations
 
-import argparse
 import csv
 import shutil
 import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
-from bench_train import PERF_TAGS, perf_split, tree_rss_mb
+from benchlib.runs import PERF_TAGS, perf_split, tree_rss_mb
 
 
 def run_dir_in(out: Path) -> Path | None:
@@ -39,17 +39,12 @@ def episodes_done(out: Path) -> int:
         return 0
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("--out", type=Path, help="`train --out` (default: a temporary folder, removed)")
-    parser.add_argument("train_args", nargs="*", help="extra arguments for `train` (after --)")
-    args = parser.parse_args(argv)
-    keep = args.out is not None
-    out = args.out or Path(tempfile.mkdtemp(prefix="bench-main-"))
+def run(out: Path | None = None, train_args: Sequence[str] = ()) -> int:
+    """``out``: `train --out` (default: a temporary folder, removed); ``train_args``: extra arguments of `train`."""
+    keep = out is not None
+    out = out or Path(tempfile.mkdtemp(prefix="bench-main-"))
     exe = Path(sys.executable).with_name("marl-hss-sumo")
-    cmd = [str(exe), "train", "--scenario", "moderate", "--out", str(out), *args.train_args]
+    cmd = [str(exe), "train", "--scenario", "moderate", "--out", str(out), *train_args]
     print("$", " ".join(cmd), flush=True)
     samples: list[tuple[float, float, int]] = []
     start = time.perf_counter()
@@ -79,7 +74,3 @@ def main(argv: list[str] | None = None) -> int:
     if not keep:
         shutil.rmtree(out, ignore_errors=True)
     return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

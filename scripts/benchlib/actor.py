@@ -1,6 +1,6 @@
-"""The rollout's actor forward: the compiled row-by-row ``NumpyActor`` against numpy's BLAS (issue 12).
+"""The rollout's actor forward: the compiled row-by-row ``NumpyActor`` against numpy's BLAS.
 
-    python scripts/bench_actor.py [--rows 1 8 80] [--repeats 2000]
+    python scripts/bench.py actor [--rows 1 8 80] [--repeats 2000]
 
 Episodes played side by side share one policy forward, so each row's log-probabilities must be the same whatever
 the batch holds, or an episode would depend on K and on its neighbours. Checked for ``NumpyActor.log_probs``
@@ -12,8 +12,8 @@ scenario's 30 inputs, the default 2 × 128 actor) with random weights and inputs
 
 from __future__ import annotations
 
-import argparse
 import time
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -49,19 +49,8 @@ def batch_dependence(forward, actor: NumpyActor, obs: np.ndarray) -> float:
     return float(np.abs(alone - forward(actor, obs)).max())
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument(
-        "--rows",
-        type=int,
-        nargs="+",
-        default=[1, 8, 80],
-        help="batch sizes (8 = one episode, 80 = 10 side by side)",
-    )
-    parser.add_argument("--repeats", type=int, default=2000)
-    args = parser.parse_args(argv)
+def run(rows: Sequence[int] = (1, 8, 80), repeats: int = 2000) -> None:
+    """``rows``: batch sizes (8 = one episode, 80 = 10 side by side)."""
     rng = np.random.default_rng(0)
     dims = [OBS_DIM, *HIDDEN, ACTIONS]
     params = []
@@ -74,25 +63,18 @@ def main(argv: list[str] | None = None) -> None:
         "NumpyActor, row by row (compiled)": lambda a, x: a.log_probs(x),
     }
     print(
-        f"actor {OBS_DIM}-{'-'.join(map(str, HIDDEN))}-{ACTIONS}, float32; µs per forward (best of 5 × {args.repeats})"
+        f"actor {OBS_DIM}-{'-'.join(map(str, HIDDEN))}-{ACTIONS}, float32; µs per forward (best of 5 × {repeats})"
     )
-    print("| forward | " + " | ".join(f"{n} rows" for n in args.rows) + " | rows independent of the batch |")
-    print("|---|" + "---|" * (len(args.rows) + 1))
+    print("| forward | " + " | ".join(f"{n} rows" for n in rows) + " | rows independent of the batch |")
+    print("|---|" + "---|" * (len(rows) + 1))
     outputs = {}
-    obs = rng.standard_normal((max(args.rows), OBS_DIM)).astype(np.float32)
+    obs = rng.standard_normal((max(rows), OBS_DIM)).astype(np.float32)
     for name, forward in variants.items():
         forward(actor, obs)  # compile / warm up
-        cells = [
-            f"{best_time(lambda f=forward, x=obs[:n]: f(actor, x), args.repeats) * 1e6:.1f}"
-            for n in args.rows
-        ]
+        cells = [f"{best_time(lambda f=forward, x=obs[:n]: f(actor, x), repeats) * 1e6:.1f}" for n in rows]
         change = batch_dependence(forward, actor, obs)
         outputs[name] = forward(actor, obs)
         independent = "yes" if change == 0 else f"no: a row changes by up to {change:.1e}"
         print(f"| {name} | " + " | ".join(cells) + f" | {independent} |")
     a, b = outputs.values()
     print(f"largest difference between the two: {float(np.abs(a - b).max()):.1e} (log-probability)")
-
-
-if __name__ == "__main__":
-    main()

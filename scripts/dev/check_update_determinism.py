@@ -1,6 +1,6 @@
 """Do fresh processes with the same seed end MAPPO updates with bit-identical weights?
 
-    python scripts/check_update_determinism.py [--processes 20] [--threads 1 2] [--updates 6]
+    python scripts/dev/check_update_determinism.py [--processes 20] [--threads 1 2] [--updates 6]
 
 Each process builds the same synthetic batch (20 episodes × 100 steps × 8 agents, the moderate scenario's
 observation, state and action sizes), runs ``--updates`` MAPPO updates from seed 0 with ``torch.set_num_threads``

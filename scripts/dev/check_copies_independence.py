@@ -1,60 +1,46 @@
-"""Is an episode's SUMO trajectory the same when K copies of the on-ramp share one simulation? (issue 12's
-"several episodes in one SUMO": each episode's trajectory must not depend on K or on its neighbours.)
+"""Is an episode's SUMO trajectory the same when K copies of the on-ramp share one simulation? A batched env plays
+several episodes in one SUMO, so each episode's trajectory must not depend on K or on its neighbours.
 
-    python scripts/check_copies_independence.py [--copies 4] [--seeds 0 1 2 3] [--stagger 11] [--gap 0]
-                                                [--shield hss|none]
+    python scripts/dev/check_copies_independence.py [--copies 4] [--seeds 0 1 2 3] [--stagger 11] [--gap 0]
+                                                    [--shield hss|none]
 
 Records the SUMO commands (setSpeed, changeSublane, steps) of one random-policy episode per seed on the real env
 (shielded, or with ``--shield none`` unshielded, so that episodes end in SUMO's collisions), then replays them open
 loop, so that only SUMO can make a difference:
 
-  reference  each seed alone, on copy 0 of a one-copy network (the road with prefixed ids)
-  shared     all seeds at once in one simulation of a ``--copies`` network (``bench_copies.build_copies``: copy
-             i on edges and junctions of its own, shifted ``--gap``·i m sideways; 0 puts the copies on the same
-             coordinates), seed i on copy i, its episode starting ``--stagger``·i steps late (the copies reset
-             at different times, as episodes of different lengths would)
+  reference  each seed alone, on the one-copy network (the env's road)
+  shared     all seeds at once in one simulation of a ``--copies`` network (the package's network copier, as the
+             env builds it: copy i on edges and junctions of its own, shifted ``--gap``·i m sideways; 0 puts the
+             copies on the same coordinates, as in the env), seed i on copy i, its episode starting ``--stagger``·i
+             steps late (the copies reset at different times, as episodes of different lengths would)
 
 After every SUMO step it reads each car's lane position, lateral lane position, speed, angle and world position
 and compares every shared episode with its reference, bit for bit (else the largest difference). The lane
 position, lateral lane position and speed are SUMO's dynamics: they must be identical. The angle and the world
 position are computed from the lane shapes: a copy shifted sideways may differ there in the last bits (its
 shapes are other decimal numbers); with ``--gap 0`` they must be identical too. Exit status 1 otherwise.
-The other half of a batched env, the policy's forward over several episodes' rows, is ``scripts/bench_actor.py``.
+The other half of a batched env, the policy's forward over several episodes' rows, is ``scripts/bench.py actor``.
 """
 
 from __future__ import annotations
 
 import argparse
-import re
-import tempfile
+import sys
 from pathlib import Path
 
 import numpy as np
-from bench_copies import GAP_Y, build_copies
-from bench_env import _Recorder, run_env_episodes
 
-from marl_hss_sumo.env import MergeEnv
-from marl_hss_sumo.scenario import draw_spawns, load_scenario
-from marl_hss_sumo.sumo.locate import import_backend
-from marl_hss_sumo.sumo.simulation import VTYPE_ID, Simulation, _routes_file
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # scripts/: benchlib
+from benchlib.copies import GAP_Y  # noqa: E402
+from benchlib.replay import copies_command, record_commands  # noqa: E402
+
+from marl_hss_sumo.scenario import draw_spawns, load_scenario  # noqa: E402
+from marl_hss_sumo.sumo.locate import import_backend  # noqa: E402
+from marl_hss_sumo.sumo.network import copy_id  # noqa: E402
+from marl_hss_sumo.sumo.simulation import VTYPE_ID, Simulation  # noqa: E402
 
 QUANTITIES = ("lane position", "lateral lane position", "speed", "angle", "x", "y")
 FROM_SHAPES = ("angle", "x", "y")  # what SUMO computes from the (shifted) lane shapes, not its dynamics
-
-
-def copy_routes(scenario, k: int, folder: Path) -> Path:
-    """The env's own routes file (its vType and routes), with every route repeated for each copy ``c<i>_``."""
-    text = _routes_file(scenario).read_text()
-    vtype = re.search(r"<vType[^>]*/>", text)[0]
-    routes = re.findall(r'<route id="([^"]+)" edges="([^"]+)"/>', text)
-    copies = "".join(
-        f'<route id="c{i}_{rid}" edges="{" ".join(f"c{i}_{e}" for e in edges.split())}"/>'
-        for i in range(k)
-        for rid, edges in routes
-    )
-    path = folder / f"copies{k}.env.rou.xml"
-    path.write_text(f"<routes>{vtype}{copies}</routes>")
-    return path
 
 
 class Episode:
@@ -66,14 +52,14 @@ class Episode:
     ):
         self.spawns = [(f"cav_{j}", s) for j, s in enumerate(draw_spawns(scenario.traffic, seed))]
         self.place, self.half, self.copy, self.start = sim._place, scenario.vehicle.length / 2, copy, start
-        self.ids = {name: f"c{copy}_{name}" for name, _ in self.spawns}
+        self.ids = {name: copy_id(name, copy) for name, _ in self.spawns}
         self.log, self.cursor, self.trace, self.gap = log, 0, [], gap
 
     def insert(self, sumo) -> None:
         for name, spawn in self.spawns:
             route, lane, pos = self.place(spawn.on_ramp, spawn.x + self.half)
             vid = self.ids[name]
-            sumo.vehicle.add(vid, f"c{self.copy}_{route}", typeID=VTYPE_ID, depart="now", departLane=str(lane),
+            sumo.vehicle.add(vid, copy_id(route, self.copy), typeID=VTYPE_ID, depart="now", departLane=str(lane),
                              departPos=f"{pos:.6f}", departSpeed="0")  # fmt: skip
             sumo.vehicle.setSpeedMode(vid, 0)
             sumo.vehicle.setLaneChangeMode(vid, 0)
@@ -111,17 +97,10 @@ class Episode:
         self.trace.append(row)
 
 
-def replay(
-    scenario, sim: Simulation, k: int, episodes: list[Episode], folder: Path, gap: float = 0.0
-) -> None:
+def replay(scenario, k: int, episodes: list[Episode], gap: float = 0.0) -> None:
     """All ``episodes`` in one simulation of a ``k``-copy network, each from its own start step."""
-    net, _ = build_copies(k, folder, gap)
+    _, command = copies_command(scenario, k, gap)
     sumo = import_backend("libsumo")
-    command = sim.command(seed=0)
-    command[command.index("-n") + 1], command[command.index("-r") + 1] = (
-        str(net),
-        str(copy_routes(scenario, k, folder)),
-    )
     sumo.start(command)
     try:
         running, step = [], 0
@@ -164,24 +143,19 @@ def main(argv: list[str] | None = None) -> None:
     if len(seeds) != args.copies:
         raise SystemExit(f"--seeds: give one seed per copy ({args.copies}), not {len(seeds)}")
     scenario = load_scenario("moderate")
-    env = MergeEnv(scenario, shield=args.shield)
-    _Recorder(env.sim)
-    commands: dict[int, list] = {}
-    run_env_episodes(env, seeds, record=commands)
-    env.close()
+    commands = record_commands(scenario, seeds, shield=args.shield, crashes=True)
     crashes = sum(("crash",) in log for log in commands.values())
-    sim = Simulation(scenario)  # for its insertion geometry and SUMO command; never started
-    with tempfile.TemporaryDirectory() as folder:
-        references = []
-        for seed in seeds:
-            reference = Episode(scenario, sim, seed, commands[seed], copy=0, start=0)
-            replay(scenario, sim, 1, [reference], Path(folder))
-            references.append(reference)
-        shared = [
-            Episode(scenario, sim, seed, commands[seed], copy=i, start=args.stagger * i, gap=args.gap)
-            for i, seed in enumerate(seeds)
-        ]
-        replay(scenario, sim, args.copies, shared, Path(folder), args.gap)
+    sim = Simulation(scenario)  # for its insertion geometry; never started
+    references = []
+    for seed in seeds:
+        reference = Episode(scenario, sim, seed, commands[seed], copy=0, start=0)
+        replay(scenario, 1, [reference])
+        references.append(reference)
+    shared = [
+        Episode(scenario, sim, seed, commands[seed], copy=i, start=args.stagger * i, gap=args.gap)
+        for i, seed in enumerate(seeds)
+    ]
+    replay(scenario, args.copies, shared, args.gap)
     print(f"{args.copies} copies {args.gap:g} m apart in one SUMO, starts {args.stagger} steps apart, against each "
           f"seed alone on copy 0; shield {args.shield}, {crashes} of {len(seeds)} episodes end in a crash")  # fmt: skip
     print("| copy | seed | cars | SUMO steps | " + " | ".join(QUANTITIES) + " |")
