@@ -114,4 +114,5 @@ def test_spaced_copies_move_every_coordinate_of_a_copy_and_nothing_else(tmp_path
     assert '<node id="c2_a" x="5" y="-21.5" shape="1,-18.0000 3,-15.5000,7"/>' in spaced
     built = road.build_network(copies=2, spacing=10.0)
     assert built.net_file != road.build_network(copies=2).net_file  # cached apart from the env's
-    assert road.build_network(copies=1, spacing=10.0).net_file == road.build_network().net_file  # one copy: no gap
+    # one copy: no gap to make
+    assert road.build_network(copies=1, spacing=10.0).net_file == road.build_network().net_file
