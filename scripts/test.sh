@@ -2,7 +2,8 @@
 # The test command of README.md: lint, then the test suite, in a fresh virtual environment.
 #   bash scripts/test.sh            SUMO 1.28 from PyPI (eclipse-sumo, libsumo) in .venv
 #   bash scripts/test.sh --debian   Debian's SUMO (install it with scripts/install_debian_sumo.sh) in .venv-debian
-# Extra arguments go to pytest, e.g. `bash scripts/test.sh -m slow`. TEST_EXTRAS adds extras of pyproject.toml to
+# Extra arguments go to pytest, e.g. `bash scripts/test.sh -m slow`; the tests run in one process per core
+# (pytest-xdist's `-n auto`) unless they name `-n`, e.g. `-n 0` for one process. TEST_EXTRAS adds extras of pyproject.toml to
 # the install, e.g. `TEST_EXTRAS=sb3,rllib,benchmarl bash scripts/test.sh -m e2e` runs the other libraries' examples.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -23,4 +24,8 @@ fi
 # one shielded episode: in a fresh checkout this compiles the kernels into numba's disk cache (about 20 s), as
 # any first command does, so no test pays it
 "$venv/bin/marl-hss-sumo" stress --episodes 1 > /dev/null
-"$venv/bin/python" -m pytest "$@"
+workers=(-n auto)
+for arg in "$@"; do
+    case "$arg" in -n|-n*|--numprocesses*) workers=() ;; esac
+done
+"$venv/bin/python" -m pytest "${workers[@]}" "$@"
