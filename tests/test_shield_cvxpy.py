@@ -8,10 +8,10 @@ import pytest
 from hypothesis import assume, given
 from hypothesis import strategies as st
 
-from marl_hss_sumo.shield import HybridSafetyShield, NeighbourState, ShieldParams, invariance_row
-from marl_hss_sumo.shield.affine import longitudinal_system
+from marl_hss_sumo.shield import HybridSafetyShield, NeighbourState, ShieldParams
+from marl_hss_sumo.shield.affine import invariance_row, longitudinal_system
 from marl_hss_sumo.shield.barriers import leader_constraint
-from marl_hss_sumo.shield.cvxpy_qp import LongitudinalProgram, solve_rebuilding
+from marl_hss_sumo.shield.cvxpy_qp import LongitudinalProgram
 
 pytest.importorskip("cvxpy")
 
@@ -101,7 +101,7 @@ def test_slack_absorbs_exactly_the_infeasibility(barrier: str) -> None:
     )
     for solve in (program.solve_compiled, program.solve_problem):
         speed, slack = solve(constraint, v_max, v_min, v_max, DT)
-        infeasible = constraint.max_speed() < v_min
+        infeasible = constraint.v_cbf < v_min
         assert infeasible.tolist() == [True, False, False]
         np.testing.assert_allclose(speed[0], v_min[0], atol=AGREEMENT)
         np.testing.assert_allclose(slack * DT, closed_form.slack * infeasible, atol=1e-6)
@@ -113,8 +113,10 @@ def test_rebuilding_each_call_gives_the_same_answer(barrier: str) -> None:
     v = np.array([25.0, 25.0])
     constraint = leader_constraint(params, DT, np.array([13.0, np.inf]), v, np.array([25.0, 0.0]), np.ones(2))
     v_min, v_max = v - 12.5 * DT, v + 6.0 * DT
-    speed, _ = solve_rebuilding(constraint, v_max, v_min, v_max, DT, params.slack_weight)
-    expected = np.minimum(np.maximum(np.minimum(v_max, constraint.max_speed()), v_min), v_max)
+    speed, _ = LongitudinalProgram(2, params.slack_weight, barrier).solve_problem(
+        constraint, v_max, v_min, v_max, DT
+    )
+    expected = np.minimum(np.maximum(np.minimum(v_max, constraint.v_cbf), v_min), v_max)
     np.testing.assert_allclose(speed, expected, atol=AGREEMENT)
 
 

@@ -15,22 +15,35 @@ This is the shield the training environment runs: its compiled step calls the sa
 :func:`~marl_hss_sumo.shield.barriers.certify_rows`. See docs/shield.md for the formulation and guarantees.
 """
 
-from .affine import AffineBarrier, invariance_row, stack
 from .barriers import SpeedConstraint, leader_constraint, stopping_excess
 from .params import ShieldParams
 from .shield import HybridSafetyShield
 from .state import NeighbourState, Obstacles, ShieldResult
 
 __all__ = [
-    "AffineBarrier",
     "HybridSafetyShield",
     "NeighbourState",
     "Obstacles",
     "ShieldParams",
     "ShieldResult",
     "SpeedConstraint",
-    "invariance_row",
     "leader_constraint",
-    "stack",
     "stopping_excess",
 ]
+
+
+def __getattr__(name: str):
+    # the paper's general affine CBF algebra is a derivation, not part of the shield's interface: kept in
+    # marl_hss_sumo.shield.affine, importable from here (deprecated) until 0.4
+    if name in ("AffineBarrier", "invariance_row", "stack"):
+        import warnings
+
+        from . import affine
+
+        warnings.warn(
+            f"marl_hss_sumo.shield.{name} is deprecated; import it from marl_hss_sumo.shield.affine",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        return getattr(affine, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

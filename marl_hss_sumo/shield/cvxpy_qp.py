@@ -220,16 +220,3 @@ def _csc_matrix(data: np.ndarray, indices: np.ndarray, indptr: np.ndarray, shape
 
 def _clarabel_options() -> dict[str, Any]:
     return {"tol_gap_abs": _TOLERANCE, "tol_gap_rel": _TOLERANCE_RELATIVE, "tol_feas": _TOLERANCE}
-
-
-def solve_rebuilding(
-    constraint: SpeedConstraint,
-    v_ref: np.ndarray,
-    v_min: np.ndarray,
-    v_max: np.ndarray,
-    dt: float,
-    slack_weight: float,
-) -> tuple[np.ndarray, np.ndarray] | None:
-    """What a naive user would write: build and solve a fresh problem each call (benchmark baseline)."""
-    program = LongitudinalProgram(v_ref.shape[0], slack_weight, constraint.barrier)
-    return program.solve_problem(constraint, v_ref, v_min, v_max, dt)

@@ -3,7 +3,7 @@ per-vehicle telemetry). Plain numpy arrays, one entry per vehicle, so one call c
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
@@ -184,7 +184,6 @@ class ShieldResult:
     h_tr_next: FloatArray
     solver_fallback: bool = False
     """cvxpy/Clarabel did not return a solution and the exact closed form answered instead."""
-    extras: dict[str, Any] = field(default_factory=dict)
 
     def __len__(self) -> int:
         return self.v_safe.shape[0]
@@ -206,4 +205,4 @@ class ShieldResult:
 
     def as_dict(self) -> dict[str, Any]:
         """All per-vehicle arrays by name (e.g. to build a DataFrame or log to CSV)."""
-        return {f.name: getattr(self, f.name) for f in fields(self) if f.name != "extras"}
+        return {f.name: getattr(self, f.name) for f in fields(self)}

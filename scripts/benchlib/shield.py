@@ -24,7 +24,7 @@ import numpy as np
 
 from marl_hss_sumo.shield import HybridSafetyShield, NeighbourState, ShieldParams
 from marl_hss_sumo.shield.barriers import leader_constraint
-from marl_hss_sumo.shield.cvxpy_qp import solve_rebuilding
+from marl_hss_sumo.shield.cvxpy_qp import LongitudinalProgram
 
 DT = 0.067
 REFERENCE_MS_PER_VEHICLE = (0.30, 0.45)
@@ -79,9 +79,8 @@ def rebuild_call(params: ShieldParams) -> Callable[[NeighbourState, np.ndarray],
         v_min = np.maximum(state.v + params.a_min * dt, 0.0)
         v_max = state.v + params.a_max * dt
         constraint = leader_constraint(params, dt, state.lead_gap, state.v, state.lead_v, state.cos_heading)
-        return solve_rebuilding(
-            constraint, np.clip(v_ll, v_min, v_max), v_min, v_max, dt, params.slack_weight
-        )
+        program = LongitudinalProgram(state.v.shape[0], params.slack_weight, constraint.barrier)
+        return program.solve_problem(constraint, np.clip(v_ll, v_min, v_max), v_min, v_max, dt)
 
     return call
 

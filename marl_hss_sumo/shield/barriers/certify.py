@@ -153,10 +153,6 @@ class SpeedConstraint:
     barrier: str = "paper"
     """The barrier's name (the cvxpy program's rows are the barrier's)."""
 
-    def max_speed(self) -> np.ndarray:
-        """v_cbf: the largest v >= 0 with g(v) <= K (negative when none, +inf when unconstrained)."""
-        return self.v_cbf
-
 
 @jit
 def _leader_rows(s, gap, v, lead_v, c):
