@@ -16,7 +16,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from marl_hss_sumo import strict_json
+from marl_hss_sumo import atomic, strict_json
 from marl_hss_sumo.marl.workers import MAX_AUTO_COPIES, WorkerError, default_copies, usable_cpus
 from marl_hss_sumo.scenario import TRAINING_SECTIONS, ScenarioError, ShieldMode, load_scenario
 from marl_hss_sumo.shield.barriers.registry import NAMES as BARRIER_NAMES
@@ -442,8 +442,8 @@ def _write_audit(out: Path, results, records, markdown: str) -> None:
     import pandas as pd
 
     out.mkdir(parents=True, exist_ok=True)
-    _atomic_write(out / "audit.md", markdown)
-    _atomic_write(out / "summary.json", strict_json.dumps([r.as_dict() for r in results], indent=2) + "\n")
+    atomic.write_text(out / "audit.md", markdown)
+    atomic.write_json(out / "summary.json", [r.as_dict() for r in results])
     rows = []
     for label, recs in records.items():
         for r in recs:
@@ -458,7 +458,7 @@ def _write_audit(out: Path, results, records, markdown: str) -> None:
                         row[f"{name}_{key}"] = value
             row.update({f"kind_{k}": v for k, v in row.pop("crash_kinds").items()})
             rows.append(row)
-    _atomic_write(out / "episodes.csv", pd.DataFrame(rows).to_csv(index=False))
+    atomic.write_text(out / "episodes.csv", pd.DataFrame(rows).to_csv(index=False))
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -736,12 +736,6 @@ def _changed_scenario(scenario: dict, overrides: list[str], run: Path) -> dict:
         raise fail(_format_errors(err, f"{run}/config.json with --set {' '.join(overrides)}")) from None
 
 
-def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def _eval_line(summary: dict) -> str:
     return ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in summary.items())
 
@@ -838,12 +832,12 @@ def evaluate(
     except (SumoError, ValueError, WorkerError) as err:
         raise fail(_short(err)) from None
     out_dir.mkdir(parents=True, exist_ok=True)
-    _atomic_write(out_dir / "episodes.csv", frame.to_csv(index=False))
+    atomic.write_text(out_dir / "episodes.csv", frame.to_csv(index=False))
     on = {"scenario": env_scenario["name"]} if scenario is not None else {}
     summary = strict_json.finite_or_null(
         {"checkpoint": str(path), **summary, "episodes": episodes, **on, "set": list(overrides or [])}
     )
-    _atomic_write(out_dir / "summary.json", strict_json.dumps(summary, indent=2))
+    atomic.write_json(out_dir / "summary.json", summary)
     if as_json:
         print(strict_json.dumps(summary))
         return

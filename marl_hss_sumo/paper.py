@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from marl_hss_sumo import atomic
 from marl_hss_sumo.sweep import RUNS, cell_record
 
 # Table I of the paper (Hegde & Bouroche): average speed [m/s] and crashed episodes per 100.
@@ -212,9 +213,9 @@ def write_table(sweep: Path, out: Path | None = None) -> tuple[Path, Path, str]:
     out = out or sweep
     out.mkdir(parents=True, exist_ok=True)
     markdown = table_markdown(table, cells)
-    (out / "table.md").write_text(markdown)
-    table.to_csv(out / "table.csv", index=False)
-    cells.drop(columns=["run"]).to_csv(out / "cells.csv", index=False)
+    atomic.write_text(out / "table.md", markdown)
+    atomic.write_text(out / "table.csv", table.to_csv(index=False))
+    atomic.write_text(out / "cells.csv", cells.drop(columns=["run"]).to_csv(index=False))
     return out / "table.md", out / "table.csv", markdown
 
 
@@ -274,7 +275,7 @@ def plot_sweep(sweep: Path, out: Path | None = None) -> list[Path]:
             ax.legend(fontsize=7)
             for suffix in (".png", ".pdf"):
                 path = out / f"{figure}_{scenario}{suffix}"
-                fig.savefig(path, dpi=130)
+                atomic.save_figure(fig, path, dpi=130)
                 written.append(path)
             plt.close(fig)
     return written

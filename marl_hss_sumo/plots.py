@@ -9,6 +9,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from marl_hss_sumo import atomic
+
 
 def _run_config(run: Path) -> dict:
     return json.loads((run / "config.json").read_text())["run"]
@@ -65,8 +67,7 @@ def plot_training(runs: list[Path], out: Path) -> None:
     for ax in (ax_reward, ax_headway):
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=130)
+    atomic.save_figure(fig, out, dpi=130)
     plt.close(fig)
 
 
@@ -165,8 +166,7 @@ def plot_episode(episode: pd.DataFrame, out: Path, title: str = "") -> list[Path
     written = []
     for suffix in (".png", ".pdf"):
         path = out.with_suffix(suffix)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(path, dpi=120)
+        atomic.save_figure(fig, path, dpi=120)
         written.append(path)
     plt.close(fig)
     return written

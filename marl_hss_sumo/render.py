@@ -11,7 +11,6 @@ sumo-gui with :data:`STATE_COLOURS`.
 from __future__ import annotations
 
 import math
-import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,6 +19,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from PIL import Image, ImageDraw
 
+from marl_hss_sumo import atomic
 from marl_hss_sumo.sumo import network as road
 from marl_hss_sumo.sumo.simulation import LANE_NAMES
 
@@ -174,7 +174,7 @@ class EpisodeRecorder:
             import pandas as pd
 
             text = pd.DataFrame(self.rows, columns=list(TELEMETRY_COLUMNS)).to_csv(index=False)
-            _atomic(self.telemetry, lambda tmp: tmp.write_text(text))
+            atomic.write_text(self.telemetry, text)
         self.frames, self.rows, self.video, self.telemetry = [], [], None, None
 
 
@@ -189,25 +189,11 @@ def write_video(frames: list[np.ndarray], path: Path, fps: float) -> None:
             raise ValueError(
                 f"{path}: MP4 needs ffmpeg: pip install 'marl-hss-sumo[video]', or write a .gif"
             ) from None
-        _atomic(
-            path, lambda tmp: iio.imwrite(tmp, np.stack(frames), fps=fps, codec="libx264", extension=".mp4")
-        )
+        with atomic.replacing(path) as tmp:
+            iio.imwrite(tmp, np.stack(frames), fps=fps, codec="libx264", extension=".mp4")
     else:
-        _atomic(
-            path,
-            lambda tmp: iio.imwrite(tmp, np.stack(frames), duration=1000.0 / fps, loop=0, extension=".gif"),
-        )
-
-
-def _atomic(path: Path, write) -> None:
-    """``write(tmp)`` into a temporary file beside ``path``, then rename it: readers never see half a file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+        with atomic.replacing(path) as tmp:
+            iio.imwrite(tmp, np.stack(frames), duration=1000.0 / fps, loop=0, extension=".gif")
 
 
 def frame_state(view: EpisodeView, geometry: RoadGeometry) -> FrameState:

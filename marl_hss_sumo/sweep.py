@@ -41,7 +41,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from marl_hss_sumo import __version__, strict_json
+from marl_hss_sumo import __version__, atomic
 from marl_hss_sumo.marl.workers import usable_cpus
 from marl_hss_sumo.scenario import ScenarioError
 
@@ -152,12 +152,6 @@ def expand(
 # ------------------------------------------------------------------------------------------------- one cell
 
 
-def _write_json(path: Path, obj: Any) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(strict_json.dumps(obj, indent=2, default=str) + "\n")
-    os.replace(tmp, path)
-
-
 def cell_record(run_dir: Path) -> dict[str, Any] | None:
     path = run_dir / CELL_FILE
     if not path.is_file():
@@ -239,7 +233,7 @@ def run_cell(
         "heldout": heldout["best"],
         "heldout_last": heldout["last"],
     }
-    _write_json(run / CELL_FILE, record)
+    atomic.write_json(run / CELL_FILE, record)
     return record
 
 
@@ -364,7 +358,7 @@ def run_sweep(
         )
     elif executor == "local":
         meta["resources"] = {"CPU": float(usable_cpus())}
-        _write_json(out / SWEEP_FILE, meta)
+        atomic.write_json(out / SWEEP_FILE, meta)
         parallel = max(1, usable_cpus() // cpus)
         pool = ThreadPoolExecutor(parallel)
         futures = {pool.submit(run_cell, job, str(out / RUNS / job["name"]), cpus): job for job in pending}
@@ -389,7 +383,7 @@ def run_sweep(
     else:
         raise SweepError(f"unknown executor {executor!r}: use ray or local")
     meta["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S")
-    _write_json(out / SWEEP_FILE, meta)
+    atomic.write_json(out / SWEEP_FILE, meta)
     return [records[job["name"]] for job in jobs]
 
 
@@ -516,7 +510,7 @@ def _run_on_ray(
                 "lower --cpus-per-cell"
             )
         meta["resources"] = resources
-        _write_json(meta_path, meta)
+        atomic.write_json(meta_path, meta)
         task = ray.remote(run_cell).options(num_cpus=cpus, max_retries=0)
         refs = {task.remote(job, str(out / RUNS / job["name"]), cpus): job for job in pending}
         try:

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import pytest
 
+from marl_hss_sumo import atomic
 from marl_hss_sumo import sweep as sw
 
 ray = pytest.importorskip("ray")
@@ -241,7 +242,7 @@ def _finished_sweep(out: Path) -> list[str]:
               "settings": cell.settings(), "status": "done",
               "heldout": {"avg_speed_mean": 27.0, "crash_count": 0, "min_time_headway_min": 0.6}}  # fmt: skip
     (out / sw.RUNS / cell.name()).mkdir(parents=True)
-    sw._write_json(out / sw.RUNS / cell.name() / sw.CELL_FILE, record)
+    atomic.write_json(out / sw.RUNS / cell.name() / sw.CELL_FILE, record)
     return ["--scenarios", "light", "--shields", "none", "--seeds", "0", "--set", "train.episodes=2",
             "--heldout", "1", "--cpus-per-cell", "1", "--out", str(out)]  # fmt: skip
 

@@ -15,7 +15,7 @@ import pandas as pd
 import pytest
 from typer.testing import CliRunner
 
-from marl_hss_sumo import strict_json
+from marl_hss_sumo import atomic, strict_json
 from marl_hss_sumo import sweep as sw
 from marl_hss_sumo.cli import app
 from marl_hss_sumo.scenario import ScenarioError, load_scenario
@@ -80,11 +80,11 @@ def test_a_training_setting_that_is_not_finite_is_refused():
             resolve("moderate", [item])
 
 
-def test_the_trainers_json_files_are_strict(tmp_path):
-    from marl_hss_sumo.marl.trainer import _atomic_write_json
+def test_the_json_files_are_strict(tmp_path):
+    from marl_hss_sumo import atomic
 
     path = tmp_path / "manifest.json"
-    _atomic_write_json(path, {"best": {"reward_mean": math.nan, "min_time_headway_min": math.inf}, "x": 1})
+    atomic.write_json(path, {"best": {"reward_mean": math.nan, "min_time_headway_min": math.inf}, "x": 1})
     assert strict(path.read_text()) == {"best": {"reward_mean": None, "min_time_headway_min": None}, "x": 1}
 
 
@@ -192,7 +192,7 @@ def test_table_reads_cells_with_null_and_leaves_the_value_out(tmp_path):
         heldout = {"avg_speed_mean": 27.0 + seed, "crash_count": 0, "episodes": 1, "min_time_headway_min": headway,
                    "shield_interventions_mean": 3.0, "merge_rate_mean": 1.0, "checkpoint_episode": 2}  # fmt: skip
         (sweep / sw.RUNS / job["name"]).mkdir(parents=True)
-        sw._write_json(
+        atomic.write_json(
             sweep / sw.RUNS / job["name"] / sw.CELL_FILE, {**job, "status": "done", "heldout": heldout}
         )
     result = invoke("table", str(sweep))

@@ -23,7 +23,7 @@ Run directory::
     RUN/metrics/episodes.csv     one row per training episode
     RUN/metrics/evaluations.csv  one row per evaluation
     RUN/tb/                      TensorBoard events (train/*, eval/*, loss/*, perf/*), step = training episodes
-    RUN/checkpoints/last.pt      after every update (atomic: tmp file + os.replace)
+    RUN/checkpoints/last.pt      after every update (marl_hss_sumo.atomic: whole or not at all)
     RUN/checkpoints/best.pt      the best evaluation so far: highest mean reward, ties broken by fewer crashes
 
 Interrupts: Ctrl-C (KeyboardInterrupt) stops the loop and returns ``TrainResult(status="interrupted")``. The
@@ -56,7 +56,7 @@ import numpy as np
 import pandas as pd
 import torch
 
-from marl_hss_sumo import strict_json
+from marl_hss_sumo import atomic
 
 from .mappo import MAPPO, MAPPOConfig, mlp
 from .rollout import EnvSpec, TrainedActor
@@ -257,30 +257,10 @@ def _lock_run_dir(run_dir: Path):
     return handle
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write via a temporary file in the same directory + os.replace: readers see the old or the new file, never half."""
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
-def _atomic_write_json(path: Path, obj: Any) -> None:
-    _atomic_write_bytes(
-        path, (strict_json.dumps(obj, indent=2, sort_keys=False, default=str) + "\n").encode()
-    )
-
-
 def _atomic_torch_save(path: Path, obj: Any) -> None:
     buf = io.BytesIO()
     torch.save(obj, buf)
-    _atomic_write_bytes(path, buf.getvalue())
+    atomic.write_bytes(path, buf.getvalue())
 
 
 class _CsvLog:
@@ -340,7 +320,7 @@ class _CsvLog:
         writer = csv.DictWriter(buf, fieldnames=self.columns, extrasaction="ignore", restval="")
         writer.writeheader()
         writer.writerows(rows)
-        _atomic_write_bytes(self.path, buf.getvalue().encode())
+        atomic.write_bytes(self.path, buf.getvalue().encode())
 
 
 class NonFiniteError(ValueError):
@@ -458,11 +438,11 @@ class Trainer:
             "extra": self.manifest_extra,
             "resumes": [],
         }
-        _atomic_write_json(self.run_dir / "manifest.json", manifest)
+        atomic.write_json(self.run_dir / "manifest.json", manifest)
 
     def _write_config(self) -> None:
         config = {"mappo": self.mcfg.to_dict(), "train": asdict(self.cfg), "run": self.run_config}
-        _atomic_write_json(self.run_dir / "config.json", config)
+        atomic.write_json(self.run_dir / "config.json", config)
 
     # --- checkpoints ----------------------------------------------------------------------------------------------
     def _checkpoint(self, agent: MAPPO) -> dict[str, Any]:
@@ -667,7 +647,7 @@ class Trainer:
         if path.exists():
             manifest = json.loads(path.read_text())
             manifest["status"] = {"status": status, "episodes_done": self.episodes_done, "at": _now()}
-            _atomic_write_json(path, manifest)
+            atomic.write_json(path, manifest)
 
     def _note_resume(self) -> None:
         path = self.run_dir / "manifest.json"
@@ -682,7 +662,7 @@ class Trainer:
                 "extra": self.manifest_extra,
             }
         )
-        _atomic_write_json(path, manifest)
+        atomic.write_json(path, manifest)
 
 
 # -------------------------------------------------------------------------------------------------- public API

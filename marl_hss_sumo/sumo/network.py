@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import hashlib
-import os
 import re
 import subprocess
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
+from marl_hss_sumo import atomic
 from marl_hss_sumo.paths import cache_dir, data_dir
 from marl_hss_sumo.sumo.locate import SumoError, SumoInstall, find_sumo
 
@@ -143,7 +143,7 @@ def build_network(
     if target.is_file() and not force:
         return BuiltNetwork(target, version, from_cache=True)
     target.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=target.parent) as folder:
+    with tempfile.TemporaryDirectory(dir=target.parent) as folder, atomic.replacing(target) as output:
         if copies > 1:
             sources = [Path(folder) / f"{label}.{path.name.split('.')[1]}.xml" for path in inputs]
             for source, path in zip(sources, inputs, strict=True):
@@ -151,15 +151,13 @@ def build_network(
         else:
             sources = inputs
         nod, edg, con = sources
-        fd, tmp_name = tempfile.mkstemp(dir=target.parent, suffix=".net.xml.tmp")
-        os.close(fd)
         cmd = [str(install.binary("netconvert")), "-n", str(nod), "-e", str(edg), "-x", str(con)]
-        cmd += ["-o", tmp_name, *NETCONVERT_OPTIONS]
+        cmd += ["-o", str(output), *NETCONVERT_OPTIONS]
         proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
-    if proc.returncode != 0:
-        Path(tmp_name).unlink(missing_ok=True)
-        raise SumoError(
-            f"netconvert failed on {inputs[0].parent}/{name}.*.xml:\n{proc.stderr.strip() or proc.stdout}"
-        )
-    os.replace(tmp_name, target)
+        if (
+            proc.returncode != 0
+        ):  # raised inside the block: the half-written output is removed, the cache untouched
+            raise SumoError(
+                f"netconvert failed on {inputs[0].parent}/{name}.*.xml:\n{proc.stderr.strip() or proc.stdout}"
+            )
     return BuiltNetwork(target, version, from_cache=False)

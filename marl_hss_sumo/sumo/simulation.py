@@ -12,8 +12,6 @@ import contextlib
 import functools
 import hashlib
 import math
-import os
-import tempfile
 import warnings
 import weakref
 from dataclasses import dataclass, field
@@ -22,6 +20,7 @@ from types import ModuleType
 
 import numpy as np
 
+from marl_hss_sumo import atomic
 from marl_hss_sumo.jit import jit
 from marl_hss_sumo.paths import cache_dir
 from marl_hss_sumo.scenario import Scenario, Spawn
@@ -139,11 +138,7 @@ def _routes_file(scenario: Scenario, copies: int = 1) -> Path:
     text = f"<routes>\n{vtype}{routes}</routes>\n"
     path = cache_dir() / "routes" / f"cav-{hashlib.sha256(text.encode()).hexdigest()[:12]}.rou.xml"
     if not path.is_file():
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-        with os.fdopen(fd, "w") as handle:
-            handle.write(text)
-        os.replace(tmp, path)
+        atomic.write_text(path, text)
     return path
 
 
