@@ -31,9 +31,9 @@ def test_learns_cue_matching(tmp_path):
         make_cue_match_env,
         MAPPOConfig(),
         TrainConfig(
-            episodes=480,
+            episodes=160,  # 10 updates: it reaches the optimum (match rate 1.0) by then
             episodes_per_update=16,
-            eval_every=160,
+            eval_every=80,
             eval_episodes=10,
             workers=1,
             seed=1,
