@@ -22,7 +22,8 @@ import numpy as np
 from marl_hss_sumo.env.kernels import NONE, snapshot_neighbours
 from marl_hss_sumo.env.merge_env import ACTION_NAMES, FASTER, LANE_LEFT, SLOWER, MergeEnv
 from marl_hss_sumo.env.observation import observation_space
-from marl_hss_sumo.marl.rollout import NumpyActor, TrainedActor
+from marl_hss_sumo.marl.learner import RolloutPolicy
+from marl_hss_sumo.marl.rollout import TrainedActor
 from marl_hss_sumo.scenario import Scenario
 from marl_hss_sumo.shield.barriers import leader_constraint
 from marl_hss_sumo.shield.barriers import registry as barrier_registry
@@ -89,28 +90,29 @@ class ActorPolicy:
     """A trained actor driving every car on its own observation (that of the step before): greedy, or sampled
     with the episode's generator (one uniform per car and step, in ``env.agents`` order)."""
 
-    def __init__(self, actor: NumpyActor, deterministic: bool) -> None:
+    def __init__(self, actor: RolloutPolicy, deterministic: bool) -> None:
         self.actor, self.deterministic = actor, deterministic
 
     def __call__(
         self, env: MergeEnv, rng: np.random.Generator, observations: dict[str, np.ndarray]
     ) -> dict[str, int]:
         agents = list(env.agents)
-        actions, _ = self.actor.act(np.stack([observations[a] for a in agents]), rng, self.deterministic)
+        obs = np.stack([observations[a] for a in agents])
+        actions, _ = self.actor.act_rows(obs, [len(agents)], [rng], self.deterministic)
         return dict(zip(agents, actions.tolist(), strict=True))
 
 
 @dataclass(frozen=True, eq=False)
 class TrainedPolicy:
     """A checkpoint's actor as an audit policy, named as the tables show it (``trained:RUN``, ``:stochastic`` when
-    it samples; :func:`trained_policy`). Its weights are numpy arrays: it pickles into the grid's workers."""
+    it samples; :func:`trained_policy`). Its policy needs no torch: it pickles into the grid's workers."""
 
     name: str
     actor: TrainedActor
     deterministic: bool = True
 
     def __call__(self) -> ActorPolicy:
-        return ActorPolicy(self.actor.numpy_actor(), self.deterministic)
+        return ActorPolicy(self.actor.policy, self.deterministic)
 
     def describe(self) -> str:
         mode = "greedy" if self.deterministic else "stochastic"

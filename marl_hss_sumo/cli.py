@@ -61,8 +61,8 @@ SetOpt = Annotated[
     list[str] | None,
     typer.Option(
         "--set",
-        help="Override a setting: a scenario key (--set shield.barrier=braking), mappo.* (--set "
-        "mappo.lr_actor=3e-4) or train.* (--set train.eval_every=100); repeatable.",
+        help="Override a setting: a scenario key (--set shield.barrier=braking), the learner (--set learner=mappo, "
+        "the default) and its keys (--set mappo.lr_actor=3e-4) or train.* (--set train.eval_every=100); repeatable.",
     ),
 ]
 
@@ -74,7 +74,7 @@ def fail(message: str, code: int = 2) -> typer.Exit:
 
 
 def scenario_or_exit(scenario: str, overrides: list[str] | None):
-    """The scenario with its ``--set`` keys; ``mappo.*`` and ``train.*`` are refused: this command does not train."""
+    """The scenario with its ``--set`` keys; the learner's and ``train.*`` are refused: this command does not train."""
     _refuse_training_keys(overrides or [])
     try:
         return load_scenario(scenario, overrides or [])
@@ -87,7 +87,7 @@ def _refuse_training_keys(overrides: list[str]) -> None:
         head = item.split("=", 1)[0].strip().split(".", 1)[0]
         if head in TRAINING_SECTIONS:
             raise fail(
-                f"--set {item}: {head}.* keys are settings of training (train, sweep), not of this command"
+                f"--set {item}: {head} keys are settings of training (train, sweep), not of this command"
             )
 
 
@@ -176,7 +176,7 @@ def _numba_cache() -> dict[str, object]:
     """Where the compiled kernels are cached (``jit.cache_status``), with a note for the table: a read-only
     package folder and home are not a problem, but every new process then compiles again or uses a temp folder."""
     import marl_hss_sumo.env.kernels
-    import marl_hss_sumo.marl.rollout
+    import marl_hss_sumo.marl.mappo_actor
     import marl_hss_sumo.shield.barriers
     import marl_hss_sumo.sumo.simulation  # noqa: F401  (every module with kernels)
     from marl_hss_sumo.jit import cache_status
@@ -583,7 +583,7 @@ def train(
     episodes_per_update: Annotated[
         int | None,
         typer.Option(
-            min=1, help="Episodes per MAPPO update (default 20, which divides the evaluation period)."
+            min=1, help="Episodes per learner update (default 20, which divides the evaluation period)."
         ),
     ] = None,
     resume: Annotated[
@@ -592,7 +592,7 @@ def train(
     ] = None,
     overrides: SetOpt = None,
 ) -> None:
-    """Train MARL-HSS (MAPPO + Hybrid Safety Shield) on the on-ramp.
+    """Train MARL-HSS (a MARL learner, MAPPO by default, + Hybrid Safety Shield) on the on-ramp.
 
     Ctrl-C stops cleanly: the checkpoint of the last update is kept (checkpoints are written after every update)
     and `--resume RUN` replays the unfinished batch, so the result is the same as an uninterrupted run."""
@@ -654,7 +654,7 @@ def train(
             console.print(f"run directory: {run_dir}", highlight=False)
             with bar:
                 result = tr.train(
-                    _env_factory(config.to_dict(), shield), settings.mappo, tcfg, run_config=run_config,
+                    _env_factory(config.to_dict(), shield), settings.learner_config, tcfg, run_config=run_config,
                     manifest_extra=_sumo_extra(), progress=update,
                 )  # fmt: skip
     except WorkerError as err:  # the checkpoint of the last update is on disk: say how to go on from it
@@ -723,7 +723,7 @@ def _read_run(run: Path) -> dict:
 
 
 def _changed_scenario(scenario: dict, overrides: list[str], run: Path) -> dict:
-    """A run's scenario with ``--set`` scenario keys applied and validated (the caller refused mappo.*/train.*)."""
+    """A run's scenario with ``--set`` scenario keys applied and validated (the caller refused training keys)."""
     from pydantic import ValidationError
 
     from marl_hss_sumo.scenario import Scenario, _format_errors, apply_overrides

@@ -17,6 +17,7 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from marl_hss_sumo.marl.learner import learner_names
 from marl_hss_sumo.paths import data_dir
 from marl_hss_sumo.shield.params import ShieldParams
 from marl_hss_sumo.sumo.network import MERGE_END_X, ROAD_END_X
@@ -26,8 +27,9 @@ ShieldMode = Literal["hss", "none"]
 """``hss``: the Hybrid Safety Shield certifies every command; ``none``: the unsafe-MARL baseline."""
 
 
-TRAINING_SECTIONS = ("mappo", "train")
-"""``--set`` prefixes that are not the scenario's: MAPPO's and the schedule's settings (marl_hss_sumo.settings)."""
+TRAINING_SECTIONS = ("learner", *learner_names(), "train")
+"""``--set`` prefixes that are not the scenario's: the learner's choice and settings, and the schedule's
+(marl_hss_sumo.settings)."""
 
 
 class ScenarioError(ValueError):

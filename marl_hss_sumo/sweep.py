@@ -1,8 +1,8 @@
 """Sweeps: a grid of training runs, each trained and then evaluated on the held-out seeds, on Ray or here.
 
 A **cell** is one run: a scenario, a shield mode, a seed and its ``--set`` keys (the barrier among them). Its
-identity is a hash of its resolved settings (the scenario after every ``--set``, the shield, MAPPO's and the
-schedule's settings, the held-out episode count) and of the code's version, so a sweep started again skips the
+identity is a hash of its resolved settings (the scenario after every ``--set``, the shield, the learner's and
+the schedule's settings, the held-out episode count) and of the code's version, so a sweep started again skips the
 cells it finished and resumes an interrupted one from its checkpoint; a changed setting or a new code version is a
 new cell. The worker count is not part of it: it changes nothing but the wall time.
 
@@ -80,7 +80,7 @@ class Cell:
         return {
             "scenario": resolved.scenario.to_dict(),
             "shield": self.shield,
-            "mappo": asdict(resolved.mappo),
+            resolved.learner: asdict(resolved.learner_config),  # "mappo": {...} for the default learner
             "train": train,
             "heldout_episodes": self.heldout_episodes,
         }

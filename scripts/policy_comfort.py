@@ -20,7 +20,7 @@ from marl_hss_sumo.marl.trainer import heldout_seeds, load_actor, read_run_confi
 def comfort(run: Path, checkpoint: str = "best", episodes: int = 100) -> dict[str, float]:
     run_config = read_run_config(run)["run"]
     trained = load_actor(run / "checkpoints" / f"{checkpoint}.pt", run_config)
-    actor = trained.numpy_actor()
+    actor = trained.policy
     env = env_from_config(run_config["scenario"], run_config["shield"])
     spec = EnvSpec.from_env(env)
     probe = CommandProbe(env)

@@ -46,7 +46,11 @@ def test_set_reaches_mappo_and_the_schedule_with_types():
     assert sections["mappo"] == {"lr_actor": 3e-4, "actor_hidden": (64, 32), "clip_value_loss": True}
     assert sections["train"] == {"eval_every": 100}
     settings = resolve("light", ["mappo.epochs=3", "shield.barrier=braking"])
-    assert settings.mappo.epochs == 3 and settings.scenario.shield.barrier == "braking"
+    assert (
+        settings.learner == "mappo"
+        and settings.learner_config.epochs == 3
+        and settings.scenario.shield.barrier == "braking"
+    )
 
 
 @pytest.mark.parametrize(

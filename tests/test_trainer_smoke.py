@@ -211,7 +211,7 @@ def test_worker_error_is_reraised_with_its_traceback():
     with RolloutWorkers(make_failing_env, 2) as pool:
         from marl_hss_sumo.marl.mappo import MAPPO
 
-        params = MAPPO(pool.spec, MAPPOConfig()).actor_params()
+        params = MAPPO(pool.spec, MAPPOConfig()).rollout_policy()
         ok = pool.run(params, [EpisodeTask(s, (0, s)) for s in (0, 1)])
         assert len(ok) == 2
         with pytest.raises(WorkerError, match=r"(?s)failed:.*Traceback.*boom at seed 3") as err:
@@ -223,7 +223,7 @@ def test_a_hung_worker_is_an_error_naming_it_not_a_hang():
     from marl_hss_sumo.marl.mappo import MAPPO
 
     with RolloutWorkers(make_hanging_env, 2) as pool:  # the default timeout (300 s) while the workers warm up
-        params = MAPPO(pool.spec, MAPPOConfig()).actor_params()
+        params = MAPPO(pool.spec, MAPPOConfig()).rollout_policy()
         # A worker's first batch takes seconds on a loaded machine (2.5 s at a load of 6 on 2 cores); later ones,
         # milliseconds. So warm both up first, then time out after 5 s: hundreds of times a warm batch, so a slow
         # but live worker is never the one named.
@@ -246,7 +246,7 @@ def test_a_worker_that_died_between_batches_is_an_error_naming_it():
     from marl_hss_sumo.marl.mappo import MAPPO
 
     with RolloutWorkers(make_cue_match_env, 2) as pool:
-        params = MAPPO(pool.spec, MAPPOConfig()).actor_params()
+        params = MAPPO(pool.spec, MAPPOConfig()).rollout_policy()
         pool.run(params, [EpisodeTask(s, (0, s)) for s in (0, 1)])
         pool._procs[1].kill()
         pool._procs[1].join(5)

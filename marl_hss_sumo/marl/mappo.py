@@ -10,6 +10,10 @@ Read top to bottom:
    minibatches of the clipped surrogate + entropy bonus (actor) and the (optionally clipped) value loss
    (critic). Every mean is over the (agent, step) samples where the agent acted: absent, crashed or gone agents
    contribute nothing.
+5. The rollout policy: ``rollout_policy`` and ``policy_from_state`` give the actor compiled without torch
+   (:class:`~.mappo_actor.NumpyActor`), which the rollout workers play.
+
+It is the learner ``mappo`` of the registry (:mod:`.learner`).
 
 Not here, on purpose (see the README for what differs from the paper's code and from Yu et al.'s defaults):
 no recurrent policy, no value normalisation (PopArt/ValueNorm) — rewards are divided by ``reward_scale``
@@ -27,6 +31,7 @@ import torch
 from torch import nn
 
 from .buffer import EpisodeBatch, Trajectory
+from .mappo_actor import NumpyActor
 from .rollout import EnvSpec
 
 
@@ -144,6 +149,8 @@ def compute_gae(
 class MAPPO:
     """Shared actor + centralised critic, their Adam optimisers, and the PPO update."""
 
+    config_class = MAPPOConfig
+
     def __init__(self, spec: EnvSpec, config: MAPPOConfig, seed: int = 0):
         self.spec = spec
         self.config = config
@@ -157,6 +164,25 @@ class MAPPO:
     def actor_params(self) -> list[np.ndarray]:
         """The actor's weights as numpy arrays [W0, b0, W1, b1, ...] for ``rollout.NumpyActor``."""
         return [p.detach().numpy().copy() for p in self.actor.parameters()]
+
+    def rollout_policy(self) -> NumpyActor:
+        """The current actor, compiled without torch, for the rollouts."""
+        return NumpyActor(self.actor_params())
+
+    def act(
+        self, obs: np.ndarray, rng: np.random.Generator, deterministic: bool
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Actions and their log-probabilities for a batch of observations ``[n, obs_dim]``, as a rollout plays."""
+        return self.rollout_policy().act(obs, rng, deterministic)
+
+    @classmethod
+    def policy_from_state(cls, spec: EnvSpec, config: MAPPOConfig, state: dict[str, Any]) -> NumpyActor:
+        """The rollout actor of a checkpoint's ``state_dict()``; RuntimeError when its weights do not fit."""
+        # the network's initial weights, replaced at once, draw from a copy of torch's generator
+        with torch.random.fork_rng(devices=[]):
+            actor = mlp(spec.obs_dim, config.actor_hidden, spec.n_actions, out_gain=0.01)
+        actor.load_state_dict(state["actor"])
+        return NumpyActor([p.detach().numpy().copy() for p in actor.parameters()])
 
     # --- 1. from trajectories to a flat batch of acting samples ---------------------------------------------
     def prepare(self, trajectories: list[Trajectory]) -> dict[str, torch.Tensor]:

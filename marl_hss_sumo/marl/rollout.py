@@ -1,10 +1,8 @@
-"""Run an episode of a PettingZoo ``ParallelEnv`` with the shared actor (or several side by side on an env with the
-batch API: :func:`run_batch`), and record each as a ``Trajectory``.
+"""Run an episode of a PettingZoo ``ParallelEnv`` with a learner's rollout policy (or several side by side on an
+env with the batch API: :func:`run_batch`), and record each as a ``Trajectory``.
 
-No torch: the rollout uses a compiled copy of the actor MLP (:class:`NumpyActor`). For the few rows of a policy step
-it is several times faster than torch (no dispatcher, no autograd bookkeeping), it computes each row alone (so a
-batch of episodes gets the numbers each episode would get alone), and worker processes skip importing torch
-altogether. The learner recomputes log-probabilities with torch; both agree to ~1e-6.
+No torch: the policy is whatever the learner's ``rollout_policy()`` gives (:class:`~.learner.RolloutPolicy`; for
+MAPPO the compiled actor of :mod:`.mappo_actor`), so worker processes skip importing torch altogether.
 
 Episode randomness is explicit: the env is reset with ``seed`` and the policy samples from a numpy ``Generator``
 built from ``episode_rng_seed``, so an episode depends only on (actor weights, env seed, sampling seed), never on
@@ -15,14 +13,16 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from marl_hss_sumo.batch_api import BatchStep, has_batch_api
-from marl_hss_sumo.jit import jit
 
 from .buffer import Trajectory
+
+if TYPE_CHECKING:
+    from .learner import RolloutPolicy
 
 
 @dataclass(frozen=True)
@@ -52,103 +52,12 @@ class EnvSpec:
         return cls(agents, int(np.prod(obs_shapes.pop())), state_dim, action_ns.pop())
 
 
-@jit
-def _dense(x, w, b, relu):
-    """x @ w + b (w: [in, out]), then ReLU if ``relu``; row by row, each output's sum over the inputs in index order
-    and kept apart from ``out`` (so LLVM vectorises it across the outputs). Every row runs the same code on its own
-    numbers: a row's result never depends on the other rows, as a BLAS product's may."""
-    n_out = w.shape[1]
-    out = np.empty((x.shape[0], n_out), np.float32)
-    acc = np.empty(n_out, np.float32)
-    for r in range(x.shape[0]):
-        for j in range(n_out):
-            acc[j] = b[j]
-        for k in range(w.shape[0]):
-            xk, wk = x[r, k], w[k]
-            for j in range(n_out):
-                acc[j] += xk * wk[j]
-        for j in range(n_out):
-            out[r, j] = max(acc[j], np.float32(0.0)) if relu else acc[j]
-    return out
+def __getattr__(name: str) -> Any:
+    if name == "NumpyActor":  # its old home: it is MAPPO's rollout actor now
+        from .mappo_actor import NumpyActor
 
-
-@jit
-def _log_softmax(h):
-    """Each row's log-probabilities, in float32, in place."""
-    for r in range(h.shape[0]):
-        top = h[r, 0]
-        for j in range(1, h.shape[1]):
-            top = max(top, h[r, j])
-        total = np.float32(0.0)
-        for j in range(h.shape[1]):
-            h[r, j] -= top
-            total += np.exp(h[r, j])
-        log_total = np.log(total)
-        for j in range(h.shape[1]):
-            h[r, j] -= log_total
-    return h
-
-
-@jit
-def _choose(logp, uniforms, deterministic):
-    """Each row's action and its log-probability: the first most likely (``deterministic``), or by inverse-CDF
-    sampling with the row's uniform in [0, 1)."""
-    n, m = logp.shape
-    actions, chosen = np.empty(n, np.int64), np.empty(n, np.float32)
-    cdf = np.empty(m, np.float32)
-    for r in range(n):
-        a = 0
-        if deterministic:
-            for j in range(1, m):
-                if logp[r, j] > logp[r, a]:
-                    a = j
-        else:
-            total = np.float32(0.0)
-            for j in range(m):
-                total += np.exp(logp[r, j])
-                cdf[j] = total
-            u = uniforms[r] * np.float64(total)
-            for j in range(m):
-                a += np.float64(cdf[j]) < u
-            a = min(a, m - 1)
-        actions[r], chosen[r] = a, logp[r, a]
-    return actions, chosen
-
-
-class NumpyActor:
-    """The actor MLP (Linear-ReLU-...-Linear, logits) without torch, compiled row by row (:func:`_dense`), so that
-    one call can serve the rows of several episodes; built from ``MAPPO.actor_params()``."""
-
-    def __init__(self, params: Sequence[np.ndarray]):
-        # params = [W0, b0, W1, b1, ...] as in torch (W: [out, in]); keep W transposed for x @ W.
-        self.layers = [
-            (np.ascontiguousarray(params[k].T, dtype=np.float32), np.asarray(params[k + 1], np.float32))
-            for k in range(0, len(params), 2)
-        ]
-        self._no_uniforms = np.zeros(0)
-
-    def log_probs(self, obs: np.ndarray) -> np.ndarray:
-        h = np.ascontiguousarray(obs, dtype=np.float32)
-        for k, (w, b) in enumerate(self.layers):
-            h = _dense(h, w, b, k < len(self.layers) - 1)
-        return _log_softmax(h)
-
-    def act(
-        self, obs: np.ndarray, rng: np.random.Generator, deterministic: bool
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Actions and their log-probabilities for a batch of observations ``[n, obs_dim]``."""
-        return self.act_rows(obs, [obs.shape[0]], [rng], deterministic)
-
-    def act_rows(
-        self, obs: np.ndarray, counts: Sequence[int], rngs: Sequence[np.random.Generator], deterministic: bool
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`act` for several episodes in one call: episode e's ``counts[e]`` rows follow each other in
-        ``obs`` and sample with ``rngs[e]`` (one uniform per agent, so the stream is fixed by each rng alone)."""
-        if deterministic:
-            uniforms = self._no_uniforms
-        else:
-            uniforms = np.concatenate([rng.random(n) for rng, n in zip(rngs, counts, strict=True)])
-        return _choose(self.log_probs(obs), uniforms, deterministic)
+        return NumpyActor
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 # The observation settings that give a feature its meaning (``marl_hss_sumo.env.observation.kinematics`` divides
@@ -159,8 +68,7 @@ FEATURE_SCALES = ("x_scale", "y_scale", "v_scale", "heading_scale")
 
 @dataclass(frozen=True, eq=False)
 class TrainedActor:
-    """What playing a checkpoint's shared actor needs, and nothing of its critic: its weights as numpy arrays, the
-    sizes of its input and output, and the observation settings it trained on. Built by
+    """What playing a checkpoint's shared actor needs, and nothing of its critic: its rollout policy, the sizes of its input and output, and the observation settings it trained on. Built by
     :func:`marl_hss_sumo.marl.trainer.load_actor`; picklable without torch (worker processes get it as it is).
 
     Each CAV acts on its own observation, so the actor drives any number of cars: an env fits it when its
@@ -168,7 +76,7 @@ class TrainedActor:
     The agent count, the density and the spawn grid may differ."""
 
     source: str  # the checkpoint's path, for messages
-    params: tuple[np.ndarray, ...]  # [W0, b0, W1, b1, ...] as MAPPO.actor_params() gives them
+    policy: RolloutPolicy  # the learner's ``policy_from_state`` of the checkpoint
     obs_dim: int
     n_actions: int
     observation: dict[str, Any] | None  # the training scenario's ``observation`` section, when known
@@ -176,8 +84,14 @@ class TrainedActor:
     seed: int  # the run's seed (stochastic evaluation samples from SeedSequence([seed, 1, i]))
     episodes_done: int  # training episodes behind the checkpoint
 
-    def numpy_actor(self) -> NumpyActor:
-        return NumpyActor(self.params)
+    @property
+    def params(self) -> tuple[np.ndarray, ...]:
+        """The policy's weights, where it has them as a list of arrays (MAPPO's: [W0, b0, W1, b1, ...])."""
+        return tuple(self.policy.params)  # type: ignore[attr-defined]
+
+    def numpy_actor(self) -> RolloutPolicy:
+        """The old name of :attr:`policy`."""
+        return self.policy
 
     def check(self, obs_dim: int, n_actions: int, observation: dict[str, Any] | None = None) -> None:
         """ValueError naming what differs when an env with these spaces (and this ``observation`` section of its
@@ -215,7 +129,7 @@ class TrainedActor:
 
 def run_episode(
     env: Any,
-    policy: NumpyActor,
+    policy: RolloutPolicy,
     seed: int,
     *,
     deterministic: bool = False,
@@ -306,7 +220,7 @@ class _BatchOfOne:
 
 def run_batch(
     env: Any,
-    policy: NumpyActor,
+    policy: RolloutPolicy,
     seeds: Sequence[int],
     *,
     deterministic: bool = False,

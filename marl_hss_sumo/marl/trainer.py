@@ -1,8 +1,10 @@
-"""The training loop around MAPPO: seed schedule, parallel rollouts, evaluation, logging, checkpoints, resume.
+"""The training loop around a learner (:mod:`.learner`, MAPPO by default): seed schedule, parallel rollouts,
+evaluation, logging, checkpoints, resume.
 
-One iteration = play ``episodes_per_update`` training episodes with the current actor (on the workers), one MAPPO
-update, an evaluation when ``eval_every`` training episodes have passed, then ``checkpoints/last.pt``. Nothing
-here knows about SUMO: the env comes from a picklable ``env_factory() -> pettingzoo.ParallelEnv``.
+One iteration = play ``episodes_per_update`` training episodes with the current policy (on the workers), one
+update of the learner, an evaluation when ``eval_every`` training episodes have passed, then
+``checkpoints/last.pt``. Nothing here knows about SUMO: the env comes from a picklable
+``env_factory() -> pettingzoo.ParallelEnv``.
 
 Seed schedule (fixed, so that results do not depend on the number of workers):
 - training episode k (0-based, over the whole run) resets the env with seed ``seed·1,000,000 + k`` and samples
@@ -18,7 +20,7 @@ threads are fixed by ``TrainConfig.torch_threads``, not by the machine, to keep 
 
 Run directory::
 
-    RUN/config.json              {"mappo": MAPPOConfig, "train": TrainConfig, "run": the caller's dict (scenario…)}
+    RUN/config.json              {"learner": NAME, NAME: its config, "train": TrainConfig, "run": the caller's dict}
     RUN/manifest.json            git commit, Python, packages, seeds, workers, caller's extras, resume history
     RUN/metrics/episodes.csv     one row per training episode
     RUN/metrics/evaluations.csv  one row per evaluation
@@ -52,13 +54,13 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pandas as pd
 import torch
 
 from marl_hss_sumo import strict_json
 
-from .mappo import MAPPO, MAPPOConfig, mlp
+from . import learner as registry
+from .learner import Learner, RolloutPolicy
 from .rollout import EnvSpec, TrainedActor
 from .workers import EnvFactory, EpisodeTask, RolloutWorkers
 
@@ -76,7 +78,7 @@ class TrainConfig:
 
     # training episodes in the run (paper: 20,000)
     episodes: int = 20_000
-    # episodes per batch: one MAPPO update per batch, all its episodes on the same weights (20 divides 200)
+    # episodes per batch: one learner update per batch, all its episodes on the same weights (20 divides 200)
     episodes_per_update: int = 20
     # evaluate after every this many training episodes (paper: 200), and at the end
     eval_every: int = 200
@@ -191,7 +193,7 @@ def summarize(df: pd.DataFrame) -> dict[str, float]:
 
 def _evaluate(
     pool: RolloutWorkers,
-    params: Sequence[np.ndarray],
+    policy: RolloutPolicy,
     seeds: Sequence[int],
     *,
     deterministic: bool,
@@ -208,7 +210,7 @@ def _evaluate(
         )
         for i, s in enumerate(seeds)
     ]
-    results = pool.run(params, tasks)
+    results = pool.run(policy, tasks)
     return pd.DataFrame(
         [
             {"eval_episode": i, "env_seed": int(s), **m}
@@ -357,11 +359,22 @@ def _check_finite_rewards(results: Sequence[tuple[Any, Mapping[str, float]]], fi
             )
 
 
-def _check_finite_update(agent: Any, stats: Mapping[str, float], episodes: int) -> None:
+def _finite(state: Any) -> bool:
+    """Every floating-point tensor in a (nested) state dict is finite."""
+    if isinstance(state, torch.Tensor):
+        return not state.is_floating_point() or bool(torch.isfinite(state).all())
+    if isinstance(state, Mapping):
+        return all(_finite(v) for v in state.values())
+    if isinstance(state, list | tuple):
+        return all(_finite(v) for v in state)
+    return True
+
+
+def _check_finite_update(agent: Learner, stats: Mapping[str, float], episodes: int) -> None:
     bad = [k for k, v in stats.items() if not math.isfinite(v)]
-    if bad or not all(torch.isfinite(p).all() for p in agent.actor.parameters()):
+    if bad or not _finite(agent.state_dict()):
         raise NonFiniteError(
-            f"the MAPPO update after episode {episodes} gave non-finite {', '.join(bad) or 'weights'}; it was not "
+            f"the update after episode {episodes} gave non-finite {', '.join(bad) or 'weights'}; it was not "
             "saved: the last checkpoint is the last good state (lower the learning rates, or check the rewards)"
         )
 
@@ -403,7 +416,7 @@ class Trainer:
     def __init__(
         self,
         env_factory: EnvFactory,
-        mappo_config: MAPPOConfig,
+        learner_config: Any,
         train_config: TrainConfig,
         *,
         run_config: Mapping[str, Any] | None = None,
@@ -412,7 +425,8 @@ class Trainer:
         resuming: bool = False,
     ):
         self.env_factory = env_factory
-        self.mcfg = mappo_config
+        self.learner = registry.learner_of(learner_config)  # the registered name of the config's learner
+        self.mcfg = learner_config
         self.cfg = train_config
         self.run_config = dict(run_config or {})
         self._provenance = provenance(self.run_config)
@@ -461,17 +475,23 @@ class Trainer:
         _atomic_write_json(self.run_dir / "manifest.json", manifest)
 
     def _write_config(self) -> None:
-        config = {"mappo": self.mcfg.to_dict(), "train": asdict(self.cfg), "run": self.run_config}
+        config = {
+            "learner": self.learner,
+            self.learner: self.mcfg.to_dict(),
+            "train": asdict(self.cfg),
+            "run": self.run_config,
+        }
         _atomic_write_json(self.run_dir / "config.json", config)
 
     # --- checkpoints ----------------------------------------------------------------------------------------------
-    def _checkpoint(self, agent: MAPPO) -> dict[str, Any]:
+    def _checkpoint(self, agent: Learner) -> dict[str, Any]:
         return {
             "format": CHECKPOINT_FORMAT,
             "episodes_done": self.episodes_done,
             "updates_done": self.updates_done,
             "train_time_s": self.train_time_s,
-            "mappo_config": self.mcfg.to_dict(),
+            "learner": self.learner,
+            f"{self.learner}_config": self.mcfg.to_dict(),
             "train_config": asdict(self.cfg),
             "env_spec": asdict(agent.spec),
             "agent": agent.state_dict(),
@@ -481,13 +501,13 @@ class Trainer:
             "provenance": self._provenance,
         }
 
-    def _save(self, agent: MAPPO, best: bool) -> None:
+    def _save(self, agent: Learner, best: bool) -> None:
         ckpt = self._checkpoint(agent)
         if best:  # best before last: an interrupt in between leaves a last.pt that redoes this evaluation
             _atomic_torch_save(self.ckpt_dir / "best.pt", ckpt)
         _atomic_torch_save(self.ckpt_dir / "last.pt", ckpt)
 
-    def _restore(self, agent: MAPPO, ckpt: Mapping[str, Any]) -> None:
+    def _restore(self, agent: Learner, ckpt: Mapping[str, Any]) -> None:
         agent.load_state_dict(ckpt["agent"])
         torch.set_rng_state(ckpt["torch_rng"])
         self.episodes_done = int(ckpt["episodes_done"])
@@ -507,7 +527,7 @@ class Trainer:
         lock = _lock_run_dir(self.run_dir)  # before anything is written: a second train on it is refused
         try:
             with RolloutWorkers(self.env_factory, cfg.workers, copies=cfg.copies) as pool:
-                agent = MAPPO(pool.spec, self.mcfg, seed=cfg.seed)
+                agent = registry.learner_class(self.learner)(pool.spec, self.mcfg, seed=cfg.seed)
                 if self.resuming:
                     ckpt = load_checkpoint(self.ckpt_dir / "last.pt")
                     if (
@@ -572,7 +592,7 @@ class Trainer:
             tasks = [
                 EpisodeTask(train_env_seed(cfg.seed, k), (cfg.seed, 0, k)) for k in range(first, first + n)
             ]
-            results = pool.run(agent.actor_params(), tasks)
+            results = pool.run(agent.rollout_policy(), tasks)
             t_rollout = time.perf_counter()
             _check_finite_rewards(results, first)
             stats = agent.update([traj for traj, _ in results])
@@ -618,7 +638,7 @@ class Trainer:
                 t_eval = time.perf_counter()
                 df = _evaluate(
                     pool,
-                    agent.actor_params(),
+                    agent.rollout_policy(),
                     eval_seeds(cfg.eval_episodes),
                     deterministic=cfg.eval_deterministic,
                     sampling_seed=cfg.seed,
@@ -690,7 +710,7 @@ class Trainer:
 
 def train(
     env_factory: EnvFactory,
-    mappo_config: MAPPOConfig | None = None,
+    learner_config: Any = None,
     train_config: TrainConfig | None = None,
     *,
     run_config: Mapping[str, Any] | None = None,
@@ -699,6 +719,9 @@ def train(
 ) -> TrainResult:
     """Train a new run in ``train_config.run_dir`` (must not exist or be empty).
 
+    ``learner_config``: the config of a registered learner (:mod:`.learner`), which picks the learner; default
+    the default learner's defaults.
+
     ``env_factory``: a picklable callable (a top-level function, or ``functools.partial`` of one with picklable
     arguments) returning a PettingZoo ``ParallelEnv``; called once per worker. ``run_config`` is written as is into
     ``config.json["run"]`` (the CLI puts the scenario there, so that it can rebuild the factory for ``resume``);
@@ -706,7 +729,7 @@ def train(
     """
     trainer = Trainer(
         env_factory,
-        mappo_config or MAPPOConfig(),
+        learner_config if learner_config is not None else registry.config_class(registry.DEFAULT)(),
         train_config or TrainConfig(),
         run_config=run_config,
         manifest_extra=manifest_extra,
@@ -716,7 +739,8 @@ def train(
 
 
 def read_run_config(run_dir: str | Path) -> dict[str, Any]:
-    """``config.json`` of a run: {"mappo": ..., "train": ..., "run": ...} (the CLI rebuilds its env factory from it)."""
+    """``config.json`` of a run: {"learner": ..., NAME: ..., "train": ..., "run": ...} (the CLI rebuilds its env
+    factory from it; a run from before the registry has no "learner": its learner is ``learner.LEGACY``)."""
     return json.loads((Path(run_dir) / "config.json").read_text())
 
 
@@ -759,7 +783,7 @@ def resume(
     run_config = read_run_config(run_dir).get("run", {}) if (run_dir / "config.json").exists() else {}
     trainer = Trainer(
         env_factory,
-        MAPPOConfig.from_dict(ckpt["mappo_config"]),
+        checkpoint_learner_config(ckpt),
         tcfg,
         run_config=run_config,
         manifest_extra=manifest_extra,
@@ -815,6 +839,17 @@ def check_provenance(ckpt: Mapping[str, Any], run_config: Mapping[str, Any], pat
         )
 
 
+def checkpoint_learner(ckpt: Mapping[str, Any]) -> str:
+    """The name of the learner a checkpoint holds (one from before the registry: ``learner.LEGACY``)."""
+    return str(ckpt.get("learner", registry.LEGACY))
+
+
+def checkpoint_learner_config(ckpt: Mapping[str, Any]) -> Any:
+    """The config of the learner a checkpoint holds; UnknownLearner when this code has no such learner."""
+    name = checkpoint_learner(ckpt)
+    return registry.config_class(name).from_dict(ckpt[f"{name}_config"])
+
+
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
     """A checkpoint as a dict (see ``Trainer._checkpoint`` for its keys); ValueError if it is not one."""
     try:
@@ -868,28 +903,24 @@ def load_actor(path: str | Path, run_config: Mapping[str, Any] | None = None) ->
     if run_config is not None:
         check_provenance(ckpt, run_config, path)
     try:
-        spec, tcfg = ckpt["env_spec"], TrainConfig.from_dict(ckpt["train_config"])
-        obs_dim, n_actions = int(spec["obs_dim"]), int(spec["n_actions"])
-        hidden = MAPPOConfig.from_dict(ckpt["mappo_config"]).actor_hidden
-        state, episodes_done = ckpt["agent"]["actor"], int(ckpt["episodes_done"])
+        spec = EnvSpec(**{**ckpt["env_spec"], "agents": tuple(ckpt["env_spec"]["agents"])})
+        tcfg = TrainConfig.from_dict(ckpt["train_config"])
+        name, config = checkpoint_learner(ckpt), checkpoint_learner_config(ckpt)
+        state, episodes_done = ckpt["agent"], int(ckpt["episodes_done"])
+        policy = registry.learner_class(name).policy_from_state(spec, config, state)
     except (KeyError, ValueError, TypeError, AttributeError) as err:
         raise ValueError(f"{path} holds no actor this code can read ({type(err).__name__}: {err})") from None
-    # the network's initial weights, replaced at once, draw from a copy of torch's generator
-    with torch.random.fork_rng(devices=[]):
-        actor = mlp(obs_dim, hidden, n_actions, out_gain=0.01)
-    try:
-        actor.load_state_dict(state)
     except RuntimeError as err:
         first_line = (str(err).strip().splitlines() or [""])[0][:160]
         raise ValueError(
-            f"{path}: the actor's weights do not fit its env_spec ({obs_dim} features, {n_actions} actions) and "
-            f"mappo_config: the file is damaged ({first_line})"
+            f"{path}: the actor's weights do not fit its env_spec ({spec.obs_dim} features, {spec.n_actions} "
+            f"actions) and {name}_config: the file is damaged ({first_line})"
         ) from None
     scenario = (run_config or {}).get("scenario")
     observation = scenario.get("observation") if isinstance(scenario, Mapping) else None
     return TrainedActor(
-        source=str(path), params=tuple(p.detach().numpy().copy() for p in actor.parameters()), obs_dim=obs_dim,
-        n_actions=n_actions, observation=dict(observation) if isinstance(observation, Mapping) else None,
+        source=str(path), policy=policy, obs_dim=spec.obs_dim,
+        n_actions=spec.n_actions, observation=dict(observation) if isinstance(observation, Mapping) else None,
         deterministic=tcfg.eval_deterministic, seed=tcfg.seed, episodes_done=episodes_done,
     )  # fmt: skip
 
@@ -924,7 +955,7 @@ def evaluate_checkpoint(
         actor.check(pool.spec.obs_dim, pool.spec.n_actions, dict(observation) if observation else None)
         df = _evaluate(
             pool,
-            actor.params,
+            actor.policy,
             seeds,
             deterministic=actor.deterministic if deterministic is None else deterministic,
             sampling_seed=actor.seed if sampling_seed is None else sampling_seed,

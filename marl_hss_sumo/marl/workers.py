@@ -4,10 +4,10 @@
 
 Why processes: libsumo runs one simulation per process. Why 'spawn': a forked copy of a parent that has imported
 torch (OpenMP threads) or opened SUMO is not safe; spawn starts clean interpreters. Workers never import torch
-(see ``rollout.py``), so they start in about a second.
+(the policy they play is a learner's torch-free ``rollout_policy()``), so they start in about a second.
 
 Protocol, one ``Pipe`` per worker:
-    parent -> worker  ("weights", [W0, b0, ...])   once per batch, before its episodes
+    parent -> worker  ("policy", RolloutPolicy)      once per batch, before its episodes
                       ("run", chunk_id, [EpisodeTask, ...])   episodes played side by side
                       ("close",)
     worker -> parent  ("ready", EnvSpec)            once, after building the env
@@ -15,7 +15,7 @@ Protocol, one ``Pipe`` per worker:
                       ("error", traceback_text, "ExceptionType: message")
 
 Results do not depend on the number of workers or on ``copies``: every task carries its own env seed and sampling
-seed, every task of a call to ``run`` uses the same weights, an episode played beside others is the one played
+seed, every task of a call to ``run`` uses the same policy, an episode played beside others is the one played
 alone, and results come back in task order. Chunks of tasks are handed out dynamically (two in flight per worker)
 because episodes differ in length (a crash ends one early).
 """
@@ -34,12 +34,13 @@ import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection, wait
-from typing import Any
-
-import numpy as np
+from typing import TYPE_CHECKING, Any
 
 from .buffer import Trajectory
-from .rollout import EnvSpec, NumpyActor, run_batch, run_episode
+from .rollout import EnvSpec, run_batch, run_episode
+
+if TYPE_CHECKING:
+    from .learner import RolloutPolicy
 
 EnvFactory = Callable[[], Any]
 EpisodeResult = tuple[Trajectory | None, dict[str, float]]
@@ -86,7 +87,9 @@ class EpisodeTask:
     keep_trajectory: bool = True  # evaluation episodes only need the metrics
 
 
-def _play(env: Any, spec: EnvSpec, policy: NumpyActor, tasks: Sequence[EpisodeTask]) -> list[EpisodeResult]:
+def _play(
+    env: Any, spec: EnvSpec, policy: RolloutPolicy, tasks: Sequence[EpisodeTask]
+) -> list[EpisodeResult]:
     """A chunk (:func:`chunks`): several tasks side by side, or one alone."""
     if len(tasks) > 1:
         first = tasks[0]
@@ -157,17 +160,17 @@ def _worker_main(conn: Connection, env_factory: EnvFactory, copies: int = 1) -> 
         env = _build_env(env_factory, copies)
         spec = EnvSpec.from_env(env)
         conn.send(("ready", spec))
-        policy: NumpyActor | None = None
+        policy: RolloutPolicy | None = None
         while True:
             msg = conn.recv()
             if msg[0] == "close":
                 break
-            if msg[0] == "weights":
-                policy = NumpyActor(msg[1])
+            if msg[0] == "policy":
+                policy = msg[1]
             elif msg[0] == "run":
                 chunk_id, tasks = msg[1], msg[2]
                 if policy is None:
-                    raise RuntimeError("worker got an episode before any weights")
+                    raise RuntimeError("worker got an episode before any policy")
                 conn.send(("result", chunk_id, _play(env, spec, policy, tasks)))
     except (EOFError, BrokenPipeError):
         pass  # the parent went away; nothing to report to
@@ -285,12 +288,12 @@ class RolloutWorkers:
                 f"rollout worker {k} died (exit code {self._procs[k].exitcode}) before it got its next task"
             ) from None
 
-    def run(self, params: Sequence[np.ndarray], tasks: Sequence[EpisodeTask]) -> list[EpisodeResult]:
-        """Play ``tasks`` with the actor ``params`` (sent once to each worker); results in task order."""
+    def run(self, policy: RolloutPolicy, tasks: Sequence[EpisodeTask]) -> list[EpisodeResult]:
+        """Play ``tasks`` with ``policy`` (a learner's ``rollout_policy()``, sent once to each worker); results in
+        task order."""
         parts = chunks(tasks, self.n, self.copies)
         results: list[EpisodeResult | None] = [None] * len(tasks)
         if self._local_env is not None:
-            policy = NumpyActor(params)
             for part in parts:
                 for i, result in zip(
                     part, _play(self._local_env, self.spec, policy, [tasks[i] for i in part]), strict=True
@@ -299,7 +302,7 @@ class RolloutWorkers:
             return results  # type: ignore[return-value]
 
         for k in range(self.n):
-            self._send(k, ("weights", list(params)))
+            self._send(k, ("policy", policy))
         next_chunk = 0
         in_flight = [0] * self.n
 
