@@ -1,8 +1,10 @@
-"""MAPPO in PyTorch for any PettingZoo ParallelEnv with a shared Discrete action space; never imports SUMO.
+"""Learners (MAPPO in PyTorch) for any PettingZoo ParallelEnv with a shared Discrete action space; no SUMO.
 
-- ``mappo``:   MAPPOConfig, the networks, masked GAE, the PPO update (torch).
+- ``learner``: the Learner protocol and the registry, name -> learner class (no torch).
+- ``mappo``:   the learner ``mappo``: MAPPOConfig, the networks, masked GAE, the PPO update (torch).
+- ``mappo_actor``: MAPPO's rollout policy, the actor compiled without torch (numpy).
 - ``buffer``:  per-episode trajectories over the fixed agent pool, batching (numpy).
-- ``rollout``: one episode with a numpy copy of the actor (numpy).
+- ``rollout``: one episode with a learner's rollout policy (numpy).
 - ``workers``: parallel rollouts, one env per worker process (numpy).
 - ``trainer``: TrainConfig, train / resume / evaluate_checkpoint, the run directory (torch, pandas, tensorboard).
 - ``toy_env``: a tiny cooperative ParallelEnv for tests and smoke runs.

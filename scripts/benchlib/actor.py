@@ -4,7 +4,7 @@
 
 Episodes played side by side share one policy forward, so each row's log-probabilities must be the same whatever
 the batch holds, or an episode would depend on K and on its neighbours. Checked for ``NumpyActor.log_probs``
-(``rollout._dense``: each output's sum over the inputs in index order, every row the same code) and for a numpy
+(``mappo_actor._dense``: each output's sum over the inputs in index order, every row the same code) and for a numpy
 float32 matmul forward (BLAS, the rollout's actor up to version 0.2.0). Both run on the real sizes (the moderate
 scenario's 30 inputs, the default 2 × 128 actor) with random weights and inputs; times are the best of 5 rounds of
 ``--repeats`` calls.
@@ -17,7 +17,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from marl_hss_sumo.marl.rollout import NumpyActor
+from marl_hss_sumo.marl.mappo_actor import NumpyActor
 
 OBS_DIM, HIDDEN, ACTIONS = 30, (128, 128), 5  # the moderate scenario's observation, the default actor
 
