@@ -19,9 +19,10 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from marl_hss_sumo.env.kernels import NONE, snapshot_neighbours
 from marl_hss_sumo.env.merge_env import ACTION_NAMES, FASTER, LANE_LEFT, SLOWER, MergeEnv
 from marl_hss_sumo.env.observation import observation_space
+from marl_hss_sumo.env.state import NONE
+from marl_hss_sumo.env.topology import snapshot_neighbours
 from marl_hss_sumo.marl.rollout import NumpyActor, TrainedActor
 from marl_hss_sumo.scenario import Scenario
 from marl_hss_sumo.shield.barriers import leader_constraint

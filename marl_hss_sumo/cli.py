@@ -175,7 +175,7 @@ def doctor(
 def _numba_cache() -> dict[str, object]:
     """Where the compiled kernels are cached (``jit.cache_status``), with a note for the table: a read-only
     package folder and home are not a problem, but every new process then compiles again or uses a temp folder."""
-    import marl_hss_sumo.env.kernels
+    import marl_hss_sumo.env.merge_env
     import marl_hss_sumo.marl.rollout
     import marl_hss_sumo.shield.barriers
     import marl_hss_sumo.sumo.simulation  # noqa: F401  (every module with kernels)

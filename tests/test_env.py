@@ -11,7 +11,7 @@ import pytest
 from pettingzoo.test import parallel_api_test, parallel_seed_test
 
 from marl_hss_sumo.audit import run_audit
-from marl_hss_sumo.env import kernels
+from marl_hss_sumo.env import topology
 from marl_hss_sumo.env.merge_env import FASTER, IDLE, LANE_LEFT, SLOWER, MergeEnv
 from marl_hss_sumo.scenario import Spawn, load_scenario
 from marl_hss_sumo.sumo import network as road
@@ -287,8 +287,10 @@ def test_after_an_abort_the_car_may_ask_again_at_once_and_the_rule_decides(make)
             env._apply_actions(np.array([env._slot["cav_0"]]), np.array([LANE_LEFT]))
             change = env._lane_changes[0]
             assert {change["origin"], change["goal"]} == {-6.0, -2.0} and change["target"] == -2.0
-            topo = np.empty(2, kernels.TOPOLOGY)
-            kernels.neighbours(env.road_constants, env._cars, env._lane_changes, np.array([0, 1]), True, topo)
+            topo = np.empty(2, topology.TOPOLOGY)
+            topology.neighbours(
+                env.road_constants, env._cars, env._lane_changes, np.array([0, 1]), True, topo
+            )
             assert topo["leader"][1] == 0  # the main-lane car behind still has it as its leader
     # Asked at once, turned down midway by the rule: the second abort comes within 2 policy steps of the first
     # (1 on SUMO 1.15 and 1.28; one step of slack for SUMO's lateral dynamics, which move between versions),

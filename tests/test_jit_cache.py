@@ -8,7 +8,7 @@ import shutil
 import pytest
 
 from marl_hss_sumo import jit as jit_module
-from marl_hss_sumo.env import kernels
+from marl_hss_sumo.env import state
 
 
 @pytest.fixture
@@ -40,7 +40,7 @@ def test_relative_and_absolute_imports_are_both_followed():
 
 
 def test_a_kernels_cache_stamp_holds_the_digest():
-    if jit_module._KERNELS[f"{kernels.__name__}.committed"][1] == "none":
+    if jit_module._KERNELS[f"{state.__name__}.committed"][1] == "none":
         pytest.skip("kernels are compiled without a cache here")
-    stamp = kernels.committed._cache._impl.locator.get_source_stamp()
+    stamp = state.committed._cache._impl.locator.get_source_stamp()
     assert stamp[1] == jit_module.kernel_sources_digest()

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from marl_hss_sumo.env import kernels
+from marl_hss_sumo.env import reward, state
 from marl_hss_sumo.env.merge_env import TERMS, reward_constants
 from marl_hss_sumo.scenario import RewardConfig, Spawn, load_scenario
 from marl_hss_sumo.sumo.simulation import ACCEL, MAIN
@@ -17,17 +17,17 @@ W = reward_constants(
 
 def _terms(speed=25.0, x=200.0, accel_lane=False, gap=1e9, crashed=False):
     """The reward kernel's terms for one car whose centre is at ``x``."""
-    cars = np.zeros(1, kernels.CAR)
+    cars = np.zeros(1, state.CAR)
     cars["speed"], cars["lane"], cars["headway_gap"], cars["leader"] = (
         speed,
         ACCEL if accel_lane else MAIN,
         gap,
-        kernels.NONE,
+        state.NONE,
     )
-    cars["follower"] = cars["ahead"] = cars["behind"] = kernels.NONE
-    road = np.zeros(1, kernels.ROAD)[0]
+    cars["follower"] = cars["ahead"] = cars["behind"] = state.NONE
+    road = np.zeros(1, state.ROAD)[0]
     road["accel"] = ACCEL
-    terms, local, regional = kernels.rewards(W, road, cars, np.array([0]), np.array([crashed]), np.array([x]))
+    terms, local, regional = reward.rewards(W, road, cars, np.array([0]), np.array([crashed]), np.array([x]))
     assert local[0] == regional[0] == pytest.approx(terms[:, 0].sum())  # alone: its own reward
     return {k: float(v) for k, v in zip(TERMS, terms[:, 0], strict=True)}
 

@@ -6,8 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from marl_hss_sumo.env.kernels import NONE, snapshot_neighbours
 from marl_hss_sumo.env.merge_env import IDLE, SLOWER, MergeEnv
+from marl_hss_sumo.env.state import NONE
+from marl_hss_sumo.env.topology import snapshot_neighbours
 from marl_hss_sumo.scenario import Spawn, load_scenario
 from marl_hss_sumo.sumo import network as road
 

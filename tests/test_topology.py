@@ -8,14 +8,14 @@ import math
 import numpy as np
 import pytest
 
-from marl_hss_sumo.env import kernels
-from marl_hss_sumo.env.kernels import NONE
+from marl_hss_sumo.env import motion, state, topology
+from marl_hss_sumo.env.state import NONE
 from marl_hss_sumo.jit import record
 from marl_hss_sumo.sumo.simulation import ACCEL, MAIN, RAMP
 
 MAIN_Y, ACCEL_Y, WALL_X = -2.0, -6.0, 420.0
 ROAD = record(
-    kernels.ROAD, half_width=1.0, wall_x=WALL_X, band_hi=-4.0, accel_y=ACCEL_Y, main_y=MAIN_Y, ramp=RAMP,
+    state.ROAD, half_width=1.0, wall_x=WALL_X, band_hi=-4.0, accel_y=ACCEL_Y, main_y=MAIN_Y, ramp=RAMP,
     main=MAIN, accel=ACCEL, gain=1.0, a_min=-12.5, a_max=6.0, dt=1 / 15, min_speed=0.1, settle=0.05, reach=180.0,
 )  # fmt: skip
 
@@ -23,13 +23,13 @@ ROAD = record(
 def search(x, y, lane_changes=(), followers=True):
     """``lane_changes``: (car, target, goal, origin) tuples."""
     n = len(x)
-    cars = np.zeros(n, kernels.CAR)
+    cars = np.zeros(n, state.CAR)
     cars["x"], cars["y"], cars["length"] = x, y, 5.0
-    changes = np.full(n, np.nan, kernels.LANE_CHANGE)
+    changes = np.full(n, np.nan, state.LANE_CHANGE)
     for car, target, goal, origin in lane_changes:
         changes[car] = (target, goal, origin)
-    out = np.empty(n, kernels.TOPOLOGY)
-    kernels.neighbours(ROAD, cars, changes, np.arange(n), followers, out)
+    out = np.empty(n, topology.TOPOLOGY)
+    topology.neighbours(ROAD, cars, changes, np.arange(n), followers, out)
     return out
 
 
@@ -91,18 +91,18 @@ def test_past_the_dead_end_there_is_no_wall():
 
 
 def test_the_shield_rows_of_a_step_are_each_cars_leader_then_its_other_obstacles():
-    """kernels.prepare: car 0 on the acceleration lane near the dead end, straddling towards the main lane behind
+    """motion.prepare: car 0 on the acceleration lane near the dead end, straddling towards the main lane behind
     car 1 (main lane) with car 2 ahead in the acceleration lane: three rows for it."""
     n = 3
-    cars = np.zeros(n, kernels.CAR)
+    cars = np.zeros(n, state.CAR)
     cars["target_speed"] = 30.0
-    changes = np.full(n, np.nan, kernels.LANE_CHANGE)
+    changes = np.full(n, np.nan, state.LANE_CHANGE)
     changes[0] = (MAIN_Y, MAIN_Y, ACCEL_Y)
-    counts = np.zeros(n, kernels.COUNTS)
+    counts = np.zeros(n, state.COUNTS)
     counts["min_th"] = np.inf
     columns = np.array([[380.0, 410.0, 395.0], [-4.5, MAIN_Y, ACCEL_Y], [20.0, 25.0, 10.0], [0.0, 0.0, 0.0]])
     lane = np.array([ACCEL, MAIN, ACCEL])
-    v, c, v_ll, owner, gap, lead_v, *_ = kernels.prepare(
+    v, c, v_ll, owner, gap, lead_v, *_ = motion.prepare(
         ROAD, cars, changes, counts, np.arange(n), columns, lane, np.full(n, 5.0), np.ones(n)
     )
     rows = sorted(zip(owner.tolist(), gap.tolist(), lead_v.tolist(), strict=True))
@@ -117,9 +117,9 @@ def test_the_shield_rows_of_a_step_are_each_cars_leader_then_its_other_obstacles
 
 
 def test_count_rows_puts_every_counter_in_its_named_row():
-    counts = np.zeros(4, kernels.COUNTS)
-    for k, name in enumerate(kernels.COUNTS.names):
+    counts = np.zeros(4, state.COUNTS)
+    for k, name in enumerate(state.COUNTS.names):
         counts[name] = np.arange(4) * 10 + k
-    rows = kernels.count_rows(counts, np.array([3, 1]))
-    for k, name in enumerate(kernels.COUNT_ROWS):
+    rows = motion.count_rows(counts, np.array([3, 1]))
+    for k, name in enumerate(motion.COUNT_ROWS):
         assert rows[k].tolist() == counts[name][[3, 1]].tolist(), name

@@ -6,7 +6,8 @@ One ``step()`` is one policy step (``policy_period`` SUMO steps), in named stage
     → _after_step (regional neighbours) → _observe → _rewards → _done → _infos
 
 With ``shield="hss"`` the Hybrid Safety Shield certifies the motion layer's commands; with ``shield="none"``
-(the unsafe-MARL baseline) they go to SUMO unfiltered. The physics is :mod:`marl_hss_sumo.env.kernels`, the
+(the unsafe-MARL baseline) they go to SUMO unfiltered. The physics is in the concern modules beside this one
+(:mod:`.topology`, :mod:`.motion`, :mod:`.observation`, :mod:`.reward`), the
 shield :func:`marl_hss_sumo.shield.barriers.certify_rows`: each written once.
 
 ``copies=K`` runs up to K episodes side by side in one SUMO (K copies of the road, one group of agent slots each),
@@ -32,9 +33,10 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from marl_hss_sumo.batch_api import BatchStep
-from marl_hss_sumo.env import kernels
+from marl_hss_sumo.env import motion, reward, topology
 from marl_hss_sumo.env import observation as obs_mod
-from marl_hss_sumo.env.kernels import CAR, COUNTS, LANE_CHANGE, NONE, REWARD, ROAD
+from marl_hss_sumo.env.reward import REWARD
+from marl_hss_sumo.env.state import CAR, COUNTS, LANE_CHANGE, NONE, ROAD
 from marl_hss_sumo.env.view import EpisodeView, episode_view
 from marl_hss_sumo.jit import record
 from marl_hss_sumo.scenario import RewardConfig, Scenario, ShieldMode, Spawn, draw_spawns, load_scenario
@@ -525,7 +527,7 @@ class MergeEnv(ParallelEnv):
         cars["target_speed"][slot_array] = self._target_speeds[
             self.scenario.motion.initial_target_speed_index
         ]
-        kernels.remember(
+        motion.remember(
             self.road_constants, cars, self._lane_changes, slot_array, snap.columns, snap.lane, snap.length
         )
         return slot_array, self._observe(slot_array)
@@ -555,7 +557,7 @@ class MergeEnv(ParallelEnv):
         terminated, truncated = self._done(
             starts, active, gone_mask, {s // self._pool for s in crashed_slots}
         )
-        rows = kernels.count_rows(counts, slots)
+        rows = motion.count_rows(counts, slots)
         self._accumulate(slots, starts, active, rows)
         names = [self._name_of(s) for s in slot_list]
         for g in active:
@@ -604,7 +606,7 @@ class MergeEnv(ParallelEnv):
                 self._episodes[g].vehicle_steps += n
             cos_heading = np.cos(snap.heading)
             if self._solve is None:  # closed form or unshielded: one compiled call for every episode
-                commands = kernels.substep_groups(
+                commands = motion.substep_groups(
                     self.road_constants, self._shield_constants, self.shield is not None, self._cars,
                     self._lane_changes, counts, idx, starts, snap.columns, snap.lane, snap.length, cos_heading,
                 )  # fmt: skip
@@ -636,7 +638,7 @@ class MergeEnv(ParallelEnv):
             a, b = int(starts[g]), int(starts[g + 1])
             if a == b:
                 continue
-            rows = kernels.prepare(
+            rows = motion.prepare(
                 self.road_constants, self._cars, self._lane_changes, counts, idx[a:b], snap.columns[:, a:b],
                 snap.lane[a:b], snap.length[a:b], cos_heading[a:b],
             )  # fmt: skip
@@ -644,7 +646,7 @@ class MergeEnv(ParallelEnv):
             self._episodes[g].solver_fallbacks += fallback  # Clarabel gave no answer: the closed form did
             result = np.empty(b - a, RESULT)
             certify_rows(self._shield_constants, *rows, solved, result)
-            v_cmd[a:b], lateral[a:b], commands = kernels.decide(
+            v_cmd[a:b], lateral[a:b], commands = motion.decide(
                 self._cars, self._lane_changes, counts, idx[a:b], result
             )
             sideways += commands
@@ -673,7 +675,7 @@ class MergeEnv(ParallelEnv):
             mine = np.flatnonzero(np.isin(idx // self._pool, list(groups)))
             idx, columns, lane, length = idx[mine], columns[:, mine], lane[mine], length[mine]
             names = [names[i] for i in mine.tolist()]
-        kernels.remember(self.road_constants, self._cars, self._lane_changes, idx, columns, lane, length)
+        motion.remember(self.road_constants, self._cars, self._lane_changes, idx, columns, lane, length)
         return idx, names
 
     def _actuate(self, names: list[str], v_cmd: np.ndarray, lateral: np.ndarray, sideways: int) -> None:
@@ -698,14 +700,14 @@ class MergeEnv(ParallelEnv):
             for name in crashed:
                 groups[self._slot[name] // self._pool].append(self._slot[name])
             idx = np.array([slot for group in groups for slot in group], dtype=np.int64)
-        kernels.regional_neighbours_groups(
+        topology.regional_neighbours_groups(
             self.road_constants, self._cars, self._lane_changes, idx, self._starts(idx)
         )
 
     def _observe(self, slots: np.ndarray, starts: np.ndarray | None = None) -> np.ndarray:
         centre, kin = self._kinematics()
         cfg = self.scenario.observation
-        return kernels.observations_groups(
+        return obs_mod.observations_groups(
             kin[slots], centre[slots], self._cars["y"][slots], cfg.neighbours, cfg.perception_range,
             self._starts(slots) if starts is None else starts,
         )  # fmt: skip
@@ -714,7 +716,7 @@ class MergeEnv(ParallelEnv):
         self, slots: np.ndarray, crashed: np.ndarray
     ) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
         # no group form: a car's regional neighbours are slots of its own episode (regional_neighbours_groups)
-        terms, local, regional = kernels.rewards(
+        terms, local, regional = reward.rewards(
             self._reward, self.road_constants, self._cars, slots, crashed, self._kinematics()[0]
         )
         return dict(zip(TERMS, terms, strict=True)), local, regional
@@ -740,7 +742,7 @@ class MergeEnv(ParallelEnv):
 
     def _infos(self, acting, slots, counts, crashed, terms, local) -> dict[str, dict[str, Any]]:
         speed = self._cars["speed"][slots].tolist()
-        row = dict(zip(kernels.COUNT_ROWS, counts.tolist(), strict=True))
+        row = dict(zip(motion.COUNT_ROWS, counts.tolist(), strict=True))
         term_lists = {f"reward_{key}": values.tolist() for key, values in terms.items()}
         infos = {}
         for i, agent in enumerate(acting):
@@ -803,9 +805,9 @@ class MergeEnv(ParallelEnv):
     def _accumulate(
         self, slots: np.ndarray, starts: np.ndarray, active: list[int], counts: np.ndarray
     ) -> None:
-        """Episode totals from the policy step's :func:`kernels.count_rows` of the cars that acted (the only ones
+        """Episode totals from the policy step's :func:`motion.count_rows` of the cars that acted (the only ones
         with counts)."""
-        min_th_row = kernels.COUNT_ROWS.index("min_th")
+        min_th_row = motion.COUNT_ROWS.index("min_th")
         for g in active:
             a, b, episode = starts[g], starts[g + 1], self._episodes[g]
             # np.mean's own sum and division, without its overhead: the same float
@@ -813,7 +815,7 @@ class MergeEnv(ParallelEnv):
             episode.speed_sum += float(np.add.reduce(speeds) / len(speeds))
             episode.min_th = min(episode.min_th, float(np.minimum.reduce(counts[min_th_row, a:b])))
             for name, total in zip(
-                kernels.COUNT_ROWS, np.add.reduce(counts[:, a:b], axis=1).tolist(), strict=True
+                motion.COUNT_ROWS, np.add.reduce(counts[:, a:b], axis=1).tolist(), strict=True
             ):
                 if name in episode.totals:
                     episode.totals[name] += int(total)

@@ -87,7 +87,7 @@ PARTS = [
     ("Simulation.kinematics", None),  # in _simulate and _after_step, counted in both
     ("Simulation.set_speeds", "_actuate"),
     ("Simulation.move_lateral", "_actuate"),
-    ("kernels.substep_groups", "_simulate"),
+    ("motion.substep_groups", "_simulate"),
     ("_actuate", "_simulate"),
     ("_simulate", None),
     ("_after_step", None),
@@ -100,12 +100,12 @@ PARTS = [
 
 
 def breakdown(seeds: list[int]) -> None:
-    from marl_hss_sumo.env import kernels
+    from marl_hss_sumo.env import motion
 
     timers = Timers()
     env = MergeEnv(load_scenario("moderate"), shield="hss")
     env.sim.api = ApiProxy(env.sim.api, timers)
-    timers.wrap(kernels, "substep_groups", "kernels.substep_groups")
+    timers.wrap(motion, "substep_groups", "motion.substep_groups")
     for attr in ("step", "kinematics", "set_speeds", "move_lateral"):
         timers.wrap(env.sim, attr, f"Simulation.{attr}")
     for label, _ in PARTS:

@@ -1,0 +1,163 @@
+"""The motion layer and the lane-change state machine, around the shield: per SUMO step, remember the snapshot,
+turn each car's target speed into a request (the low-level controller), build the shield's rows, and after the
+shield start, continue, refuse or abort each requested lane change (the lateral rule's verdict).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from marl_hss_sumo.env.state import COUNTS, NONE, committed
+from marl_hss_sumo.env.topology import TOPOLOGY, neighbours
+from marl_hss_sumo.jit import jit
+from marl_hss_sumo.shield.barriers import CLOSED_FORM, RESULT, certify_rows
+
+
+@jit
+def remember(road, cars, lane_changes, idx, columns, lane, length):
+    """A snapshot (``columns``: x, y, speed, heading × n) into the cars' slots; lane changes that reached their
+    goal settle, and past the dead end only the main lane is left to steer to."""
+    for i in range(idx.shape[0]):
+        car, change = cars[idx[i]], lane_changes[idx[i]]
+        car.x, car.y, car.speed, car.heading = columns[0, i], columns[1, i], columns[2, i], columns[3, i]
+        car.lane, car.length = lane[i], length[i]
+        if lane[i] == road.main:
+            car.merged = True
+        if change.goal == change.goal:  # moving sideways
+            settled = abs(car.y - change.goal) < road.settle
+            if car.x > road.wall_x and change.goal == road.accel_y:
+                change.goal = road.main_y
+            if settled:
+                change.goal = change.target = math.nan
+
+
+@jit
+def prepare(road, cars, lane_changes, counts, idx, columns, lane, length, cos_heading):
+    """One SUMO step up to the shield: remember the snapshot, search the neighbours, update the headways, run the
+    motion layer and build the shield's rows. Returns :func:`~marl_hss_sumo.shield.barriers.certify_rows`'
+    arguments (v, c, v_ll, owner, gap, lead_v, tl_gap, tl_v, tr_gap, tr_v, changing)."""
+    remember(road, cars, lane_changes, idx, columns, lane, length)
+    n = idx.shape[0]
+    topo = np.empty(n, TOPOLOGY)
+    neighbours(road, cars, lane_changes, idx, False, topo)
+    v, c, v_ll = columns[2].copy(), np.ones(n), np.empty(n)
+    tl_gap, tl_v, tr_gap, tr_v = np.empty(n), np.zeros(n), np.empty(n), np.zeros(n)
+    changing = np.zeros(n, np.bool_)
+    owner, gap, lead_v = np.empty(4 * n, np.int64), np.empty(4 * n), np.empty(4 * n)
+    for i in range(n):  # each car's own leader (or nobody: gap inf) is its first row
+        t, car = topo[i], cars[idx[i]]
+        car.headway_gap = t.physical_gap
+        counts[idx[i]].min_th = min(counts[idx[i]].min_th, t.physical_gap / max(v[i], road.min_speed))
+        a_ll = min(max(road.gain * (car.target_speed - v[i]), road.a_min), road.a_max)
+        v_ll[i] = max(0.0, v[i] + a_ll * road.dt)
+        # SUMO advances a car along its lane by v·dt: only the ramp's own direction shortens progress along x
+        if lane[i] == road.ramp:
+            c[i] = cos_heading[i]
+        owner[i], gap[i], lead_v[i] = i, t.leader_gap, v[t.leader] if t.leader >= 0 else 0.0
+        changing[i] = lane_changes[idx[i]].target == lane_changes[idx[i]].target
+        tl_gap[i], tr_gap[i] = t.target_lead_gap, t.target_rear_gap
+        if t.target_lead >= 0:
+            tl_v[i] = v[t.target_lead]
+        if t.target_rear >= 0:
+            tr_v[i] = v[t.target_rear]
+    # more obstacles: the leaders of the lanes a sideways-moving car is between (when not its own leader), then
+    # the dead end; in this order, all cars per kind (cvxpy solves the rows as one batch, whose numerics it sets)
+    rows = n
+    for kind in range(3):
+        for i in range(n):
+            t = topo[i]
+            j, g = (t.origin_leader, t.origin_gap) if kind == 0 else (t.goal_leader, t.goal_gap)
+            if kind == 2:
+                j, g = NONE, t.wall_gap
+            if (j >= 0 and j != t.leader) or (j == NONE and g < math.inf):
+                owner[rows], gap[rows], lead_v[rows] = i, g, v[j] if j >= 0 else 0.0
+                rows += 1
+    return v, c, v_ll, owner[:rows], gap[:rows], lead_v[:rows], tl_gap, tl_v, tr_gap, tr_v, changing
+
+
+@jit
+def unshielded(v_ll, out):
+    """What :func:`certify_rows` would say if it let every request through (the unsafe-MARL baseline)."""
+    for i in range(v_ll.shape[0]):
+        out[i].v_safe, out[i].lc_allowed, out[i].intervened, out[i].infeasible = v_ll[i], True, False, False
+
+
+@jit
+def decide(cars, lane_changes, counts, idx, result):
+    """After the shield: count its events, and start, continue, refuse or abort each requested lane change as
+    the lateral rule says. Returns (the speed to command to each car, the sideways distance to command to each
+    (nan: none), how many sideways commands there are)."""
+    n = idx.shape[0]
+    v_cmd, lateral, commands = np.empty(n), np.full(n, math.nan), 0
+    for i in range(n):
+        s, r = idx[i], result[i]
+        count, change, y = counts[s], lane_changes[s], cars[s].y
+        v_cmd[i] = r.v_safe
+        count.intervened += r.intervened
+        count.infeasible += r.infeasible
+        if change.target != change.target:  # no lane change requested
+            continue
+        started = change.goal == change.goal
+        commands += 1  # below, unless refused
+        if r.lc_allowed or (started and committed(change, y)):
+            change.goal = change.target
+            lateral[i] = change.target - y
+            count.committed_despite_check += not r.lc_allowed
+        elif started:  # the rule failed midway: back to the origin lane, both lanes occupied until it settles
+            change.goal, change.origin, change.target = change.origin, change.target, math.nan
+            lateral[i] = change.goal - y
+            count.aborted += 1
+        else:  # refused before it started: nothing moved
+            change.target = math.nan
+            count.refused += 1
+            commands -= 1
+    return v_cmd, lateral, commands
+
+
+@jit
+def substep(road, shield, shielded, cars, lane_changes, counts, idx, columns, lane, length, cos_heading):
+    """:func:`prepare`, the closed-form shield (``shielded``) or none, and :func:`decide` in one compiled call
+    (a solver such as cvxpy runs between the three from Python instead). Returns :func:`decide`'s commands."""
+    rows = prepare(road, cars, lane_changes, counts, idx, columns, lane, length, cos_heading)
+    result = np.empty(idx.shape[0], RESULT)
+    if shielded:
+        certify_rows(shield, *rows, CLOSED_FORM, result)
+    else:
+        unshielded(rows[2], result)
+    return decide(cars, lane_changes, counts, idx, result)
+
+
+@jit
+def substep_groups(
+    road, shield, shielded, cars, lane_changes, counts, idx, starts, columns, lane, length, cos_heading
+):
+    """:func:`substep` of each group (the cars ``idx[starts[g]:starts[g + 1]]``) in one compiled call. Returns
+    :func:`decide`'s commands for all cars, in ``idx`` order, and the number of sideways commands."""
+    n = idx.shape[0]
+    v_cmd, lateral, commands = np.empty(n), np.empty(n), 0
+    for g in range(starts.shape[0] - 1):
+        a, b = starts[g], starts[g + 1]
+        if a < b:
+            v, lat, c = substep(
+                road, shield, shielded, cars, lane_changes, counts, idx[a:b], columns[:, a:b], lane[a:b],
+                length[a:b], cos_heading[a:b],
+            )  # fmt: skip
+            v_cmd[a:b], lateral[a:b] = v, lat
+            commands += c
+    return v_cmd, lateral, commands
+
+
+COUNT_ROWS = COUNTS.names  # count_rows' rows (tests/test_topology.py checks every field lands in its row)
+
+
+@jit
+def count_rows(counts, slots):
+    """The ``COUNTS`` of the cars in ``slots`` as one float array, row k the field ``COUNT_ROWS[k]``."""
+    out = np.empty((6, slots.shape[0]))
+    for i in range(slots.shape[0]):
+        c = counts[slots[i]]
+        out[0, i], out[1, i], out[2, i] = c.intervened, c.infeasible, c.aborted
+        out[3, i], out[4, i], out[5, i] = c.refused, c.committed_despite_check, c.min_th
+    return out
