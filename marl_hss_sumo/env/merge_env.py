@@ -709,7 +709,7 @@ class MergeEnv(ParallelEnv):
         cfg = self.scenario.observation
         return obs_mod.observations_groups(
             kin[slots], centre[slots], self._cars["y"][slots], cfg.neighbours, cfg.perception_range,
-            self._starts(slots) if starts is None else starts,
+            obs_mod.RELATIVE, self._starts(slots) if starts is None else starts,
         )  # fmt: skip
 
     def _rewards(
