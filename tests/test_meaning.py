@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from marl_hss_sumo.env import reward, state
-from marl_hss_sumo.env.merge_env import TERMS, reward_constants
+from marl_hss_sumo.env.reward import TERMS, reward_constants
 from marl_hss_sumo.scenario import RewardConfig, Spawn, load_scenario
 from marl_hss_sumo.sumo.simulation import ACCEL, MAIN
 

@@ -35,11 +35,11 @@ from pettingzoo import ParallelEnv
 from marl_hss_sumo.batch_api import BatchStep
 from marl_hss_sumo.env import motion, reward, topology
 from marl_hss_sumo.env import observation as obs_mod
-from marl_hss_sumo.env.reward import REWARD
+from marl_hss_sumo.env.reward import TERMS, reward_constants
 from marl_hss_sumo.env.state import CAR, COUNTS, LANE_CHANGE, NONE, ROAD
 from marl_hss_sumo.env.view import EpisodeView, episode_view
 from marl_hss_sumo.jit import record
-from marl_hss_sumo.scenario import RewardConfig, Scenario, ShieldMode, Spawn, draw_spawns, load_scenario
+from marl_hss_sumo.scenario import Scenario, ShieldMode, Spawn, draw_spawns, load_scenario
 from marl_hss_sumo.shield.barriers import RESULT, certify_rows
 from marl_hss_sumo.shield.barriers import constants as shield_constants
 from marl_hss_sumo.shield.shield import HybridSafetyShield
@@ -48,10 +48,8 @@ from marl_hss_sumo.sumo.simulation import ACCEL, MAIN, RAMP, Simulation
 
 LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = range(5)
 ACTION_NAMES = ("lane_left", "idle", "lane_right", "faster", "slower")
-TERMS = ("collision", "high_speed", "headway", "merging_lane")  # the reward's terms, in summation order
 LANE_CHANGE_DONE = 0.05  # [m] within this of the target lane centre a lane change is complete
 MIN_SPEED_FOR_HEADWAY = 0.1  # [m/s] time headway = gap / max(v, this)
-MIN_GAP_FOR_LOG = 0.1  # [m] the headway log is undefined at contact; clamp so the cost stays finite
 NO_ACTION = -1  # step_batch: an agent that does not act (absent, or keeping its targets)
 AgentSet = Literal["episode", "all"]  # MergeEnv(agents=...): the paper's varying set, or every possible agent
 CRASH_KINDS = (None, "rear-end", "side", "lane-end")  # agents="all": an info's crash is an index into these
@@ -839,16 +837,6 @@ def road_constants(scenario: Scenario, dt: float) -> np.void:
         accel_y=road.ACCEL_LANE_Y, main_y=road.MAIN_LANE_Y, ramp=RAMP, main=MAIN, accel=ACCEL, gain=motion.speed_gain,
         a_min=shield.a_min, a_max=shield.a_max, dt=dt, min_speed=MIN_SPEED_FOR_HEADWAY, settle=LANE_CHANGE_DONE,
         reach=scenario.observation.perception_range,
-    )  # fmt: skip
-
-
-def reward_constants(config: RewardConfig) -> np.record:
-    """The reward kernel's record of a scenario's ``reward`` section."""
-    lo, hi = config.reward_speed_range
-    return record(
-        REWARD, lo=lo, span=hi - lo, collision=config.collision, high_speed=config.high_speed,
-        headway=config.headway, merging_lane=config.merging_lane, tau_h=config.headway_time,
-        scale=config.merging_lane_scale, cap=config.headway_cap, min_gap=MIN_GAP_FOR_LOG, end_x=road.MERGE_END_X,
     )  # fmt: skip
 
 
