@@ -102,17 +102,17 @@ def test_the_shield_rows_of_a_step_are_each_cars_leader_then_its_other_obstacles
     counts["min_th"] = np.inf
     columns = np.array([[380.0, 410.0, 395.0], [-4.5, MAIN_Y, ACCEL_Y], [20.0, 25.0, 10.0], [0.0, 0.0, 0.0]])
     lane = np.array([ACCEL, MAIN, ACCEL])
-    v, c, v_ll, owner, gap, lead_v, *_ = motion.prepare(
-        ROAD, cars, changes, counts, np.arange(n), columns, lane, np.full(n, 5.0), np.ones(n)
+    out = motion.prepare(
+        ROAD, cars, changes, counts, np.arange(n), motion.Readings(columns, lane, np.full(n, 5.0), np.ones(n))
     )
-    rows = sorted(zip(owner.tolist(), gap.tolist(), lead_v.tolist(), strict=True))
+    rows = sorted(zip(out.owner.tolist(), out.gap.tolist(), out.lead_v.tolist(), strict=True))
     # car 0: its own-path leader (car 2, the nearest ahead overlapping its body), the goal lane's leader (car 1),
     # and the dead end 40 m ahead; the origin lane's leader is car 2 again (no second row). Car 1 has nobody ahead
     # (a row that constrains nothing), car 2 nobody and the dead end.
     assert rows == [
         (0, 10.0, 10.0), (0, 25.0, 25.0), (0, 40.0, 0.0), (1, math.inf, 0.0), (2, 25.0, 0.0), (2, math.inf, 0.0)
     ]  # fmt: skip
-    assert v_ll.tolist() == pytest.approx([20.0 + 6.0 / 15, 25.0 + 5.0 / 15, 10.0 + 6.0 / 15])
+    assert out.v_ll.tolist() == pytest.approx([20.0 + 6.0 / 15, 25.0 + 5.0 / 15, 10.0 + 6.0 / 15])
     assert counts["min_th"].tolist() == pytest.approx([10.0 / 20.0, math.inf, math.inf])
 
 

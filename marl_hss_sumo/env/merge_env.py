@@ -26,7 +26,7 @@ from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, get_args
+from typing import Any, Literal, NamedTuple, get_args
 
 import numpy as np
 from gymnasium import spaces
@@ -40,7 +40,7 @@ from marl_hss_sumo.env.state import CAR, COUNTS, LANE_CHANGE, NONE, ROAD
 from marl_hss_sumo.env.view import EpisodeView, episode_view
 from marl_hss_sumo.jit import record
 from marl_hss_sumo.scenario import Scenario, ShieldMode, Spawn, draw_spawns, load_scenario
-from marl_hss_sumo.shield.barriers import RESULT, certify_rows
+from marl_hss_sumo.shield.barriers import RESULT
 from marl_hss_sumo.shield.barriers import constants as shield_constants
 from marl_hss_sumo.shield.shield import HybridSafetyShield
 from marl_hss_sumo.sumo import network as road
@@ -58,6 +58,19 @@ _IDLE_ONLY = np.eye(len(ACTION_NAMES), dtype=np.int8)[IDLE]  # and of an inactiv
 
 
 CommandListener = Callable[[list[str], np.ndarray, np.ndarray], None]
+
+
+class StepOutcome(NamedTuple):
+    """One policy step of the acting agents, each array in their slots' order."""
+
+    observations: np.ndarray
+    terms: dict[str, np.ndarray]  # the reward's terms by name
+    local: np.ndarray
+    regional: np.ndarray  # the reward
+    terminated: np.ndarray
+    truncated: np.ndarray
+    counts: np.ndarray  # the shield's counters (motion.count_rows)
+    crashed: list[str]  # the names that crashed
 
 
 @dataclass
@@ -272,14 +285,12 @@ class MergeEnv(ParallelEnv):
                     )
                 chosen[i] = action
         slots = np.array([self._slot[a] for a in acting], dtype=np.int64)
-        observations, terms, local, regional, terminated, truncated, rows, crashed = self._step_groups(
-            slots, chosen
-        )
-        infos = self._infos(acting, slots, rows, crashed, terms, local)
-        obs = {agent: observations[i] for i, agent in enumerate(acting)}
-        rewards = dict(zip(acting, regional.tolist(), strict=True))
-        terminations = dict(zip(acting, terminated.tolist(), strict=True))
-        truncations = dict(zip(acting, truncated.tolist(), strict=True))
+        step = self._step_groups(slots, chosen)
+        infos = self._infos(acting, slots, step.counts, step.crashed, step.terms, step.local)
+        obs = {agent: step.observations[i] for i, agent in enumerate(acting)}
+        rewards = dict(zip(acting, step.regional.tolist(), strict=True))
+        terminations = dict(zip(acting, step.terminated.tolist(), strict=True))
+        truncations = dict(zip(acting, step.truncated.tolist(), strict=True))
         out = (obs, rewards, terminations, truncations, infos)
         if self.agent_set == "all":
             out = self._step_all(acting, *out)
@@ -350,10 +361,10 @@ class MergeEnv(ParallelEnv):
                 f"step_batch: action {int(chosen[np.argmax(bad)])} of {self.possible_agents[slot % self._pool]} "
                 f"in episode {slot // self._pool} is not in Discrete({len(ACTION_NAMES)}) ({ACTION_NAMES}) or NO_ACTION"
             )
-        observations, _, _, regional, terminated, truncated, _, _ = self._step_groups(slots, chosen)
+        step = self._step_groups(slots, chosen)
         return BatchStep(
-            self._per_agent(slots, observations), self._per_agent(slots, regional), acting,
-            self._per_agent(slots, terminated), self._per_agent(slots, truncated),
+            self._per_agent(slots, step.observations), self._per_agent(slots, step.regional), acting,
+            self._per_agent(slots, step.terminated), self._per_agent(slots, step.truncated),
         )  # fmt: skip
 
     def acting(self) -> np.ndarray:
@@ -530,10 +541,9 @@ class MergeEnv(ParallelEnv):
         )
         return slot_array, self._observe(slot_array)
 
-    def _step_groups(self, slots: np.ndarray, chosen: np.ndarray):
+    def _step_groups(self, slots: np.ndarray, chosen: np.ndarray) -> StepOutcome:
         """One policy step of the batch's episodes: ``slots`` the acting agents (episode by episode), ``chosen``
-        their actions (NO_ACTION: none). Returns (observations, reward terms, local and regional rewards,
-        terminated, truncated, the count rows: all in ``slots`` order; the names that crashed)."""
+        their actions (NO_ACTION: none)."""
         starts = self._starts(slots)
         active = [g for g in range(self._batch) if starts[g] < starts[g + 1]]
         self._apply_actions(slots, chosen)
@@ -564,7 +574,7 @@ class MergeEnv(ParallelEnv):
             episode.last_step = (counts, [n for n in crashed if self._slot[n] // self._pool == g])
             episode.agents = [n for n, t, u in zip(names[a:b], terminated[a:b], truncated[a:b], strict=True)
                               if not (t or u)]  # fmt: skip
-        return observations, terms, local, regional, terminated, truncated, rows, crashed
+        return StepOutcome(observations, terms, local, regional, terminated, truncated, rows, crashed)
 
     def _apply_actions(self, slots: np.ndarray, chosen: np.ndarray) -> None:
         """Behavioural targets: a target speed one grid step up or down, or a lane change requested (it starts
@@ -602,17 +612,17 @@ class MergeEnv(ParallelEnv):
             idx, starts = self._index(snap.names)
             for g, n in enumerate(np.diff(starts).tolist()):
                 self._episodes[g].vehicle_steps += n
-            cos_heading = np.cos(snap.heading)
+            readings = motion.Readings(snap.columns, snap.lane, snap.length, np.cos(snap.heading))
             if self._solve is None:  # closed form or unshielded: one compiled call for every episode
                 commands = motion.substep_groups(
                     self.road_constants, self._shield_constants, self.shield is not None, self._cars,
-                    self._lane_changes, counts, idx, starts, snap.columns, snap.lane, snap.length, cos_heading,
+                    self._lane_changes, counts, idx, starts, readings,
                 )  # fmt: skip
             else:  # the same kernels, with the solver between them: one problem per episode
-                commands = self._solved_substep(counts, idx, starts, snap, cos_heading)
-            self._actuate(snap.names, *commands)
+                commands = self._solved_substep(counts, idx, starts, readings)
+            self._actuate(snap.names, commands)
             for listener in self._command_listeners:
-                listener(snap.names, commands[0], snap.speed)
+                listener(snap.names, commands.speed, snap.speed)
             events = sim.step(snap)
             ending = set()
             for crash in events.crashes:
@@ -629,26 +639,25 @@ class MergeEnv(ParallelEnv):
                 ended.update(self._end_by_crash(ending))
         return crashed, left, ended
 
-    def _solved_substep(self, counts, idx, starts, snap, cos_heading) -> tuple[np.ndarray, np.ndarray, int]:
+    def _solved_substep(self, counts, idx, starts, readings: motion.Readings) -> motion.Commands:
         n = len(idx)
         v_cmd, lateral, sideways = np.empty(n), np.empty(n), 0
         for g in range(self._batch):
             a, b = int(starts[g]), int(starts[g + 1])
             if a == b:
                 continue
+            group = motion.Readings(*(values[..., a:b] for values in readings))
             rows = motion.prepare(
-                self.road_constants, self._cars, self._lane_changes, counts, idx[a:b], snap.columns[:, a:b],
-                snap.lane[a:b], snap.length[a:b], cos_heading[a:b],
-            )  # fmt: skip
+                self.road_constants, self._cars, self._lane_changes, counts, idx[a:b], group
+            )
             solved, fallback = self._solve(self._shield_constants, *rows[:6])
             self._episodes[g].solver_fallbacks += fallback  # Clarabel gave no answer: the closed form did
             result = np.empty(b - a, RESULT)
-            certify_rows(self._shield_constants, *rows, solved, result)
-            v_cmd[a:b], lateral[a:b], commands = motion.decide(
-                self._cars, self._lane_changes, counts, idx[a:b], result
-            )
-            sideways += commands
-        return v_cmd, lateral, sideways
+            motion.certify(self._shield_constants, rows, solved, result)
+            commands = motion.decide(self._cars, self._lane_changes, counts, idx[a:b], result)
+            v_cmd[a:b], lateral[a:b] = commands.speed, commands.lateral
+            sideways += commands.sideways
+        return motion.Commands(v_cmd, lateral, sideways)
 
     def _end_by_crash(self, groups: set[int]) -> dict[int, list[int]]:
         """A crash ended the episodes ``groups`` while others go on: remember their cars where they are now (as
@@ -676,10 +685,11 @@ class MergeEnv(ParallelEnv):
         motion.remember(self.road_constants, self._cars, self._lane_changes, idx, columns, lane, length)
         return idx, names
 
-    def _actuate(self, names: list[str], v_cmd: np.ndarray, lateral: np.ndarray, sideways: int) -> None:
-        """The one place commands reach SUMO: every car's speed, and the ``sideways`` moves decided."""
-        self.sim.set_speeds(names, v_cmd)
-        if sideways:
+    def _actuate(self, names: list[str], commands: motion.Commands) -> None:
+        """The one place commands reach SUMO: every car's speed, and the sideways moves decided."""
+        self.sim.set_speeds(names, commands.speed)
+        lateral = commands.lateral
+        if commands.sideways:
             for i in np.flatnonzero(lateral == lateral).tolist():  # not nan
                 self.sim.move_lateral(names[i], float(lateral[i]))
 

@@ -6,6 +6,7 @@ shield start, continue, refuse or abort each requested lane change (the lateral 
 from __future__ import annotations
 
 import math
+from collections import namedtuple
 
 import numpy as np
 
@@ -13,6 +14,19 @@ from marl_hss_sumo.env.state import COUNTS, NONE, committed
 from marl_hss_sumo.env.topology import TOPOLOGY, neighbours
 from marl_hss_sumo.jit import jit
 from marl_hss_sumo.shield.barriers import CLOSED_FORM, RESULT, certify_rows
+
+Readings = namedtuple("Readings", ["columns", "lane", "length", "cos_heading"])
+"""One SUMO step's readings of the cars, in its order: ``columns`` (x, y, speed, heading × n), the lane codes, the
+lengths and the cosines of the headings (numpy's, outside the kernels)."""
+Rows = namedtuple(
+    "Rows", ["v", "c", "v_ll", "owner", "gap", "lead_v", "tl_gap", "tl_v", "tr_gap", "tr_v", "changing"]
+)
+"""What the shield certifies (:func:`~marl_hss_sumo.shield.barriers.certify_rows`' arguments, in its order): per car
+its speed, direction cosine, requested speed, the target lane's leader and rear (gap, speed) and whether a lane
+change is requested; per obstacle row its owner, the gap and the obstacle's speed."""
+Commands = namedtuple("Commands", ["speed", "lateral", "sideways"])
+"""What reaches SUMO: per car the speed to command and the sideways distance (nan: none), and how many sideways
+commands there are."""
 
 
 @jit
@@ -34,10 +48,10 @@ def remember(road, cars, lane_changes, idx, columns, lane, length):
 
 
 @jit
-def prepare(road, cars, lane_changes, counts, idx, columns, lane, length, cos_heading):
-    """One SUMO step up to the shield: remember the snapshot, search the neighbours, update the headways, run the
-    motion layer and build the shield's rows. Returns :func:`~marl_hss_sumo.shield.barriers.certify_rows`'
-    arguments (v, c, v_ll, owner, gap, lead_v, tl_gap, tl_v, tr_gap, tr_v, changing)."""
+def prepare(road, cars, lane_changes, counts, idx, snap):
+    """One SUMO step up to the shield: remember the :data:`Readings` ``snap``, search the neighbours, update the
+    headways, run the motion layer and build the shield's :data:`Rows`."""
+    columns, lane, length, cos_heading = snap.columns, snap.lane, snap.length, snap.cos_heading
     remember(road, cars, lane_changes, idx, columns, lane, length)
     n = idx.shape[0]
     topo = np.empty(n, TOPOLOGY)
@@ -74,7 +88,16 @@ def prepare(road, cars, lane_changes, counts, idx, columns, lane, length, cos_he
             if (j >= 0 and j != t.leader) or (j == NONE and g < math.inf):
                 owner[rows], gap[rows], lead_v[rows] = i, g, v[j] if j >= 0 else 0.0
                 rows += 1
-    return v, c, v_ll, owner[:rows], gap[:rows], lead_v[:rows], tl_gap, tl_v, tr_gap, tr_v, changing
+    return Rows(v, c, v_ll, owner[:rows], gap[:rows], lead_v[:rows], tl_gap, tl_v, tr_gap, tr_v, changing)
+
+
+@jit
+def certify(shield, rows, solved, out):
+    """:func:`~marl_hss_sumo.shield.barriers.certify_rows` of the :data:`Rows` ``rows`` into ``out``."""
+    certify_rows(
+        shield, rows.v, rows.c, rows.v_ll, rows.owner, rows.gap, rows.lead_v, rows.tl_gap, rows.tl_v, rows.tr_gap,
+        rows.tr_v, rows.changing, solved, out,
+    )  # fmt: skip
 
 
 @jit
@@ -87,8 +110,7 @@ def unshielded(v_ll, out):
 @jit
 def decide(cars, lane_changes, counts, idx, result):
     """After the shield: count its events, and start, continue, refuse or abort each requested lane change as
-    the lateral rule says. Returns (the speed to command to each car, the sideways distance to command to each
-    (nan: none), how many sideways commands there are)."""
+    the lateral rule says. Returns the :data:`Commands`."""
     n = idx.shape[0]
     v_cmd, lateral, commands = np.empty(n), np.full(n, math.nan), 0
     for i in range(n):
@@ -113,26 +135,24 @@ def decide(cars, lane_changes, counts, idx, result):
             change.target = math.nan
             count.refused += 1
             commands -= 1
-    return v_cmd, lateral, commands
+    return Commands(v_cmd, lateral, commands)
 
 
 @jit
-def substep(road, shield, shielded, cars, lane_changes, counts, idx, columns, lane, length, cos_heading):
+def substep(road, shield, shielded, cars, lane_changes, counts, idx, snap):
     """:func:`prepare`, the closed-form shield (``shielded``) or none, and :func:`decide` in one compiled call
     (a solver such as cvxpy runs between the three from Python instead). Returns :func:`decide`'s commands."""
-    rows = prepare(road, cars, lane_changes, counts, idx, columns, lane, length, cos_heading)
+    rows = prepare(road, cars, lane_changes, counts, idx, snap)
     result = np.empty(idx.shape[0], RESULT)
     if shielded:
-        certify_rows(shield, *rows, CLOSED_FORM, result)
+        certify(shield, rows, CLOSED_FORM, result)
     else:
-        unshielded(rows[2], result)
+        unshielded(rows.v_ll, result)
     return decide(cars, lane_changes, counts, idx, result)
 
 
 @jit
-def substep_groups(
-    road, shield, shielded, cars, lane_changes, counts, idx, starts, columns, lane, length, cos_heading
-):
+def substep_groups(road, shield, shielded, cars, lane_changes, counts, idx, starts, snap):
     """:func:`substep` of each group (the cars ``idx[starts[g]:starts[g + 1]]``) in one compiled call. Returns
     :func:`decide`'s commands for all cars, in ``idx`` order, and the number of sideways commands."""
     n = idx.shape[0]
@@ -140,13 +160,11 @@ def substep_groups(
     for g in range(starts.shape[0] - 1):
         a, b = starts[g], starts[g + 1]
         if a < b:
-            v, lat, c = substep(
-                road, shield, shielded, cars, lane_changes, counts, idx[a:b], columns[:, a:b], lane[a:b],
-                length[a:b], cos_heading[a:b],
-            )  # fmt: skip
-            v_cmd[a:b], lateral[a:b] = v, lat
-            commands += c
-    return v_cmd, lateral, commands
+            group = Readings(snap.columns[:, a:b], snap.lane[a:b], snap.length[a:b], snap.cos_heading[a:b])
+            out = substep(road, shield, shielded, cars, lane_changes, counts, idx[a:b], group)
+            v_cmd[a:b], lateral[a:b] = out.speed, out.lateral
+            commands += out.sideways
+    return Commands(v_cmd, lateral, commands)
 
 
 COUNT_ROWS = COUNTS.names  # count_rows' rows (tests/test_topology.py checks every field lands in its row)
