@@ -77,7 +77,7 @@ EPISODE_COLUMNS = ("time", "agent", "x", "lane", "speed", "time_headway", "inter
 def episode_from_fcd(fcd: Path) -> pd.DataFrame:
     """An FCD file as the episode table of :func:`plot_episode` (no shield telemetry: ``intervened`` is nan). The
     time headway comes from the env's own neighbour search on each recorded step."""
-    from marl_hss_sumo.env.merge_env import road_constants
+    from marl_hss_sumo.env.motion import road_constants
     from marl_hss_sumo.env.topology import snapshot_neighbours
     from marl_hss_sumo.scenario import load_scenario
     from marl_hss_sumo.sumo import network as road

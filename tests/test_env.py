@@ -11,7 +11,7 @@ import pytest
 from pettingzoo.test import parallel_api_test, parallel_seed_test
 
 from marl_hss_sumo.audit import run_audit
-from marl_hss_sumo.env import topology
+from marl_hss_sumo.env import motion, topology
 from marl_hss_sumo.env.merge_env import FASTER, IDLE, LANE_LEFT, SLOWER, MergeEnv
 from marl_hss_sumo.scenario import Spawn, load_scenario
 from marl_hss_sumo.sumo import network as road
@@ -284,7 +284,13 @@ def test_after_an_abort_the_car_may_ask_again_at_once_and_the_rule_decides(make)
                 returning_y = float(env.sim.snapshot().y[env.sim.names.index("cav_0")])
         if len(aborts) == 1 and k == aborts[0]:  # returning; a re-request keeps both lanes in its occupancy
             assert env.merge_possible("cav_0")  # it may ask while still returning
-            env._apply_actions(np.array([env._slot["cav_0"]]), np.array([LANE_LEFT]))
+            motion.apply_actions(
+                env._cars,
+                env._lane_changes,
+                np.array([env._slot["cav_0"]]),
+                np.array([LANE_LEFT]),
+                env._target_speeds,
+            )
             change = env._lane_changes[0]
             assert {change["origin"], change["goal"]} == {-6.0, -2.0} and change["target"] == -2.0
             topo = np.empty(2, topology.TOPOLOGY)

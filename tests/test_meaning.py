@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from marl_hss_sumo.env import reward, state
+from marl_hss_sumo.env.observation import FEATURES
 from marl_hss_sumo.env.reward import TERMS, reward_constants
 from marl_hss_sumo.scenario import RewardConfig, Spawn, load_scenario
 from marl_hss_sumo.sumo.simulation import ACCEL, MAIN
@@ -72,7 +73,15 @@ def test_a_golden_observation_of_a_hand_placed_scene():
             Spawn(True, 90.0, 25.0),
         ]
         observations, _ = env.reset(seed=0, options={"spawns": spawns})
-        ego = observations["cav_0"].reshape(5, 6)
+        named = [
+            "present",
+            "x",
+            "y",
+            "vx",
+            "vy",
+            "heading",
+        ]  # by name: a feature added later has its own column
+        ego = observations["cav_0"].reshape(5, len(FEATURES))[:, [FEATURES.index(name) for name in named]]
         expected = np.array(
             [
                 [1, 100 / 150, -2 / 12, 25 / 45, 0, 0],  # the ego, absolute: [present, x, y, vx, vy, heading]

@@ -2,13 +2,13 @@
 
 One ``step()`` is one policy step (``policy_period`` SUMO steps), in named stages:
 
-    _apply_actions → _simulate (per SUMO step: read → neighbours → motion → shield → decide → actuate → SUMO)
-    → _after_step (regional neighbours) → _observe → _rewards → _done → _infos
+    apply_actions → _simulate (per SUMO step: read → neighbours → motion → shield → decide → actuate → SUMO)
+    → _after_step (regional neighbours) → _leave → _observe → _rewards → _done → _account → infos
 
 With ``shield="hss"`` the Hybrid Safety Shield certifies the motion layer's commands; with ``shield="none"``
-(the unsafe-MARL baseline) they go to SUMO unfiltered. The physics is in the concern modules beside this one
-(:mod:`.topology`, :mod:`.motion`, :mod:`.observation`, :mod:`.reward`), the
-shield :func:`marl_hss_sumo.shield.barriers.certify_rows`: each written once.
+(the unsafe-MARL baseline) they go to SUMO unfiltered. The physics is in the modules of its concerns beside this one
+(:mod:`.state`, :mod:`.topology`, :mod:`.motion`, :mod:`.observation`, :mod:`.reward`; an episode's bookkeeping
+:mod:`.episode`), the shield :func:`marl_hss_sumo.shield.barriers.certify_rows`: each written once.
 
 ``copies=K`` runs up to K episodes side by side in one SUMO (K copies of the road, one group of agent slots each),
 stepped together by :meth:`MergeEnv.reset_batch` and :meth:`MergeEnv.step_batch`: the same stages, each over the
@@ -20,11 +20,8 @@ episode: a batch of one.
 from __future__ import annotations
 
 import functools
-import math
 import warnings
-from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, NamedTuple, get_args
 
@@ -35,22 +32,28 @@ from pettingzoo import ParallelEnv
 from marl_hss_sumo.batch_api import BatchStep
 from marl_hss_sumo.env import motion, reward, topology
 from marl_hss_sumo.env import observation as obs_mod
-from marl_hss_sumo.env.reward import TERMS, reward_constants
-from marl_hss_sumo.env.state import CAR, COUNTS, LANE_CHANGE, NONE, ROAD
+from marl_hss_sumo.env.episode import Episode, blank_info, infos
+from marl_hss_sumo.env.motion import (
+    ACTION_NAMES,
+    FASTER,
+    IDLE,
+    LANE_LEFT,
+    LANE_RIGHT,
+    NO_ACTION,
+    SLOWER,
+    apply_actions,
+    merge_possible,
+    road_constants,
+)
+from marl_hss_sumo.env.reward import reward_constants
+from marl_hss_sumo.env.state import CAR, COUNTS, LANE_CHANGE, NONE
 from marl_hss_sumo.env.view import EpisodeView, episode_view
-from marl_hss_sumo.jit import record
 from marl_hss_sumo.scenario import Scenario, ShieldMode, Spawn, draw_spawns, load_scenario
 from marl_hss_sumo.shield.barriers import RESULT
 from marl_hss_sumo.shield.barriers import constants as shield_constants
 from marl_hss_sumo.shield.shield import HybridSafetyShield
-from marl_hss_sumo.sumo import network as road
-from marl_hss_sumo.sumo.simulation import ACCEL, MAIN, RAMP, Simulation
+from marl_hss_sumo.sumo.simulation import RAMP, Simulation
 
-LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = range(5)
-ACTION_NAMES = ("lane_left", "idle", "lane_right", "faster", "slower")
-LANE_CHANGE_DONE = 0.05  # [m] within this of the target lane centre a lane change is complete
-MIN_SPEED_FOR_HEADWAY = 0.1  # [m/s] time headway = gap / max(v, this)
-NO_ACTION = -1  # step_batch: an agent that does not act (absent, or keeping its targets)
 AgentSet = Literal["episode", "all"]  # MergeEnv(agents=...): the paper's varying set, or every possible agent
 CRASH_KINDS = (None, "rear-end", "side", "lane-end")  # agents="all": an info's crash is an index into these
 _ALL_ACTIONS = np.ones(len(ACTION_NAMES), np.int8)  # agents="all": the action masks of an active agent
@@ -71,27 +74,6 @@ class StepOutcome(NamedTuple):
     truncated: np.ndarray
     counts: np.ndarray  # the shield's counters (motion.count_rows)
     crashed: list[str]  # the names that crashed
-
-
-@dataclass
-class _Episode:
-    """One group's episode so far: its agents and its totals."""
-
-    no_counts: np.ndarray
-    agents: list[str] = field(default_factory=list)
-    crash_counter: Counter[str] = field(default_factory=Counter)
-    totals: dict[str, int] = field(default_factory=lambda: dict.fromkeys(COUNTS.names[:-1], 0))
-    policy_steps: int = 0
-    vehicle_steps: int = 0
-    solver_fallbacks: int = 0
-    n_cars: int = 0  # the most cars alive at once: cars only leave during an episode
-    speed_sum: float = 0.0
-    min_th: float = math.inf
-    # (counts, crashed) of the last step, for the views
-    last_step: tuple[np.ndarray, list[str]] = field(init=False)
-
-    def __post_init__(self) -> None:
-        self.last_step = (self.no_counts, [])
 
 
 class MergeEnv(ParallelEnv):
@@ -248,10 +230,10 @@ class MergeEnv(ParallelEnv):
         present = self._episodes[0].agents
         speeds = dict(zip(present, self._cars["speed"][: len(present)].tolist(), strict=True))
         if self.agent_set == "all":
-            blank = {a: _blank_info(speeds.get(a, 0.0)) for a in self.possible_agents}
+            blank = {a: blank_info(speeds.get(a, 0.0)) for a in self.possible_agents}
             return self._all_agents({a: observations[i] for i, a in enumerate(present)}, None, blank)
         return {a: observations[i] for i, a in enumerate(present)}, {
-            a: _blank_info(speeds[a]) for a in present
+            a: blank_info(speeds[a]) for a in present
         }
 
     def step(self, actions: dict[str, int]):
@@ -275,23 +257,17 @@ class MergeEnv(ParallelEnv):
                 f"{', '.join(self.agents)}"
             )
         acting = list(self._episodes[0].agents)
-        chosen = np.full(len(acting), NO_ACTION, np.int64)
-        for i, agent in enumerate(acting):
-            if agent in actions:
-                action = int(actions[agent])
-                if not 0 <= action < len(ACTION_NAMES):
-                    raise ValueError(
-                        f"action {actions[agent]!r} of {agent} is not in Discrete({len(ACTION_NAMES)}) ({ACTION_NAMES})"
-                    )
-                chosen[i] = action
         slots = np.array([self._slot[a] for a in acting], dtype=np.int64)
-        step = self._step_groups(slots, chosen)
-        infos = self._infos(acting, slots, step.counts, step.crashed, step.terms, step.local)
+        step = self._step_groups(slots, _chosen(acting, actions))
         obs = {agent: step.observations[i] for i, agent in enumerate(acting)}
         rewards = dict(zip(acting, step.regional.tolist(), strict=True))
         terminations = dict(zip(acting, step.terminated.tolist(), strict=True))
         truncations = dict(zip(acting, step.truncated.tolist(), strict=True))
-        out = (obs, rewards, terminations, truncations, infos)
+        crash_kinds = [self._crash_kind[slot] for slot in slots.tolist()]
+        info = infos(
+            acting, self._cars["speed"][slots], step.counts, crash_kinds, step.crashed, step.terms, step.local
+        )
+        out = (obs, rewards, terminations, truncations, info)
         if self.agent_set == "all":
             out = self._step_all(acting, *out)
         self._after_view_step()  # after the agents are updated: a recording ends with the episode
@@ -307,7 +283,7 @@ class MergeEnv(ParallelEnv):
         full_obs = {a: obs[a] if a in obs else zero.copy() for a in names}
         full_infos = {}
         for a in names:
-            info = dict(infos[a]) if a in infos else _blank_info(0.0)
+            info = dict(infos[a]) if a in infos else blank_info(0.0)
             info["crash"] = CRASH_KINDS.index(info["crash"])
             info["active"] = a in still
             info["action_mask"] = _ALL_ACTIONS.copy() if a in still else _IDLE_ONLY.copy()
@@ -393,14 +369,9 @@ class MergeEnv(ParallelEnv):
         """:meth:`state` of every episode of the batch, float32 (B, state_dim)."""
         batch, n = self._batch, self._pool
         kin = self._kinematics()[1][: batch * n].reshape(batch, n, -1)
-        alive = self._cars["alive"][: batch * n].reshape(batch, n, 1)
-        state = np.empty((batch, n * (1 + kin.shape[2]) + 1), np.float32)
-        rows = state[:, :-1].reshape(batch, n, -1)  # a view: each episode's slots, one row each
-        rows[:, :, 0] = alive[:, :, 0]
-        np.multiply(kin, alive, out=rows[:, :, 1:], casting="same_kind")  # in float64, then cast
         limit = self.scenario.simulation.episode_policy_steps
-        state[:, -1] = [episode.policy_steps / limit for episode in self._episodes[:batch]]
-        return state
+        progress = [episode.policy_steps / limit for episode in self._episodes[:batch]]
+        return obs_mod.state(kin, self._cars["alive"][: batch * n].reshape(batch, n), progress)
 
     def close(self) -> None:
         if self._viewer is not None:
@@ -456,15 +427,7 @@ class MergeEnv(ParallelEnv):
         """Whether LANE_LEFT would request a lane change now: only from the acceleration lane into the main lane,
         and none requested yet. A car returning from an aborted change may ask again at once (the reference
         re-targets at the next policy step); the lateral rule decides, as for any request."""
-        return self._merge_possible(self._slot[agent])
-
-    def _merge_possible(self, slot: int) -> bool:
-        cars = self._cars
-        return bool(
-            cars["lane"][slot] == ACCEL
-            and cars["x"][slot] < road.MERGE_END_X
-            and math.isnan(self._lane_changes["target"][slot])
-        )
+        return merge_possible(self._cars, self._lane_changes, self._slot[agent])
 
     # -- metrics --------------------------------------------------------------------------------------------
     def episode_metrics(self, episode: int = 0) -> dict[str, float]:
@@ -472,33 +435,7 @@ class MergeEnv(ParallelEnv):
         which of a batch's."""
         if not 0 <= episode < self._batch:
             raise IndexError(f"episode_metrics: episode {episode} is not in the batch of {self._batch}")
-        e = self._episodes[episode]
-        n, totals = max(1, e.n_cars), e.totals
-        cars = self._cars[episode * self._pool : (episode + 1) * self._pool]
-        ramp = int(cars["from_ramp"].sum())
-        merged = int((cars["from_ramp"] & cars["merged"]).sum())
-        crashes = sum(e.crash_counter.values())
-        return {
-            "cavs": float(e.n_cars),
-            "avg_speed": e.speed_sum / max(1, e.policy_steps),
-            "crashed": float(crashes > 0),
-            "crashes": float(crashes),
-            "crashes_rear_end": float(e.crash_counter["rear-end"]),
-            "crashes_side": float(e.crash_counter["side"]),
-            "crashes_lane_end": float(e.crash_counter["lane-end"]),
-            "min_time_headway": e.min_th,
-            "shield_interventions": float(totals["intervened"]),
-            "intervention_rate": totals["intervened"] / max(1, e.vehicle_steps),
-            "infeasible_qps": float(totals["infeasible"]),
-            "lane_change_aborts": float(totals["aborted"]),
-            "lane_change_refusals": float(totals["refused"]),
-            "lane_change_commits_despite_check": float(totals["committed_despite_check"]),
-            "solver_fallbacks": float(e.solver_fallbacks),
-            "merges": float(merged),
-            "merge_rate": merged / ramp if ramp else 1.0,
-            "policy_steps": float(e.policy_steps),
-            "vehicle_steps_per_car": e.vehicle_steps / n,
-        }
+        return self._episodes[episode].metrics(self._cars[episode * self._pool : (episode + 1) * self._pool])
 
     # -- stages ---------------------------------------------------------------------------------------------
     def _reset_groups(
@@ -543,61 +480,25 @@ class MergeEnv(ParallelEnv):
 
     def _step_groups(self, slots: np.ndarray, chosen: np.ndarray) -> StepOutcome:
         """One policy step of the batch's episodes: ``slots`` the acting agents (episode by episode), ``chosen``
-        their actions (NO_ACTION: none)."""
+        their actions (NO_ACTION: none). The stages, in order."""
         starts = self._starts(slots)
         active = [g for g in range(self._batch) if starts[g] < starts[g + 1]]
-        self._apply_actions(slots, chosen)
+        apply_actions(self._cars, self._lane_changes, slots, chosen, self._target_speeds)
         counts = self._no_counts.copy()
         self._kinematics_cache = None  # the cars move
         crashed, left, ended = self._simulate(counts)
         for g in active:
             self._episodes[g].policy_steps += 1
         self._after_step(crashed, ended)
-        crashed_slots = [self._slot[n] for n in crashed]
-        gone_slots = crashed_slots + [self._slot[n] for n in left]
-        if gone_slots:
-            self._cars["alive"][gone_slots] = False
+        crashed_mask, gone_mask = self._leave(slots, crashed, left)
         observations = self._observe(slots, starts)
-        slot_list, crashed_set, gone_set = slots.tolist(), set(crashed_slots), set(gone_slots)
-        crashed_mask = np.array([s in crashed_set for s in slot_list], dtype=bool)
         terms, local, regional = self._rewards(slots, crashed_mask)
-        gone_mask = np.array([s in gone_set for s in slot_list], dtype=bool)
         terminated, truncated = self._done(
-            starts, active, gone_mask, {s // self._pool for s in crashed_slots}
+            starts, active, gone_mask, {self._slot[n] // self._pool for n in crashed}
         )
         rows = motion.count_rows(counts, slots)
-        self._accumulate(slots, starts, active, rows)
-        names = [self._name_of(s) for s in slot_list]
-        for g in active:
-            a, b = starts[g], starts[g + 1]
-            episode = self._episodes[g]
-            episode.last_step = (counts, [n for n in crashed if self._slot[n] // self._pool == g])
-            episode.agents = [n for n, t, u in zip(names[a:b], terminated[a:b], truncated[a:b], strict=True)
-                              if not (t or u)]  # fmt: skip
+        self._account(slots, starts, active, counts, rows, crashed, terminated | truncated)
         return StepOutcome(observations, terms, local, regional, terminated, truncated, rows, crashed)
-
-    def _apply_actions(self, slots: np.ndarray, chosen: np.ndarray) -> None:
-        """Behavioural targets: a target speed one grid step up or down, or a lane change requested (it starts
-        once the lateral rule allows it). LANE_RIGHT is a no-op: the main road may not change into the
-        acceleration lane (reference). NO_ACTION keeps the targets (as IDLE)."""
-        speeds, speed_now, target_speed = self._target_speeds, self._cars["speed"], self._cars["target_speed"]
-        lowest, spacing, last = (
-            float(speeds[0]),
-            float((speeds[-1] - speeds[0]) / (len(speeds) - 1)),
-            len(speeds) - 1,
-        )
-        for slot, action in zip(slots.tolist(), chosen.tolist(), strict=True):
-            if action in (FASTER, SLOWER):
-                # the nearest grid speed to the current speed (ties to even, as np.round), one up or down
-                index = round((float(speed_now[slot]) - lowest) / spacing) + (1 if action == FASTER else -1)
-                target_speed[slot] = speeds[min(max(index, 0), last)]
-            elif action == LANE_LEFT and self._merge_possible(slot):
-                changes = self._lane_changes
-                # steering back after an abort: resume towards the main lane, both lanes still occupied; the
-                # lateral rule confirms or aborts it again in the very next SUMO step, before anything is actuated
-                if not math.isnan(changes["goal"][slot]):
-                    changes["goal"][slot] = road.MAIN_LANE_Y
-                changes["target"][slot], changes["origin"][slot] = road.MAIN_LANE_Y, road.ACCEL_LANE_Y
 
     def _simulate(self, counts: np.ndarray) -> tuple[list[str], list[str], dict[int, list[int]]]:
         """The policy step's SUMO steps; each: read the cars, certify their commands, actuate, advance SUMO.
@@ -712,6 +613,17 @@ class MergeEnv(ParallelEnv):
             self.road_constants, self._cars, self._lane_changes, idx, self._starts(idx)
         )
 
+    def _leave(self, slots: np.ndarray, crashed: list[str], left: list[str]) -> tuple[np.ndarray, np.ndarray]:
+        """The cars that crashed or left the road are gone from it. Returns (crashed, gone) per acting slot."""
+        crashed_slots = [self._slot[n] for n in crashed]
+        gone_slots = crashed_slots + [self._slot[n] for n in left]
+        if gone_slots:
+            self._cars["alive"][gone_slots] = False
+        slot_list, crashed_set, gone_set = slots.tolist(), set(crashed_slots), set(gone_slots)
+        crashed_mask = np.array([s in crashed_set for s in slot_list], dtype=bool)
+        gone_mask = np.array([s in gone_set for s in slot_list], dtype=bool)
+        return crashed_mask, gone_mask
+
     def _observe(self, slots: np.ndarray, starts: np.ndarray | None = None) -> np.ndarray:
         centre, kin = self._kinematics()
         cfg = self.scenario.observation
@@ -727,7 +639,7 @@ class MergeEnv(ParallelEnv):
         terms, local, regional = reward.rewards(
             self._reward, self.road_constants, self._cars, slots, crashed, self._kinematics()[0]
         )
-        return dict(zip(TERMS, terms, strict=True)), local, regional
+        return dict(zip(reward.TERMS, terms, strict=True)), local, regional
 
     def _done(
         self, starts: np.ndarray, active: list[int], gone: np.ndarray, crashed_groups: set[int]
@@ -748,25 +660,15 @@ class MergeEnv(ParallelEnv):
             truncated[a:b] = over & ~terminated[a:b]
         return terminated, truncated
 
-    def _infos(self, acting, slots, counts, crashed, terms, local) -> dict[str, dict[str, Any]]:
-        speed = self._cars["speed"][slots].tolist()
-        row = dict(zip(motion.COUNT_ROWS, counts.tolist(), strict=True))
-        term_lists = {f"reward_{key}": values.tolist() for key, values in terms.items()}
-        infos = {}
-        for i, agent in enumerate(acting):
-            info = {
-                "speed": speed[i],
-                "time_headway": row["min_th"][i],
-                "intervened": int(row["intervened"][i]),
-                "infeasible": int(row["infeasible"][i]),
-                "lane_change_aborted": int(row["aborted"][i]),
-                "lane_change_refused": int(row["refused"][i]),
-                "lane_change_committed_despite_check": int(row["committed_despite_check"][i]),
-                "crash": self._crash_kind[slots[i]] if agent in crashed else None,
-                "local_reward": float(local[i]),
-            }
-            infos[agent] = info | {key: values[i] for key, values in term_lists.items()}
-        return infos
+    def _account(self, slots, starts, active, counts, rows, crashed, done) -> None:
+        """Each episode's totals, its last step for the views, and its agents still going (not ``done``)."""
+        names = [self._name_of(s) for s in slots.tolist()]
+        for g in active:
+            a, b = starts[g], starts[g + 1]
+            episode = self._episodes[g]
+            episode.accumulate(self._cars["speed"][slots[a:b]], rows[:, a:b])
+            episode.last_step = (counts, [n for n in crashed if self._slot[n] // self._pool == g])
+            episode.agents = [n for n, over in zip(names[a:b], done[a:b], strict=True) if not over]
 
     # -- bookkeeping ----------------------------------------------------------------------------------------
     def _allocate(self) -> None:
@@ -780,7 +682,7 @@ class MergeEnv(ParallelEnv):
         self._kinematics_cache: tuple[np.ndarray, np.ndarray] | None = None
         self._no_counts = np.zeros(n, COUNTS)  # a policy step's counters before it starts
         self._no_counts["min_th"] = np.inf
-        self._episodes = [_Episode(self._no_counts) for _ in range(self.copies)]
+        self._episodes = [Episode(self._no_counts) for _ in range(self.copies)]
 
     def _name_of(self, slot: int) -> str:
         return self._group_names[slot // self._pool][slot % self._pool]
@@ -804,50 +706,22 @@ class MergeEnv(ParallelEnv):
     def _kinematics(self) -> tuple[np.ndarray, np.ndarray]:
         """(x of each slot's centre, normalised kinematics (N, 5)) of every slot, kept until the cars move."""
         if self._kinematics_cache is None:
-            cars, config = self._cars, self.scenario.observation
-            centre = cars["x"] - 0.5 * cars["length"] * np.cos(cars["heading"])
-            kin = obs_mod.kinematics(centre, cars["y"], cars["speed"], cars["heading"], config)
-            self._kinematics_cache = (centre, kin)
+            self._kinematics_cache = obs_mod.of_cars(self._cars, self.scenario.observation)
         return self._kinematics_cache
 
-    def _accumulate(
-        self, slots: np.ndarray, starts: np.ndarray, active: list[int], counts: np.ndarray
-    ) -> None:
-        """Episode totals from the policy step's :func:`motion.count_rows` of the cars that acted (the only ones
-        with counts)."""
-        min_th_row = motion.COUNT_ROWS.index("min_th")
-        for g in active:
-            a, b, episode = starts[g], starts[g + 1], self._episodes[g]
-            # np.mean's own sum and division, without its overhead: the same float
-            speeds = self._cars["speed"][slots[a:b]]
-            episode.speed_sum += float(np.add.reduce(speeds) / len(speeds))
-            episode.min_th = min(episode.min_th, float(np.minimum.reduce(counts[min_th_row, a:b])))
-            for name, total in zip(
-                motion.COUNT_ROWS, np.add.reduce(counts[:, a:b], axis=1).tolist(), strict=True
-            ):
-                if name in episode.totals:
-                    episode.totals[name] += int(total)
 
-
-def _blank_info(speed: float) -> dict[str, Any]:
-    """The info of an agent at reset (and, with agents="all", of one that did not act in a step): the step's
-    keys, nothing counted, no headway measured (inf)."""
-    return {
-        "speed": speed, "time_headway": math.inf, "intervened": 0, "infeasible": 0, "lane_change_aborted": 0,
-        "lane_change_refused": 0, "lane_change_committed_despite_check": 0, "crash": None, "local_reward": 0.0,
-        **{f"reward_{term}": 0.0 for term in TERMS},
-    }  # fmt: skip
-
-
-def road_constants(scenario: Scenario, dt: float) -> np.void:
-    """The kernels' record of the road and the motion layer of a scenario at step length ``dt``."""
-    motion, shield, band_hi = scenario.motion, scenario.shield, road.ACCEL_LANE_Y + road.LANE_WIDTH / 2
-    return record(
-        ROAD, half_width=scenario.vehicle.width / 2, wall_x=road.MERGE_END_X, band_hi=band_hi,
-        accel_y=road.ACCEL_LANE_Y, main_y=road.MAIN_LANE_Y, ramp=RAMP, main=MAIN, accel=ACCEL, gain=motion.speed_gain,
-        a_min=shield.a_min, a_max=shield.a_max, dt=dt, min_speed=MIN_SPEED_FOR_HEADWAY, settle=LANE_CHANGE_DONE,
-        reach=scenario.observation.perception_range,
-    )  # fmt: skip
+def _chosen(acting: list[str], actions: Mapping[str, int]) -> np.ndarray:
+    """The actions of ``acting`` (NO_ACTION where none is given), each checked to be one of ACTION_NAMES."""
+    chosen = np.full(len(acting), NO_ACTION, np.int64)
+    for i, agent in enumerate(acting):
+        if agent in actions:
+            action = int(actions[agent])
+            if not 0 <= action < len(ACTION_NAMES):
+                raise ValueError(
+                    f"action {actions[agent]!r} of {agent} is not in Discrete({len(ACTION_NAMES)}) ({ACTION_NAMES})"
+                )
+            chosen[i] = action
+    return chosen
 
 
 def env_from_config(scenario: dict[str, Any], shield: ShieldMode = "hss", copies: int = 1) -> MergeEnv:

@@ -1,19 +1,35 @@
-"""The motion layer and the lane-change state machine, around the shield: per SUMO step, remember the snapshot,
-turn each car's target speed into a request (the low-level controller), build the shield's rows, and after the
-shield start, continue, refuse or abort each requested lane change (the lateral rule's verdict).
+"""The motion layer and the lane-change state machine, around the shield.
+
+Per policy step, :func:`apply_actions` turns the agents' actions into behavioural targets (a target speed, a lane
+change requested). Per SUMO step, :func:`prepare` remembers the snapshot, turns each car's target speed into a
+request (the low-level controller) and builds the shield's :data:`Rows`; after the shield, :func:`decide` starts,
+continues, refuses or aborts each requested lane change (the lateral rule's verdict) and returns the
+:data:`Commands` for SUMO. :func:`substep_groups` is the three in one compiled call.
 """
 
 from __future__ import annotations
 
 import math
 from collections import namedtuple
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from marl_hss_sumo.env.state import COUNTS, NONE, committed
+from marl_hss_sumo.env.state import COUNTS, NONE, ROAD, committed
 from marl_hss_sumo.env.topology import TOPOLOGY, neighbours
-from marl_hss_sumo.jit import jit
+from marl_hss_sumo.jit import jit, record
 from marl_hss_sumo.shield.barriers import CLOSED_FORM, RESULT, certify_rows
+from marl_hss_sumo.sumo import network
+from marl_hss_sumo.sumo.simulation import ACCEL, MAIN, RAMP
+
+if TYPE_CHECKING:
+    from marl_hss_sumo.scenario import Scenario
+
+LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = range(5)
+ACTION_NAMES = ("lane_left", "idle", "lane_right", "faster", "slower")
+NO_ACTION = -1  # an agent that does not act (absent, or keeping its targets)
+LANE_CHANGE_DONE = 0.05  # [m] within this of the target lane centre a lane change is complete
+MIN_SPEED_FOR_HEADWAY = 0.1  # [m/s] time headway = gap / max(v, this)
 
 Readings = namedtuple("Readings", ["columns", "lane", "length", "cos_heading"])
 """One SUMO step's readings of the cars, in its order: ``columns`` (x, y, speed, heading × n), the lane codes, the
@@ -179,3 +195,53 @@ def count_rows(counts, slots):
         out[0, i], out[1, i], out[2, i] = c.intervened, c.infeasible, c.aborted
         out[3, i], out[4, i], out[5, i] = c.refused, c.committed_despite_check, c.min_th
     return out
+
+
+def road_constants(scenario: Scenario, dt: float) -> np.void:
+    """The kernels' record of the road and the motion layer of a scenario at step length ``dt``."""
+    motion, shield, band_hi = scenario.motion, scenario.shield, network.ACCEL_LANE_Y + network.LANE_WIDTH / 2
+    return record(
+        ROAD, half_width=scenario.vehicle.width / 2, wall_x=network.MERGE_END_X, band_hi=band_hi,
+        accel_y=network.ACCEL_LANE_Y, main_y=network.MAIN_LANE_Y, ramp=RAMP, main=MAIN, accel=ACCEL,
+        gain=motion.speed_gain, a_min=shield.a_min, a_max=shield.a_max, dt=dt, min_speed=MIN_SPEED_FOR_HEADWAY,
+        settle=LANE_CHANGE_DONE, reach=scenario.observation.perception_range,
+    )  # fmt: skip
+
+
+def merge_possible(cars: np.ndarray, lane_changes: np.ndarray, slot: int) -> bool:
+    """Whether LANE_LEFT would request a lane change of the car in ``slot`` now: only from the acceleration lane
+    into the main lane, and none requested yet."""
+    return bool(
+        cars["lane"][slot] == ACCEL
+        and cars["x"][slot] < network.MERGE_END_X
+        and math.isnan(lane_changes["target"][slot])
+    )
+
+
+def apply_actions(
+    cars: np.ndarray, lane_changes: np.ndarray, slots: np.ndarray, chosen: np.ndarray, speeds: np.ndarray
+) -> None:
+    """Behavioural targets of the cars in ``slots`` from their actions ``chosen``: a target speed one step up or
+    down the grid ``speeds``, or a lane change requested (it starts once the lateral rule allows it). LANE_RIGHT
+    is a no-op: the main road may not change into the acceleration lane (reference). NO_ACTION keeps the
+    targets (as IDLE)."""
+    speed_now, target_speed = cars["speed"], cars["target_speed"]
+    lowest, spacing, last = (
+        float(speeds[0]),
+        float((speeds[-1] - speeds[0]) / (len(speeds) - 1)),
+        len(speeds) - 1,
+    )
+    for slot, action in zip(slots.tolist(), chosen.tolist(), strict=True):
+        if action in (FASTER, SLOWER):
+            # the nearest grid speed to the current speed (ties to even, as np.round), one up or down
+            index = round((float(speed_now[slot]) - lowest) / spacing) + (1 if action == FASTER else -1)
+            target_speed[slot] = speeds[min(max(index, 0), last)]
+        elif action == LANE_LEFT and merge_possible(cars, lane_changes, slot):
+            # steering back after an abort: resume towards the main lane, both lanes still occupied; the
+            # lateral rule confirms or aborts it again in the very next SUMO step, before anything is actuated
+            if not math.isnan(lane_changes["goal"][slot]):
+                lane_changes["goal"][slot] = network.MAIN_LANE_Y
+            lane_changes["target"][slot], lane_changes["origin"][slot] = (
+                network.MAIN_LANE_Y,
+                network.ACCEL_LANE_Y,
+            )

@@ -76,6 +76,24 @@ def kinematics(
     return raw / scale
 
 
+def of_cars(cars: np.ndarray, config: ObservationConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(x of each car's centre, its normalised :func:`kinematics`) of the car records ``cars``."""
+    centre = cars["x"] - 0.5 * cars["length"] * np.cos(cars["heading"])
+    return centre, kinematics(centre, cars["y"], cars["speed"], cars["heading"], config)
+
+
+def state(kin: np.ndarray, alive: np.ndarray, progress: np.ndarray) -> np.ndarray:
+    """The global state of B episodes, float32 (B, state_dim): per slot (present, its kinematics or zeros), then
+    the episode's ``progress``; ``kin`` (B, pool, features) and ``alive`` (B, pool) per slot."""
+    batch, n = alive.shape
+    out = np.empty((batch, n * (1 + kin.shape[2]) + 1), np.float32)
+    rows = out[:, :-1].reshape(batch, n, -1)  # a view: each episode's slots, one row each
+    rows[:, :, 0] = alive
+    np.multiply(kin, alive[:, :, None], out=rows[:, :, 1:], casting="same_kind")  # in float64, then cast
+    out[:, -1] = progress
+    return out
+
+
 @jit
 def observations_groups(kin, x, y, k, reach, relative, starts):
     """:func:`observations` of each group's rows ``starts[g]:starts[g + 1]`` of the arrays, stacked."""

@@ -19,10 +19,10 @@ import numpy as np
 class EpisodeView:
     """The first episode of the batch after the last ``reset`` or ``step``; one row per possible agent (its slot).
 
-    ``cars`` are the kernels' per-car records (``kernels.CAR``: position ``x`` of the front bumper along the road,
+    ``cars`` are the kernels' per-car records (``state.CAR``: position ``x`` of the front bumper along the road,
     lateral ``y``, ``lane``, ``speed``, ``heading``, ``length``, ``alive``, the neighbours' slots ...) and
-    ``lane_changes`` the lane-change state machine's (``kernels.LANE_CHANGE``: ``goal`` and ``target`` are nan
-    when none is under way). ``counts`` are the shield's counters of the last policy step (``kernels.COUNTS``:
+    ``lane_changes`` the lane-change state machine's (``state.LANE_CHANGE``: ``goal`` and ``target`` are nan
+    when none is under way). ``counts`` are the shield's counters of the last policy step (``state.COUNTS``:
     ``intervened``, ``infeasible``, ``aborted``, ``refused``, ``committed_despite_check``, ``min_th``)."""
 
     agents: tuple[str, ...]

@@ -93,19 +93,21 @@ PARTS = [
     ("_after_step", None),
     ("_observe", None),
     ("_rewards", None),
-    ("_infos", None),
-    ("_apply_actions", None),
-    ("_accumulate", None),
+    ("infos", None),
+    ("apply_actions", None),
+    ("_account", None),
 ]
 
 
 def breakdown(seeds: list[int]) -> None:
-    from marl_hss_sumo.env import motion
+    from marl_hss_sumo.env import merge_env, motion
 
     timers = Timers()
     env = MergeEnv(load_scenario("moderate"), shield="hss")
     env.sim.api = ApiProxy(env.sim.api, timers)
     timers.wrap(motion, "substep_groups", "motion.substep_groups")
+    for attr in ("apply_actions", "infos"):  # the stages that are the concern modules' functions
+        timers.wrap(merge_env, attr, attr)
     for attr in ("step", "kinematics", "set_speeds", "move_lateral"):
         timers.wrap(env.sim, attr, f"Simulation.{attr}")
     for label, _ in PARTS:
