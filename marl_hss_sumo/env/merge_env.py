@@ -30,8 +30,9 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from marl_hss_sumo.batch_api import BatchStep
-from marl_hss_sumo.env import motion, reward, topology
+from marl_hss_sumo.env import agent_set, motion, reward, topology
 from marl_hss_sumo.env import observation as obs_mod
+from marl_hss_sumo.env.agent_set import CRASH_KINDS
 from marl_hss_sumo.env.episode import Episode, blank_info, infos
 from marl_hss_sumo.env.motion import (
     ACTION_NAMES,
@@ -55,9 +56,6 @@ from marl_hss_sumo.shield.shield import HybridSafetyShield
 from marl_hss_sumo.sumo.simulation import RAMP, Simulation
 
 AgentSet = Literal["episode", "all"]  # MergeEnv(agents=...): the paper's varying set, or every possible agent
-CRASH_KINDS = (None, "rear-end", "side", "lane-end")  # agents="all": an info's crash is an index into these
-_ALL_ACTIONS = np.ones(len(ACTION_NAMES), np.int8)  # agents="all": the action masks of an active agent
-_IDLE_ONLY = np.eye(len(ACTION_NAMES), dtype=np.int8)[IDLE]  # and of an inactive one
 
 
 CommandListener = Callable[[list[str], np.ndarray, np.ndarray], None]
@@ -239,6 +237,31 @@ class MergeEnv(ParallelEnv):
     def step(self, actions: dict[str, int]):
         """One policy step. ``actions``: an action per agent of :attr:`agents` (one left out keeps its targets,
         as IDLE); an agent not in the episode, or a step after the episode's end, is an error."""
+        self._check_step(actions)
+        acting = list(self._episodes[0].agents)
+        slots = np.array([self._slot[a] for a in acting], dtype=np.int64)
+        step = self._step_groups(slots, _chosen(acting, actions))
+        obs = {agent: step.observations[i] for i, agent in enumerate(acting)}
+        rewards = dict(zip(acting, step.regional.tolist(), strict=True))
+        terminations = dict(zip(acting, step.terminated.tolist(), strict=True))
+        truncations = dict(zip(acting, step.truncated.tolist(), strict=True))
+        crash_kinds = [self._crash_kind[slot] for slot in slots.tolist()]
+        info = infos(
+            acting, self._cars["speed"][slots], step.counts, crash_kinds, step.crashed, step.terms, step.local
+        )
+        if self.agent_set == "all":
+            obs, rewards, info = self._all_agents(obs, rewards, info)
+            episode = self._episodes[0]
+            over, limit = not episode.agents, self.scenario.simulation.episode_policy_steps
+            terminations, truncations = agent_set.done_together(
+                self.possible_agents, acting, over, episode.policy_steps >= limit, terminations
+            )
+            if over:
+                self._presented = []
+        self._after_view_step()  # after the agents are updated: a recording ends with the episode
+        return obs, rewards, terminations, truncations, info
+
+    def _check_step(self, actions: Mapping[str, int]) -> None:
         self._check_started("step")
         if self._batch != 1:
             raise RuntimeError(
@@ -256,54 +279,12 @@ class MergeEnv(ParallelEnv):
                 f"step: action(s) for {', '.join(map(str, strangers))}, not in the episode; its agents are "
                 f"{', '.join(self.agents)}"
             )
-        acting = list(self._episodes[0].agents)
-        slots = np.array([self._slot[a] for a in acting], dtype=np.int64)
-        step = self._step_groups(slots, _chosen(acting, actions))
-        obs = {agent: step.observations[i] for i, agent in enumerate(acting)}
-        rewards = dict(zip(acting, step.regional.tolist(), strict=True))
-        terminations = dict(zip(acting, step.terminated.tolist(), strict=True))
-        truncations = dict(zip(acting, step.truncated.tolist(), strict=True))
-        crash_kinds = [self._crash_kind[slot] for slot in slots.tolist()]
-        info = infos(
-            acting, self._cars["speed"][slots], step.counts, crash_kinds, step.crashed, step.terms, step.local
-        )
-        out = (obs, rewards, terminations, truncations, info)
-        if self.agent_set == "all":
-            out = self._step_all(acting, *out)
-        self._after_view_step()  # after the agents are updated: a recording ends with the episode
-        return out
 
     def _all_agents(self, obs, rewards, infos):
-        """agents="all": ``obs``, ``rewards`` and ``infos`` of the agents that acted, completed for every possible
-        agent (zeros, 0.0, a blank info); every info says whether its agent acts in the next step (``active``)
-        and has the PettingZoo ``action_mask`` that says so (an inactive agent may only IDLE, which is ignored).
-        Infos hold numbers only, the same keys for every agent: ``crash`` is an index into CRASH_KINDS."""
+        """agents="all": completed for every possible agent (:func:`.agent_set.complete`)."""
         zero = np.zeros(self._obs_space.shape, self._obs_space.dtype)
-        names, still = self.possible_agents, set(self._episodes[0].agents)
-        full_obs = {a: obs[a] if a in obs else zero.copy() for a in names}
-        full_infos = {}
-        for a in names:
-            info = dict(infos[a]) if a in infos else blank_info(0.0)
-            info["crash"] = CRASH_KINDS.index(info["crash"])
-            info["active"] = a in still
-            info["action_mask"] = _ALL_ACTIONS.copy() if a in still else _IDLE_ONLY.copy()
-            full_infos[a] = info
-        if rewards is None:
-            return full_obs, full_infos
-        return full_obs, {a: rewards.get(a, 0.0) for a in names}, full_infos
-
-    def _step_all(self, acting, obs, rewards, terminations, truncations, infos):
-        """agents="all": every possible agent stays until the episode ends; then all are done together: a car
-        that acted keeps its termination, an inactive agent is terminated, and at the time limit every agent is
-        truncated (so that "all truncated" or "all terminated" says that the episode is over, as RLlib reads)."""
-        obs, rewards, infos = self._all_agents(obs, rewards, infos)
-        over = not self._episodes[0].agents
-        limit = over and self._episodes[0].policy_steps >= self.scenario.simulation.episode_policy_steps
-        terminations = {a: over and (terminations[a] if a in acting else True) for a in self.possible_agents}
-        truncations = dict.fromkeys(self.possible_agents, limit)
-        if over:
-            self._presented = []
-        return obs, rewards, terminations, truncations, infos
+        still = set(self._episodes[0].agents)
+        return agent_set.complete(self.possible_agents, still, zero, obs, rewards, infos)
 
     def reset_batch(self, seeds: Sequence[int]) -> np.ndarray:
         """Start ``len(seeds)`` (at most ``copies``) episodes side by side, episode b as ``reset(seed=seeds[b])``
@@ -749,4 +730,5 @@ __all__ = [
     "FASTER",
     "SLOWER",
     "RAMP",
+    "CRASH_KINDS",
 ]
