@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from marl_hss_sumo.env import kernels
-from marl_hss_sumo.env.merge_env import TERMS, reward_constants
+from marl_hss_sumo.env import reward, state
+from marl_hss_sumo.env.observation import FEATURES
+from marl_hss_sumo.env.reward import TERMS, reward_constants
 from marl_hss_sumo.scenario import RewardConfig, Spawn, load_scenario
 from marl_hss_sumo.sumo.simulation import ACCEL, MAIN
 
@@ -17,17 +18,17 @@ W = reward_constants(
 
 def _terms(speed=25.0, x=200.0, accel_lane=False, gap=1e9, crashed=False):
     """The reward kernel's terms for one car whose centre is at ``x``."""
-    cars = np.zeros(1, kernels.CAR)
+    cars = np.zeros(1, state.CAR)
     cars["speed"], cars["lane"], cars["headway_gap"], cars["leader"] = (
         speed,
         ACCEL if accel_lane else MAIN,
         gap,
-        kernels.NONE,
+        state.NONE,
     )
-    cars["follower"] = cars["ahead"] = cars["behind"] = kernels.NONE
-    road = np.zeros(1, kernels.ROAD)[0]
+    cars["follower"] = cars["ahead"] = cars["behind"] = state.NONE
+    road = np.zeros(1, state.ROAD)[0]
     road["accel"] = ACCEL
-    terms, local, regional = kernels.rewards(W, road, cars, np.array([0]), np.array([crashed]), np.array([x]))
+    terms, local, regional = reward.rewards(W, road, cars, np.array([0]), np.array([crashed]), np.array([x]))
     assert local[0] == regional[0] == pytest.approx(terms[:, 0].sum())  # alone: its own reward
     return {k: float(v) for k, v in zip(TERMS, terms[:, 0], strict=True)}
 
@@ -72,7 +73,15 @@ def test_a_golden_observation_of_a_hand_placed_scene():
             Spawn(True, 90.0, 25.0),
         ]
         observations, _ = env.reset(seed=0, options={"spawns": spawns})
-        ego = observations["cav_0"].reshape(5, 6)
+        named = [
+            "present",
+            "x",
+            "y",
+            "vx",
+            "vy",
+            "heading",
+        ]  # by name: a feature added later has its own column
+        ego = observations["cav_0"].reshape(5, len(FEATURES))[:, [FEATURES.index(name) for name in named]]
         expected = np.array(
             [
                 [1, 100 / 150, -2 / 12, 25 / 45, 0, 0],  # the ego, absolute: [present, x, y, vx, vy, heading]

@@ -2,12 +2,13 @@
 
 One ``step()`` is one policy step (``policy_period`` SUMO steps), in named stages:
 
-    _apply_actions → _simulate (per SUMO step: read → neighbours → motion → shield → decide → actuate → SUMO)
-    → _after_step (regional neighbours) → _observe → _rewards → _done → _infos
+    apply_actions → _simulate (per SUMO step: read → neighbours → motion → shield → decide → actuate → SUMO)
+    → _after_step (regional neighbours) → _leave → _observe → _rewards → _done → _account → infos
 
 With ``shield="hss"`` the Hybrid Safety Shield certifies the motion layer's commands; with ``shield="none"``
-(the unsafe-MARL baseline) they go to SUMO unfiltered. The physics is :mod:`marl_hss_sumo.env.kernels`, the
-shield :func:`marl_hss_sumo.shield.barriers.certify_rows`: each written once.
+(the unsafe-MARL baseline) they go to SUMO unfiltered. The physics is in the modules of its concerns beside this one
+(:mod:`.state`, :mod:`.topology`, :mod:`.motion`, :mod:`.observation`, :mod:`.reward`; an episode's bookkeeping
+:mod:`.episode`), the shield :func:`marl_hss_sumo.shield.barriers.certify_rows`: each written once.
 
 ``copies=K`` runs up to K episodes side by side in one SUMO (K copies of the road, one group of agent slots each),
 stepped together by :meth:`MergeEnv.reset_batch` and :meth:`MergeEnv.step_batch`: the same stages, each over the
@@ -19,66 +20,58 @@ episode: a batch of one.
 from __future__ import annotations
 
 import functools
-import math
 import warnings
-from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, get_args
+from typing import Any, Literal, NamedTuple, get_args
 
 import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from marl_hss_sumo.batch_api import BatchStep
-from marl_hss_sumo.env import kernels
+from marl_hss_sumo.env import agent_set, motion, reward, topology
 from marl_hss_sumo.env import observation as obs_mod
-from marl_hss_sumo.env.kernels import CAR, COUNTS, LANE_CHANGE, NONE, REWARD, ROAD
+from marl_hss_sumo.env.agent_set import CRASH_KINDS
+from marl_hss_sumo.env.episode import Episode, blank_info, infos
+from marl_hss_sumo.env.motion import (
+    ACTION_NAMES,
+    FASTER,
+    IDLE,
+    LANE_LEFT,
+    LANE_RIGHT,
+    NO_ACTION,
+    SLOWER,
+    apply_actions,
+    merge_possible,
+    road_constants,
+)
+from marl_hss_sumo.env.reward import reward_constants
+from marl_hss_sumo.env.state import CAR, COUNTS, LANE_CHANGE, NONE
 from marl_hss_sumo.env.view import EpisodeView, episode_view
-from marl_hss_sumo.jit import record
-from marl_hss_sumo.scenario import RewardConfig, Scenario, ShieldMode, Spawn, draw_spawns, load_scenario
-from marl_hss_sumo.shield.barriers import RESULT, certify_rows
+from marl_hss_sumo.scenario import Scenario, ShieldMode, Spawn, draw_spawns, load_scenario
+from marl_hss_sumo.shield.barriers import RESULT
 from marl_hss_sumo.shield.barriers import constants as shield_constants
 from marl_hss_sumo.shield.shield import HybridSafetyShield
-from marl_hss_sumo.sumo import network as road
-from marl_hss_sumo.sumo.simulation import ACCEL, MAIN, RAMP, Simulation
+from marl_hss_sumo.sumo.simulation import RAMP, Simulation
 
-LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = range(5)
-ACTION_NAMES = ("lane_left", "idle", "lane_right", "faster", "slower")
-TERMS = ("collision", "high_speed", "headway", "merging_lane")  # the reward's terms, in summation order
-LANE_CHANGE_DONE = 0.05  # [m] within this of the target lane centre a lane change is complete
-MIN_SPEED_FOR_HEADWAY = 0.1  # [m/s] time headway = gap / max(v, this)
-MIN_GAP_FOR_LOG = 0.1  # [m] the headway log is undefined at contact; clamp so the cost stays finite
-NO_ACTION = -1  # step_batch: an agent that does not act (absent, or keeping its targets)
 AgentSet = Literal["episode", "all"]  # MergeEnv(agents=...): the paper's varying set, or every possible agent
-CRASH_KINDS = (None, "rear-end", "side", "lane-end")  # agents="all": an info's crash is an index into these
-_ALL_ACTIONS = np.ones(len(ACTION_NAMES), np.int8)  # agents="all": the action masks of an active agent
-_IDLE_ONLY = np.eye(len(ACTION_NAMES), dtype=np.int8)[IDLE]  # and of an inactive one
 
 
 CommandListener = Callable[[list[str], np.ndarray, np.ndarray], None]
 
 
-@dataclass
-class _Episode:
-    """One group's episode so far: its agents and its totals."""
+class StepOutcome(NamedTuple):
+    """One policy step of the acting agents, each array in their slots' order."""
 
-    no_counts: np.ndarray
-    agents: list[str] = field(default_factory=list)
-    crash_counter: Counter[str] = field(default_factory=Counter)
-    totals: dict[str, int] = field(default_factory=lambda: dict.fromkeys(COUNTS.names[:-1], 0))
-    policy_steps: int = 0
-    vehicle_steps: int = 0
-    solver_fallbacks: int = 0
-    n_cars: int = 0  # the most cars alive at once: cars only leave during an episode
-    speed_sum: float = 0.0
-    min_th: float = math.inf
-    # (counts, crashed) of the last step, for the views
-    last_step: tuple[np.ndarray, list[str]] = field(init=False)
-
-    def __post_init__(self) -> None:
-        self.last_step = (self.no_counts, [])
+    observations: np.ndarray
+    terms: dict[str, np.ndarray]  # the reward's terms by name
+    local: np.ndarray
+    regional: np.ndarray  # the reward
+    terminated: np.ndarray
+    truncated: np.ndarray
+    counts: np.ndarray  # the shield's counters (motion.count_rows)
+    crashed: list[str]  # the names that crashed
 
 
 class MergeEnv(ParallelEnv):
@@ -235,15 +228,40 @@ class MergeEnv(ParallelEnv):
         present = self._episodes[0].agents
         speeds = dict(zip(present, self._cars["speed"][: len(present)].tolist(), strict=True))
         if self.agent_set == "all":
-            blank = {a: _blank_info(speeds.get(a, 0.0)) for a in self.possible_agents}
+            blank = {a: blank_info(speeds.get(a, 0.0)) for a in self.possible_agents}
             return self._all_agents({a: observations[i] for i, a in enumerate(present)}, None, blank)
         return {a: observations[i] for i, a in enumerate(present)}, {
-            a: _blank_info(speeds[a]) for a in present
+            a: blank_info(speeds[a]) for a in present
         }
 
     def step(self, actions: dict[str, int]):
         """One policy step. ``actions``: an action per agent of :attr:`agents` (one left out keeps its targets,
         as IDLE); an agent not in the episode, or a step after the episode's end, is an error."""
+        self._check_step(actions)
+        acting = list(self._episodes[0].agents)
+        slots = np.array([self._slot[a] for a in acting], dtype=np.int64)
+        step = self._step_groups(slots, _chosen(acting, actions))
+        obs = {agent: step.observations[i] for i, agent in enumerate(acting)}
+        rewards = dict(zip(acting, step.regional.tolist(), strict=True))
+        terminations = dict(zip(acting, step.terminated.tolist(), strict=True))
+        truncations = dict(zip(acting, step.truncated.tolist(), strict=True))
+        crash_kinds = [self._crash_kind[slot] for slot in slots.tolist()]
+        info = infos(
+            acting, self._cars["speed"][slots], step.counts, crash_kinds, step.crashed, step.terms, step.local
+        )
+        if self.agent_set == "all":
+            obs, rewards, info = self._all_agents(obs, rewards, info)
+            episode = self._episodes[0]
+            over, limit = not episode.agents, self.scenario.simulation.episode_policy_steps
+            terminations, truncations = agent_set.done_together(
+                self.possible_agents, acting, over, episode.policy_steps >= limit, terminations
+            )
+            if over:
+                self._presented = []
+        self._after_view_step()  # after the agents are updated: a recording ends with the episode
+        return obs, rewards, terminations, truncations, info
+
+    def _check_step(self, actions: Mapping[str, int]) -> None:
         self._check_started("step")
         if self._batch != 1:
             raise RuntimeError(
@@ -261,62 +279,12 @@ class MergeEnv(ParallelEnv):
                 f"step: action(s) for {', '.join(map(str, strangers))}, not in the episode; its agents are "
                 f"{', '.join(self.agents)}"
             )
-        acting = list(self._episodes[0].agents)
-        chosen = np.full(len(acting), NO_ACTION, np.int64)
-        for i, agent in enumerate(acting):
-            if agent in actions:
-                action = int(actions[agent])
-                if not 0 <= action < len(ACTION_NAMES):
-                    raise ValueError(
-                        f"action {actions[agent]!r} of {agent} is not in Discrete({len(ACTION_NAMES)}) ({ACTION_NAMES})"
-                    )
-                chosen[i] = action
-        slots = np.array([self._slot[a] for a in acting], dtype=np.int64)
-        observations, terms, local, regional, terminated, truncated, rows, crashed = self._step_groups(
-            slots, chosen
-        )
-        infos = self._infos(acting, slots, rows, crashed, terms, local)
-        obs = {agent: observations[i] for i, agent in enumerate(acting)}
-        rewards = dict(zip(acting, regional.tolist(), strict=True))
-        terminations = dict(zip(acting, terminated.tolist(), strict=True))
-        truncations = dict(zip(acting, truncated.tolist(), strict=True))
-        out = (obs, rewards, terminations, truncations, infos)
-        if self.agent_set == "all":
-            out = self._step_all(acting, *out)
-        self._after_view_step()  # after the agents are updated: a recording ends with the episode
-        return out
 
     def _all_agents(self, obs, rewards, infos):
-        """agents="all": ``obs``, ``rewards`` and ``infos`` of the agents that acted, completed for every possible
-        agent (zeros, 0.0, a blank info); every info says whether its agent acts in the next step (``active``)
-        and has the PettingZoo ``action_mask`` that says so (an inactive agent may only IDLE, which is ignored).
-        Infos hold numbers only, the same keys for every agent: ``crash`` is an index into CRASH_KINDS."""
+        """agents="all": completed for every possible agent (:func:`.agent_set.complete`)."""
         zero = np.zeros(self._obs_space.shape, self._obs_space.dtype)
-        names, still = self.possible_agents, set(self._episodes[0].agents)
-        full_obs = {a: obs[a] if a in obs else zero.copy() for a in names}
-        full_infos = {}
-        for a in names:
-            info = dict(infos[a]) if a in infos else _blank_info(0.0)
-            info["crash"] = CRASH_KINDS.index(info["crash"])
-            info["active"] = a in still
-            info["action_mask"] = _ALL_ACTIONS.copy() if a in still else _IDLE_ONLY.copy()
-            full_infos[a] = info
-        if rewards is None:
-            return full_obs, full_infos
-        return full_obs, {a: rewards.get(a, 0.0) for a in names}, full_infos
-
-    def _step_all(self, acting, obs, rewards, terminations, truncations, infos):
-        """agents="all": every possible agent stays until the episode ends; then all are done together: a car
-        that acted keeps its termination, an inactive agent is terminated, and at the time limit every agent is
-        truncated (so that "all truncated" or "all terminated" says that the episode is over, as RLlib reads)."""
-        obs, rewards, infos = self._all_agents(obs, rewards, infos)
-        over = not self._episodes[0].agents
-        limit = over and self._episodes[0].policy_steps >= self.scenario.simulation.episode_policy_steps
-        terminations = {a: over and (terminations[a] if a in acting else True) for a in self.possible_agents}
-        truncations = dict.fromkeys(self.possible_agents, limit)
-        if over:
-            self._presented = []
-        return obs, rewards, terminations, truncations, infos
+        still = set(self._episodes[0].agents)
+        return agent_set.complete(self.possible_agents, still, zero, obs, rewards, infos)
 
     def reset_batch(self, seeds: Sequence[int]) -> np.ndarray:
         """Start ``len(seeds)`` (at most ``copies``) episodes side by side, episode b as ``reset(seed=seeds[b])``
@@ -350,10 +318,10 @@ class MergeEnv(ParallelEnv):
                 f"step_batch: action {int(chosen[np.argmax(bad)])} of {self.possible_agents[slot % self._pool]} "
                 f"in episode {slot // self._pool} is not in Discrete({len(ACTION_NAMES)}) ({ACTION_NAMES}) or NO_ACTION"
             )
-        observations, _, _, regional, terminated, truncated, _, _ = self._step_groups(slots, chosen)
+        step = self._step_groups(slots, chosen)
         return BatchStep(
-            self._per_agent(slots, observations), self._per_agent(slots, regional), acting,
-            self._per_agent(slots, terminated), self._per_agent(slots, truncated),
+            self._per_agent(slots, step.observations), self._per_agent(slots, step.regional), acting,
+            self._per_agent(slots, step.terminated), self._per_agent(slots, step.truncated),
         )  # fmt: skip
 
     def acting(self) -> np.ndarray:
@@ -382,14 +350,9 @@ class MergeEnv(ParallelEnv):
         """:meth:`state` of every episode of the batch, float32 (B, state_dim)."""
         batch, n = self._batch, self._pool
         kin = self._kinematics()[1][: batch * n].reshape(batch, n, -1)
-        alive = self._cars["alive"][: batch * n].reshape(batch, n, 1)
-        state = np.empty((batch, n * (1 + kin.shape[2]) + 1), np.float32)
-        rows = state[:, :-1].reshape(batch, n, -1)  # a view: each episode's slots, one row each
-        rows[:, :, 0] = alive[:, :, 0]
-        np.multiply(kin, alive, out=rows[:, :, 1:], casting="same_kind")  # in float64, then cast
         limit = self.scenario.simulation.episode_policy_steps
-        state[:, -1] = [episode.policy_steps / limit for episode in self._episodes[:batch]]
-        return state
+        progress = [episode.policy_steps / limit for episode in self._episodes[:batch]]
+        return obs_mod.state(kin, self._cars["alive"][: batch * n].reshape(batch, n), progress)
 
     def close(self) -> None:
         if self._viewer is not None:
@@ -445,15 +408,7 @@ class MergeEnv(ParallelEnv):
         """Whether LANE_LEFT would request a lane change now: only from the acceleration lane into the main lane,
         and none requested yet. A car returning from an aborted change may ask again at once (the reference
         re-targets at the next policy step); the lateral rule decides, as for any request."""
-        return self._merge_possible(self._slot[agent])
-
-    def _merge_possible(self, slot: int) -> bool:
-        cars = self._cars
-        return bool(
-            cars["lane"][slot] == ACCEL
-            and cars["x"][slot] < road.MERGE_END_X
-            and math.isnan(self._lane_changes["target"][slot])
-        )
+        return merge_possible(self._cars, self._lane_changes, self._slot[agent])
 
     # -- metrics --------------------------------------------------------------------------------------------
     def episode_metrics(self, episode: int = 0) -> dict[str, float]:
@@ -461,33 +416,7 @@ class MergeEnv(ParallelEnv):
         which of a batch's."""
         if not 0 <= episode < self._batch:
             raise IndexError(f"episode_metrics: episode {episode} is not in the batch of {self._batch}")
-        e = self._episodes[episode]
-        n, totals = max(1, e.n_cars), e.totals
-        cars = self._cars[episode * self._pool : (episode + 1) * self._pool]
-        ramp = int(cars["from_ramp"].sum())
-        merged = int((cars["from_ramp"] & cars["merged"]).sum())
-        crashes = sum(e.crash_counter.values())
-        return {
-            "cavs": float(e.n_cars),
-            "avg_speed": e.speed_sum / max(1, e.policy_steps),
-            "crashed": float(crashes > 0),
-            "crashes": float(crashes),
-            "crashes_rear_end": float(e.crash_counter["rear-end"]),
-            "crashes_side": float(e.crash_counter["side"]),
-            "crashes_lane_end": float(e.crash_counter["lane-end"]),
-            "min_time_headway": e.min_th,
-            "shield_interventions": float(totals["intervened"]),
-            "intervention_rate": totals["intervened"] / max(1, e.vehicle_steps),
-            "infeasible_qps": float(totals["infeasible"]),
-            "lane_change_aborts": float(totals["aborted"]),
-            "lane_change_refusals": float(totals["refused"]),
-            "lane_change_commits_despite_check": float(totals["committed_despite_check"]),
-            "solver_fallbacks": float(e.solver_fallbacks),
-            "merges": float(merged),
-            "merge_rate": merged / ramp if ramp else 1.0,
-            "policy_steps": float(e.policy_steps),
-            "vehicle_steps_per_car": e.vehicle_steps / n,
-        }
+        return self._episodes[episode].metrics(self._cars[episode * self._pool : (episode + 1) * self._pool])
 
     # -- stages ---------------------------------------------------------------------------------------------
     def _reset_groups(
@@ -525,69 +454,32 @@ class MergeEnv(ParallelEnv):
         cars["target_speed"][slot_array] = self._target_speeds[
             self.scenario.motion.initial_target_speed_index
         ]
-        kernels.remember(
+        motion.remember(
             self.road_constants, cars, self._lane_changes, slot_array, snap.columns, snap.lane, snap.length
         )
         return slot_array, self._observe(slot_array)
 
-    def _step_groups(self, slots: np.ndarray, chosen: np.ndarray):
+    def _step_groups(self, slots: np.ndarray, chosen: np.ndarray) -> StepOutcome:
         """One policy step of the batch's episodes: ``slots`` the acting agents (episode by episode), ``chosen``
-        their actions (NO_ACTION: none). Returns (observations, reward terms, local and regional rewards,
-        terminated, truncated, the count rows: all in ``slots`` order; the names that crashed)."""
+        their actions (NO_ACTION: none). The stages, in order."""
         starts = self._starts(slots)
         active = [g for g in range(self._batch) if starts[g] < starts[g + 1]]
-        self._apply_actions(slots, chosen)
+        apply_actions(self._cars, self._lane_changes, slots, chosen, self._target_speeds)
         counts = self._no_counts.copy()
         self._kinematics_cache = None  # the cars move
         crashed, left, ended = self._simulate(counts)
         for g in active:
             self._episodes[g].policy_steps += 1
         self._after_step(crashed, ended)
-        crashed_slots = [self._slot[n] for n in crashed]
-        gone_slots = crashed_slots + [self._slot[n] for n in left]
-        if gone_slots:
-            self._cars["alive"][gone_slots] = False
+        crashed_mask, gone_mask = self._leave(slots, crashed, left)
         observations = self._observe(slots, starts)
-        slot_list, crashed_set, gone_set = slots.tolist(), set(crashed_slots), set(gone_slots)
-        crashed_mask = np.array([s in crashed_set for s in slot_list], dtype=bool)
         terms, local, regional = self._rewards(slots, crashed_mask)
-        gone_mask = np.array([s in gone_set for s in slot_list], dtype=bool)
         terminated, truncated = self._done(
-            starts, active, gone_mask, {s // self._pool for s in crashed_slots}
+            starts, active, gone_mask, {self._slot[n] // self._pool for n in crashed}
         )
-        rows = kernels.count_rows(counts, slots)
-        self._accumulate(slots, starts, active, rows)
-        names = [self._name_of(s) for s in slot_list]
-        for g in active:
-            a, b = starts[g], starts[g + 1]
-            episode = self._episodes[g]
-            episode.last_step = (counts, [n for n in crashed if self._slot[n] // self._pool == g])
-            episode.agents = [n for n, t, u in zip(names[a:b], terminated[a:b], truncated[a:b], strict=True)
-                              if not (t or u)]  # fmt: skip
-        return observations, terms, local, regional, terminated, truncated, rows, crashed
-
-    def _apply_actions(self, slots: np.ndarray, chosen: np.ndarray) -> None:
-        """Behavioural targets: a target speed one grid step up or down, or a lane change requested (it starts
-        once the lateral rule allows it). LANE_RIGHT is a no-op: the main road may not change into the
-        acceleration lane (reference). NO_ACTION keeps the targets (as IDLE)."""
-        speeds, speed_now, target_speed = self._target_speeds, self._cars["speed"], self._cars["target_speed"]
-        lowest, spacing, last = (
-            float(speeds[0]),
-            float((speeds[-1] - speeds[0]) / (len(speeds) - 1)),
-            len(speeds) - 1,
-        )
-        for slot, action in zip(slots.tolist(), chosen.tolist(), strict=True):
-            if action in (FASTER, SLOWER):
-                # the nearest grid speed to the current speed (ties to even, as np.round), one up or down
-                index = round((float(speed_now[slot]) - lowest) / spacing) + (1 if action == FASTER else -1)
-                target_speed[slot] = speeds[min(max(index, 0), last)]
-            elif action == LANE_LEFT and self._merge_possible(slot):
-                changes = self._lane_changes
-                # steering back after an abort: resume towards the main lane, both lanes still occupied; the
-                # lateral rule confirms or aborts it again in the very next SUMO step, before anything is actuated
-                if not math.isnan(changes["goal"][slot]):
-                    changes["goal"][slot] = road.MAIN_LANE_Y
-                changes["target"][slot], changes["origin"][slot] = road.MAIN_LANE_Y, road.ACCEL_LANE_Y
+        rows = motion.count_rows(counts, slots)
+        self._account(slots, starts, active, counts, rows, crashed, terminated | truncated)
+        return StepOutcome(observations, terms, local, regional, terminated, truncated, rows, crashed)
 
     def _simulate(self, counts: np.ndarray) -> tuple[list[str], list[str], dict[int, list[int]]]:
         """The policy step's SUMO steps; each: read the cars, certify their commands, actuate, advance SUMO.
@@ -602,17 +494,17 @@ class MergeEnv(ParallelEnv):
             idx, starts = self._index(snap.names)
             for g, n in enumerate(np.diff(starts).tolist()):
                 self._episodes[g].vehicle_steps += n
-            cos_heading = np.cos(snap.heading)
+            readings = motion.Readings(snap.columns, snap.lane, snap.length, np.cos(snap.heading))
             if self._solve is None:  # closed form or unshielded: one compiled call for every episode
-                commands = kernels.substep_groups(
+                commands = motion.substep_groups(
                     self.road_constants, self._shield_constants, self.shield is not None, self._cars,
-                    self._lane_changes, counts, idx, starts, snap.columns, snap.lane, snap.length, cos_heading,
+                    self._lane_changes, counts, idx, starts, readings,
                 )  # fmt: skip
             else:  # the same kernels, with the solver between them: one problem per episode
-                commands = self._solved_substep(counts, idx, starts, snap, cos_heading)
-            self._actuate(snap.names, *commands)
+                commands = self._solved_substep(counts, idx, starts, readings)
+            self._actuate(snap.names, commands)
             for listener in self._command_listeners:
-                listener(snap.names, commands[0], snap.speed)
+                listener(snap.names, commands.speed, snap.speed)
             events = sim.step(snap)
             ending = set()
             for crash in events.crashes:
@@ -629,26 +521,25 @@ class MergeEnv(ParallelEnv):
                 ended.update(self._end_by_crash(ending))
         return crashed, left, ended
 
-    def _solved_substep(self, counts, idx, starts, snap, cos_heading) -> tuple[np.ndarray, np.ndarray, int]:
+    def _solved_substep(self, counts, idx, starts, readings: motion.Readings) -> motion.Commands:
         n = len(idx)
         v_cmd, lateral, sideways = np.empty(n), np.empty(n), 0
         for g in range(self._batch):
             a, b = int(starts[g]), int(starts[g + 1])
             if a == b:
                 continue
-            rows = kernels.prepare(
-                self.road_constants, self._cars, self._lane_changes, counts, idx[a:b], snap.columns[:, a:b],
-                snap.lane[a:b], snap.length[a:b], cos_heading[a:b],
-            )  # fmt: skip
+            group = motion.Readings(*(values[..., a:b] for values in readings))
+            rows = motion.prepare(
+                self.road_constants, self._cars, self._lane_changes, counts, idx[a:b], group
+            )
             solved, fallback = self._solve(self._shield_constants, *rows[:6])
             self._episodes[g].solver_fallbacks += fallback  # Clarabel gave no answer: the closed form did
             result = np.empty(b - a, RESULT)
-            certify_rows(self._shield_constants, *rows, solved, result)
-            v_cmd[a:b], lateral[a:b], commands = kernels.decide(
-                self._cars, self._lane_changes, counts, idx[a:b], result
-            )
-            sideways += commands
-        return v_cmd, lateral, sideways
+            motion.certify(self._shield_constants, rows, solved, result)
+            commands = motion.decide(self._cars, self._lane_changes, counts, idx[a:b], result)
+            v_cmd[a:b], lateral[a:b] = commands.speed, commands.lateral
+            sideways += commands.sideways
+        return motion.Commands(v_cmd, lateral, sideways)
 
     def _end_by_crash(self, groups: set[int]) -> dict[int, list[int]]:
         """A crash ended the episodes ``groups`` while others go on: remember their cars where they are now (as
@@ -673,13 +564,14 @@ class MergeEnv(ParallelEnv):
             mine = np.flatnonzero(np.isin(idx // self._pool, list(groups)))
             idx, columns, lane, length = idx[mine], columns[:, mine], lane[mine], length[mine]
             names = [names[i] for i in mine.tolist()]
-        kernels.remember(self.road_constants, self._cars, self._lane_changes, idx, columns, lane, length)
+        motion.remember(self.road_constants, self._cars, self._lane_changes, idx, columns, lane, length)
         return idx, names
 
-    def _actuate(self, names: list[str], v_cmd: np.ndarray, lateral: np.ndarray, sideways: int) -> None:
-        """The one place commands reach SUMO: every car's speed, and the ``sideways`` moves decided."""
-        self.sim.set_speeds(names, v_cmd)
-        if sideways:
+    def _actuate(self, names: list[str], commands: motion.Commands) -> None:
+        """The one place commands reach SUMO: every car's speed, and the sideways moves decided."""
+        self.sim.set_speeds(names, commands.speed)
+        lateral = commands.lateral
+        if commands.sideways:
             for i in np.flatnonzero(lateral == lateral).tolist():  # not nan
                 self.sim.move_lateral(names[i], float(lateral[i]))
 
@@ -698,26 +590,37 @@ class MergeEnv(ParallelEnv):
             for name in crashed:
                 groups[self._slot[name] // self._pool].append(self._slot[name])
             idx = np.array([slot for group in groups for slot in group], dtype=np.int64)
-        kernels.regional_neighbours_groups(
+        topology.regional_neighbours_groups(
             self.road_constants, self._cars, self._lane_changes, idx, self._starts(idx)
         )
+
+    def _leave(self, slots: np.ndarray, crashed: list[str], left: list[str]) -> tuple[np.ndarray, np.ndarray]:
+        """The cars that crashed or left the road are gone from it. Returns (crashed, gone) per acting slot."""
+        crashed_slots = [self._slot[n] for n in crashed]
+        gone_slots = crashed_slots + [self._slot[n] for n in left]
+        if gone_slots:
+            self._cars["alive"][gone_slots] = False
+        slot_list, crashed_set, gone_set = slots.tolist(), set(crashed_slots), set(gone_slots)
+        crashed_mask = np.array([s in crashed_set for s in slot_list], dtype=bool)
+        gone_mask = np.array([s in gone_set for s in slot_list], dtype=bool)
+        return crashed_mask, gone_mask
 
     def _observe(self, slots: np.ndarray, starts: np.ndarray | None = None) -> np.ndarray:
         centre, kin = self._kinematics()
         cfg = self.scenario.observation
-        return kernels.observations_groups(
+        return obs_mod.observations_groups(
             kin[slots], centre[slots], self._cars["y"][slots], cfg.neighbours, cfg.perception_range,
-            self._starts(slots) if starts is None else starts,
+            obs_mod.RELATIVE, self._starts(slots) if starts is None else starts,
         )  # fmt: skip
 
     def _rewards(
         self, slots: np.ndarray, crashed: np.ndarray
     ) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
         # no group form: a car's regional neighbours are slots of its own episode (regional_neighbours_groups)
-        terms, local, regional = kernels.rewards(
+        terms, local, regional = reward.rewards(
             self._reward, self.road_constants, self._cars, slots, crashed, self._kinematics()[0]
         )
-        return dict(zip(TERMS, terms, strict=True)), local, regional
+        return dict(zip(reward.TERMS, terms, strict=True)), local, regional
 
     def _done(
         self, starts: np.ndarray, active: list[int], gone: np.ndarray, crashed_groups: set[int]
@@ -738,25 +641,15 @@ class MergeEnv(ParallelEnv):
             truncated[a:b] = over & ~terminated[a:b]
         return terminated, truncated
 
-    def _infos(self, acting, slots, counts, crashed, terms, local) -> dict[str, dict[str, Any]]:
-        speed = self._cars["speed"][slots].tolist()
-        row = dict(zip(kernels.COUNT_ROWS, counts.tolist(), strict=True))
-        term_lists = {f"reward_{key}": values.tolist() for key, values in terms.items()}
-        infos = {}
-        for i, agent in enumerate(acting):
-            info = {
-                "speed": speed[i],
-                "time_headway": row["min_th"][i],
-                "intervened": int(row["intervened"][i]),
-                "infeasible": int(row["infeasible"][i]),
-                "lane_change_aborted": int(row["aborted"][i]),
-                "lane_change_refused": int(row["refused"][i]),
-                "lane_change_committed_despite_check": int(row["committed_despite_check"][i]),
-                "crash": self._crash_kind[slots[i]] if agent in crashed else None,
-                "local_reward": float(local[i]),
-            }
-            infos[agent] = info | {key: values[i] for key, values in term_lists.items()}
-        return infos
+    def _account(self, slots, starts, active, counts, rows, crashed, done) -> None:
+        """Each episode's totals, its last step for the views, and its agents still going (not ``done``)."""
+        names = [self._name_of(s) for s in slots.tolist()]
+        for g in active:
+            a, b = starts[g], starts[g + 1]
+            episode = self._episodes[g]
+            episode.accumulate(self._cars["speed"][slots[a:b]], rows[:, a:b])
+            episode.last_step = (counts, [n for n in crashed if self._slot[n] // self._pool == g])
+            episode.agents = [n for n, over in zip(names[a:b], done[a:b], strict=True) if not over]
 
     # -- bookkeeping ----------------------------------------------------------------------------------------
     def _allocate(self) -> None:
@@ -770,7 +663,7 @@ class MergeEnv(ParallelEnv):
         self._kinematics_cache: tuple[np.ndarray, np.ndarray] | None = None
         self._no_counts = np.zeros(n, COUNTS)  # a policy step's counters before it starts
         self._no_counts["min_th"] = np.inf
-        self._episodes = [_Episode(self._no_counts) for _ in range(self.copies)]
+        self._episodes = [Episode(self._no_counts) for _ in range(self.copies)]
 
     def _name_of(self, slot: int) -> str:
         return self._group_names[slot // self._pool][slot % self._pool]
@@ -794,60 +687,22 @@ class MergeEnv(ParallelEnv):
     def _kinematics(self) -> tuple[np.ndarray, np.ndarray]:
         """(x of each slot's centre, normalised kinematics (N, 5)) of every slot, kept until the cars move."""
         if self._kinematics_cache is None:
-            cars, config = self._cars, self.scenario.observation
-            centre = cars["x"] - 0.5 * cars["length"] * np.cos(cars["heading"])
-            kin = obs_mod.kinematics(centre, cars["y"], cars["speed"], cars["heading"], config)
-            self._kinematics_cache = (centre, kin)
+            self._kinematics_cache = obs_mod.of_cars(self._cars, self.scenario.observation)
         return self._kinematics_cache
 
-    def _accumulate(
-        self, slots: np.ndarray, starts: np.ndarray, active: list[int], counts: np.ndarray
-    ) -> None:
-        """Episode totals from the policy step's :func:`kernels.count_rows` of the cars that acted (the only ones
-        with counts)."""
-        min_th_row = kernels.COUNT_ROWS.index("min_th")
-        for g in active:
-            a, b, episode = starts[g], starts[g + 1], self._episodes[g]
-            # np.mean's own sum and division, without its overhead: the same float
-            speeds = self._cars["speed"][slots[a:b]]
-            episode.speed_sum += float(np.add.reduce(speeds) / len(speeds))
-            episode.min_th = min(episode.min_th, float(np.minimum.reduce(counts[min_th_row, a:b])))
-            for name, total in zip(
-                kernels.COUNT_ROWS, np.add.reduce(counts[:, a:b], axis=1).tolist(), strict=True
-            ):
-                if name in episode.totals:
-                    episode.totals[name] += int(total)
 
-
-def _blank_info(speed: float) -> dict[str, Any]:
-    """The info of an agent at reset (and, with agents="all", of one that did not act in a step): the step's
-    keys, nothing counted, no headway measured (inf)."""
-    return {
-        "speed": speed, "time_headway": math.inf, "intervened": 0, "infeasible": 0, "lane_change_aborted": 0,
-        "lane_change_refused": 0, "lane_change_committed_despite_check": 0, "crash": None, "local_reward": 0.0,
-        **{f"reward_{term}": 0.0 for term in TERMS},
-    }  # fmt: skip
-
-
-def road_constants(scenario: Scenario, dt: float) -> np.void:
-    """The kernels' record of the road and the motion layer of a scenario at step length ``dt``."""
-    motion, shield, band_hi = scenario.motion, scenario.shield, road.ACCEL_LANE_Y + road.LANE_WIDTH / 2
-    return record(
-        ROAD, half_width=scenario.vehicle.width / 2, wall_x=road.MERGE_END_X, band_hi=band_hi,
-        accel_y=road.ACCEL_LANE_Y, main_y=road.MAIN_LANE_Y, ramp=RAMP, main=MAIN, accel=ACCEL, gain=motion.speed_gain,
-        a_min=shield.a_min, a_max=shield.a_max, dt=dt, min_speed=MIN_SPEED_FOR_HEADWAY, settle=LANE_CHANGE_DONE,
-        reach=scenario.observation.perception_range,
-    )  # fmt: skip
-
-
-def reward_constants(config: RewardConfig) -> np.record:
-    """The reward kernel's record of a scenario's ``reward`` section."""
-    lo, hi = config.reward_speed_range
-    return record(
-        REWARD, lo=lo, span=hi - lo, collision=config.collision, high_speed=config.high_speed,
-        headway=config.headway, merging_lane=config.merging_lane, tau_h=config.headway_time,
-        scale=config.merging_lane_scale, cap=config.headway_cap, min_gap=MIN_GAP_FOR_LOG, end_x=road.MERGE_END_X,
-    )  # fmt: skip
+def _chosen(acting: list[str], actions: Mapping[str, int]) -> np.ndarray:
+    """The actions of ``acting`` (NO_ACTION where none is given), each checked to be one of ACTION_NAMES."""
+    chosen = np.full(len(acting), NO_ACTION, np.int64)
+    for i, agent in enumerate(acting):
+        if agent in actions:
+            action = int(actions[agent])
+            if not 0 <= action < len(ACTION_NAMES):
+                raise ValueError(
+                    f"action {actions[agent]!r} of {agent} is not in Discrete({len(ACTION_NAMES)}) ({ACTION_NAMES})"
+                )
+            chosen[i] = action
+    return chosen
 
 
 def env_from_config(scenario: dict[str, Any], shield: ShieldMode = "hss", copies: int = 1) -> MergeEnv:
@@ -875,4 +730,5 @@ __all__ = [
     "FASTER",
     "SLOWER",
     "RAMP",
+    "CRASH_KINDS",
 ]
