@@ -247,7 +247,7 @@ def spawn_noise_limit(scenario: Scenario) -> NoiseLimit:
             ROAD_END_X - half - furthest,
             "traffic.main_spawn_x",
             f"the point {furthest:g} m puts a front bumper past the road's end at x = {ROAD_END_X:g} m",
-        )  # fmt: skip
+        )
     )
     last = max(traffic.ramp_spawn_x)
     wall_gap = MERGE_END_X - (last + half)
@@ -257,7 +257,7 @@ def spawn_noise_limit(scenario: Scenario) -> NoiseLimit:
             "traffic.ramp_spawn_x",
             f"the point {last:g} m starts a ramp car at {v_fast:g} m/s with h < 0 towards the dead end at "
             f"x = {MERGE_END_X:g} m ({params.barrier} barrier)",
-        )  # fmt: skip
+        )
     )
     return min(limits, key=lambda limit: limit.noise)
 

@@ -82,11 +82,11 @@ def train_command(
         "4",
         "8",
         "12",
-    ],  # fmt: skip
+    ],
     solvers: Annotated[list[str], typer.Option(help="shield.solver values to compare.")] = [  # noqa: B006
         "closed_form",
         "cvxpy",
-    ],  # fmt: skip
+    ],
     rss_episodes: Annotated[int, typer.Option(help="Episodes of the memory run (0: none).")] = 0,
     scenario: Annotated[str, typer.Option(help="Scenario name or .toml path.")] = "moderate",
     copies: Annotated[
@@ -145,7 +145,7 @@ def actor_command(
         1,
         8,
         80,
-    ],  # fmt: skip
+    ],
     repeats: Annotated[int, typer.Option(help="Calls per timed round (best of 5 rounds).")] = 2000,
 ) -> None:
     from benchlib.actor import run

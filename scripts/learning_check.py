@@ -72,7 +72,7 @@ def main() -> None:
                 "min_time_headway_min",
                 "merge_rate_mean",
             ]
-        ].to_dict(orient="records"),  # fmt: skip
+        ].to_dict(orient="records"),
     }
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2))
     import matplotlib

@@ -37,7 +37,7 @@ def main(argv: list[str] | None = None) -> int:
             "--out",
             args.out,
             *sweep_options,
-        ],  # fmt: skip
+        ],
         ["table", args.out],
         ["plot", args.out],
     ]

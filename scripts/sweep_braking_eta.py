@@ -90,7 +90,7 @@ def main() -> None:
                 policy,
                 args.episodes,
                 args.seed,
-            )  # fmt: skip
+            )
             for barrier, eta in rows
             for policy in policies
         }
@@ -100,7 +100,7 @@ def main() -> None:
                 args.rollouts,
                 args.steps,
                 args.seed,
-            )  # fmt: skip
+            )
             for barrier, eta in rows
         }
         results = {key: future.result() for key, future in sumo.items()}

@@ -126,8 +126,9 @@ def test_training_does_not_depend_on_copies(tmp_path):
     weights, logs = [], []
     for copies in (1, 3):
         run = tmp_path / f"copies{copies}"
-        cfg = TrainConfig(episodes=8, episodes_per_update=4, eval_every=8, eval_episodes=1, copies=copies,
-                          run_dir=str(run))  # fmt: skip
+        cfg = TrainConfig(
+            episodes=8, episodes_per_update=4, eval_every=8, eval_episodes=1, copies=copies, run_dir=str(run)
+        )
         result = train(factory, None, cfg, run_config={"scenario": "light", "shield": "hss"})
         assert result.status == "completed"
 

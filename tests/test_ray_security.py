@@ -248,8 +248,9 @@ def _finished_sweep(out: Path) -> list[str]:
 
 
 def _sweep(args: list[str], env: dict[str, str]) -> subprocess.CompletedProcess:
-    return subprocess.run([*CLI, "sweep", *args], env=env, capture_output=True, text=True, timeout=300,
-                          check=False)  # fmt: skip
+    return subprocess.run(
+        [*CLI, "sweep", *args], env=env, capture_output=True, text=True, timeout=300, check=False
+    )
 
 
 def _one_error_line(stderr: str) -> str:

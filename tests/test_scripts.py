@@ -267,8 +267,9 @@ def test_compare_shield_on_a_tiny_schedule(tmp_path):
         "2",
     ]
     path = f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"  # the script calls `python`
-    proc = subprocess.run(compare, capture_output=True, text=True, check=False, timeout=900,
-                          env={**os.environ, "PATH": path})  # fmt: skip
+    proc = subprocess.run(
+        compare, capture_output=True, text=True, check=False, timeout=900, env={**os.environ, "PATH": path}
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     out = tmp_path / "compare"
     assert (out / "training_light.png").is_file()

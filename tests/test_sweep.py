@@ -249,8 +249,9 @@ def test_reproduce_paper_without_ray_runs_the_cells_here_and_says_what_to_instal
     out = tmp_path / "paper"
     script = [sys.executable, str(ROOT / "scripts" / "reproduce_paper.py"), "--seeds", "0,1", "--barriers", "paper",
               "--out", str(out), "--executor", "local", *TINY]  # fmt: skip
-    proc = subprocess.run(script, capture_output=True, text=True, timeout=1200, check=False,
-                          env={**os.environ, **env})  # fmt: skip
+    proc = subprocess.run(
+        script, capture_output=True, text=True, timeout=1200, check=False, env={**os.environ, **env}
+    )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     _check_sweep(out, cells=8)
     # started again: every cell is skipped, nothing is trained twice
@@ -294,8 +295,9 @@ def test_a_sweep_joins_a_cluster_started_with_ray_start(tmp_path):
     start = [str(ray_cli), "start", "--head", f"--port={port}", "--node-ip-address=127.0.0.1", "--num-cpus=2",
              "--include-dashboard=false", "--disable-usage-stats", "--block"]  # fmt: skip
     # --block: the cluster lives with this process group, so stopping it cannot touch any other Ray on the machine
-    head = subprocess.Popen(start, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env,
-                            start_new_session=True)  # fmt: skip
+    head = subprocess.Popen(
+        start, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, start_new_session=True
+    )
     try:
         deadline = time.monotonic() + 180
         while subprocess.run([str(ray_cli), "status"], capture_output=True, timeout=60, check=False,

@@ -58,7 +58,7 @@ def measure(
                 workers=workers,
                 run_dir=str(run_dir),
                 copies=default_copies(TrainConfig.episodes_per_update, workers) if copies is None else copies,
-            ),  # fmt: skip
+            ),
             progress=progress,
         )
         return last["rate"], perf_split(run_dir)

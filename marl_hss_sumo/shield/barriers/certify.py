@@ -176,7 +176,7 @@ def leader_constraint(
     s = constants(params, dt)
     gap, v_ego, v_leader, cos_heading = (
         np.array(a, dtype=float).reshape(-1) for a in np.broadcast_arrays(gap, v_ego, v_leader, cos_heading)
-    )  # fmt: skip
+    )
     k, w, bound, h_now, v_cbf = _leader_rows(s, gap, v_ego, v_leader, cos_heading)
     return SpeedConstraint(k, float(s["beta"]), w, bound, h_now, v_cbf, params.barrier)
 
