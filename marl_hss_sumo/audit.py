@@ -7,6 +7,7 @@
   only when a scenario's spawns allow it) are counted apart from the guarantee.
 - A policy is a built-in one, by name (:data:`POLICIES`), or a checkpoint's actor (:class:`TrainedPolicy`,
   ``stress --checkpoint RUN``, ``audit --policies trained:RUN``), which plays each car on its own observation.
+- :func:`audit_markdown` and :func:`write_audit` write a grid's report: audit.md, summary.json, episodes.csv.
 """
 
 from __future__ import annotations
@@ -16,9 +17,11 @@ import time
 from collections.abc import Callable, Iterable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 
 import numpy as np
 
+from marl_hss_sumo import atomic
 from marl_hss_sumo.env.kernels import NONE, snapshot_neighbours
 from marl_hss_sumo.env.merge_env import ACTION_NAMES, FASTER, LANE_LEFT, SLOWER, MergeEnv
 from marl_hss_sumo.env.observation import observation_space
@@ -572,3 +575,69 @@ def run_grid(
         result.case, result.overrides = label, overrides
         results.append(result)
     return results, records
+
+
+def audit_markdown(results, episodes: int, seed: int, elapsed: float, command: str, trained=()) -> str:
+    """The audit's report: one line of provenance (``command``, seeds, wall time), the trained policies, and a
+    Markdown table with one row per case; then each case's first infeasible QP."""
+    lines = [
+        f"`{command}`: {len(results)} cases × {episodes} episodes (seeds {seed}–{seed + episodes - 1}), "
+        f"{elapsed:.0f} s wall.",
+        "",
+        *([*(f"- {policy.describe()}" for policy in trained), ""] if trained else []),
+        "| case | collisions (rear-end/side/lane-end) | episodes with a collision | min TH [s] | infeasible QPs "
+        "| unsafe starts | LC steps past the border despite a failed check | speed [m/s] | merge rate | max decel [m/s²] "
+        "| RMS jerk [m/s³] | worst moment |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in results:
+        k = r.crash_kinds
+        where = moment_text(r.worst)
+        lines.append(
+            f"| {r.case} | {r.collisions} ({k['rear-end']}/{k['side']}/{k['lane-end']}) | "
+            f"{r.episodes_with_collision} | {r.min_time_headway:.3f} | {r.infeasible_qps} | {r.unsafe_starts} | "
+            f"{r.commits_despite_check} | "
+            f"{r.avg_speed:.2f} | {r.merge_rate:.3f} | {r.max_decel:.1f} | {r.rms_jerk:.1f} | {where} |"
+        )
+    infeasible = [r for r in results if r.first_infeasible is not None]
+    if infeasible:
+        lines += ["", "First infeasible QP per case (TH at that policy step):", ""]
+        lines += [f"- {r.case}: {moment_text(r.first_infeasible)}" for r in infeasible]
+    return "\n".join(lines) + "\n"
+
+
+def moment_text(w: Moment | None) -> str:
+    """A moment in one line: seed, step, car, place, speed, leader, gap and time headway; ``-`` for none."""
+    if w is None:
+        return "-"
+    return (
+        f"seed {w.seed}, step {w.step}, {w.car} at x = {w.x:.1f} m, y = {w.y:.2f} m ({w.lane}), {w.speed:.1f} m/s "
+        f"behind {w.leader} ({w.leader_speed:.1f} m/s, gap {w.gap:.2f} m), TH {w.time_headway:.3f} s"
+    )
+
+
+def write_audit(out: Path, results, records, markdown: str) -> None:
+    """``out``/audit.md (``markdown``), summary.json (the cases) and episodes.csv (one row per episode, with the
+    worst moment's and the first infeasible QP's fields and the collisions by kind), each written atomically."""
+    import dataclasses
+
+    import pandas as pd
+
+    out.mkdir(parents=True, exist_ok=True)
+    atomic.write_text(out / "audit.md", markdown)
+    atomic.write_json(out / "summary.json", [r.as_dict() for r in results])
+    rows = []
+    for label, recs in records.items():
+        for r in recs:
+            row = {
+                "case": label,
+                **{k: v for k, v in dataclasses.asdict(r).items() if k not in ("worst", "first_infeasible")},
+            }
+            for name in ("worst", "first_infeasible"):
+                moment = getattr(r, name)
+                for key, value in (dataclasses.asdict(moment) if moment is not None else {}).items():
+                    if key != "seed":
+                        row[f"{name}_{key}"] = value
+            row.update({f"kind_{k}": v for k, v in row.pop("crash_kinds").items()})
+            rows.append(row)
+    atomic.write_text(out / "episodes.csv", pd.DataFrame(rows).to_csv(index=False))

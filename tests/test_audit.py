@@ -109,3 +109,39 @@ def test_audit_command_rejects_an_unknown_policy_in_one_line(invoke):
     result = invoke("audit", "--policies", "random,sneaky")
     assert result.returncode == 2 and "--policies" in result.stderr and "adversarial" in result.stderr
     assert "Traceback" not in result.stderr
+
+
+def test_the_audit_report_and_records_are_written_without_the_cli(tmp_path):
+    """audit.md, summary.json and episodes.csv from records alone: no SUMO, no command line."""
+    import json
+
+    import pandas as pd
+
+    from marl_hss_sumo.audit import EpisodeRecord, Moment, audit_markdown, moment_text, summarise, write_audit
+
+    worst = Moment(seed=3, step=7, car="cav2", time_headway=0.81, x=512.3, y=-1.6, lane="main-0", speed=24.0,
+                   leader="hdv1", leader_speed=22.5, gap=19.4)  # fmt: skip
+    record = EpisodeRecord(
+        seed=3, collisions=1, crash_kinds={"rear-end": 1}, min_time_headway=0.81, initial_h=0.5, infeasible_qps=2,
+        shield_interventions=5, lane_change_aborts=0, commits_despite_check=0, solver_fallbacks=0, merge_rate=1.0,
+        avg_speed=25.0, sim_steps=100, max_decel=-4.0, jerk_sq_sum=8.0, jerk_count=2, worst=worst,
+        first_infeasible=worst,
+    )  # fmt: skip
+    result = summarise(
+        [record], scenario="moderate", shield="hss", barrier="paper", policy="random", elapsed=1.0
+    )
+    result.case = "moderate-paper-random"
+    assert moment_text(None) == "-"
+    assert moment_text(worst).startswith(
+        "seed 3, step 7, cav2 at x = 512.3 m"
+    ) and "TH 0.810 s" in moment_text(worst)
+    markdown = audit_markdown([result], episodes=1, seed=3, elapsed=1.0, command="marl-hss-sumo audit")
+    assert markdown.startswith("`marl-hss-sumo audit`: 1 cases × 1 episodes (seeds 3–3)")
+    assert "| moderate-paper-random | 1 (1/0/0) | 1 | 0.810 | 2 |" in markdown
+    assert "First infeasible QP per case" in markdown
+    write_audit(tmp_path / "out", [result], {result.case: [record]}, markdown)
+    assert (tmp_path / "out" / "audit.md").read_text() == markdown
+    assert json.loads((tmp_path / "out" / "summary.json").read_text())[0]["case"] == "moderate-paper-random"
+    row = pd.read_csv(tmp_path / "out" / "episodes.csv").iloc[0]
+    assert row["case"] == "moderate-paper-random" and row["worst_car"] == "cav2" and row["kind_rear-end"] == 1
+    assert "worst_seed" not in row and row["first_infeasible_step"] == 7

@@ -23,7 +23,9 @@ def package_copy(tmp_path, monkeypatch):
 
 def test_the_digest_follows_the_kernels_imports_and_nothing_else(package_copy):
     before = jit_module.kernel_sources_digest()
-    (package_copy / "cli.py").write_text("# not imported by any kernel module\n", encoding="utf-8")
+    (package_copy / "cli" / "__init__.py").write_text(
+        "# not imported by any kernel module\n", encoding="utf-8"
+    )
     jit_module.kernel_sources_digest.cache_clear()
     assert jit_module.kernel_sources_digest() == before
     # shield/params.py defines no kernel; shield/barriers/certify.py's kernels use its constants
