@@ -128,3 +128,16 @@ def checked(cls: type, values: Mapping[str, Any], section: str):
         return cls(**values)
     except ValueError as err:  # "<Class>.<key> is out of range: <value>"
         raise ScenarioError(f"--set {section}.{str(err).split('.', 1)[-1]}") from None
+
+
+def train_config(flags: Mapping[str, Any], from_set: Mapping[str, Any]) -> TrainConfig:
+    """The schedule of a new run: ``train``'s options (``flags``; None: not given) with its ``--set train.*``
+    keys (``from_set``, as :func:`resolve` gives them); the same key given both ways, differently, is a
+    ScenarioError, as is a value out of range."""
+    given = {k: v for k, v in flags.items() if v is not None}
+    for key in sorted(set(given) & set(from_set)):
+        if given[key] != from_set[key]:
+            raise ScenarioError(
+                f"--{key.replace('_', '-')} {given[key]} and --set train.{key}={from_set[key]} disagree; give one"
+            )
+    return checked(TrainConfig, {**given, **from_set}, "train")

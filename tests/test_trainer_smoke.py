@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 import time
 from pathlib import Path
 from typing import Any
@@ -406,3 +407,42 @@ def test_a_failing_replace_during_a_checkpoint_corrupts_nothing(tmp_path, monkey
     assert (run / "checkpoints" / "last.pt").read_bytes() == before  # the old checkpoint, whole
     assert tr.load_checkpoint(run / "checkpoints" / "last.pt")["episodes_done"] == 8
     assert not list((run / "checkpoints").glob(".*tmp*"))  # no half-written leftovers
+
+
+def test_a_run_is_named_by_its_label_seed_and_time_or_by_a_slug():
+    from marl_hss_sumo.marl.trainer import run_name
+
+    assert run_name("light-hss", 3, "mine.v2") == "mine.v2"
+    assert re.fullmatch(r"light-hss-seed3-\d{8}-\d{6}", run_name("light-hss", 3))
+    for bad in ("../elsewhere", "a/b", "-x", ""):
+        with pytest.raises(ValueError, match="use letters, digits"):
+            run_name("light-hss", 3, bad)
+
+
+def test_sigterm_inside_stops_as_ctrl_c_does_and_the_handler_is_restored():
+    import os
+    import signal
+
+    from marl_hss_sumo.marl.trainer import sigterm_as_interrupt
+
+    before = signal.getsignal(signal.SIGTERM)
+    with sigterm_as_interrupt() as received, pytest.raises(KeyboardInterrupt):
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(5)
+    assert received == [signal.SIGTERM] and signal.getsignal(signal.SIGTERM) is before
+    with sigterm_as_interrupt() as received:
+        pass
+    assert received == []
+
+
+def test_the_schedule_of_options_and_set_keys_refuses_a_disagreement():
+    from marl_hss_sumo.scenario import ScenarioError
+    from marl_hss_sumo.settings import train_config
+
+    schedule = train_config({"episodes": 40, "seed": None}, {"eval_every": 20})
+    assert (schedule.episodes, schedule.eval_every, schedule.seed) == (40, 20, 0)
+    assert train_config({"episodes": 40}, {"episodes": 40}).episodes == 40
+    with pytest.raises(ScenarioError, match="--episodes 2 and --set train.episodes=3 disagree"):
+        train_config({"episodes": 2}, {"episodes": 3})
+    with pytest.raises(ScenarioError, match="--set train.eval_every"):
+        train_config({}, {"eval_every": 0})

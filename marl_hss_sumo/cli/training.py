@@ -5,9 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-import re
 import sys
-import time
 from dataclasses import asdict
 from pathlib import Path
 from typing import Annotated
@@ -82,9 +80,6 @@ def _env_factory(scenario_dict: dict, shield: str):
     return functools.partial(env_from_config, scenario_dict, shield)  # takes copies= (the workers pass it)
 
 
-_SLUG = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")  # a run directory's name: one folder, never a path
-
-
 @app.command()
 def train(
     scenario: ScenarioOpt = "moderate",
@@ -131,78 +126,63 @@ def train(
 
     Ctrl-C stops cleanly: the checkpoint of the last update is kept (checkpoints are written after every update)
     and `--resume RUN` replays the unfinished batch, so the result is the same as an uninterrupted run."""
-    import signal
-
     from marl_hss_sumo.marl import trainer as tr
+    from marl_hss_sumo.settings import train_config
 
-    # SIGTERM (Slurm, Ray, `docker stop`) stops like Ctrl-C: the trainer keeps the last update's checkpoint
-    terminated: list[int] = []
-
-    def _terminate(signum, frame) -> None:
-        terminated.append(signum)
-        raise KeyboardInterrupt
-
-    previous_handler = signal.signal(signal.SIGTERM, _terminate)
     run_dir: Path | None = resume
-    try:
-        if resume is not None:
-            run = _read_run(resume)
-            factory = _env_factory(run["scenario"], run["shield"])
-            total = episodes or int(tr.read_run_config(resume)["train"]["episodes"])
-            bar, update = _progress_printer(total)
-            with bar:
+    with tr.sigterm_as_interrupt() as terminated:
+        try:
+            if resume is not None:
+                run = _read_run(resume)
+                factory = _env_factory(run["scenario"], run["shield"])
+                total = episodes or int(tr.read_run_config(resume)["train"]["episodes"])
+                bar, update = _progress_printer(total)
+                with bar:
+                    n_workers = _workers(workers)
+                    per_update = int(tr.read_run_config(resume)["train"]["episodes_per_update"])
+                    result = tr.resume(
+                        resume,
+                        factory,
+                        workers=n_workers,
+                        copies=_copies(copies, per_update, n_workers),
+                        episodes=episodes,
+                        manifest_extra=_sumo_extra(),
+                        progress=update,
+                    )
+            else:
+                settings = settings_or_exit(scenario, overrides)
+                config = settings.scenario
+                flags = {
+                    "episodes": episodes, "episodes_per_update": episodes_per_update, "eval_every": eval_every,
+                    "eval_episodes": eval_episodes, "seed": seed,
+                }  # fmt: skip
+                schedule = train_config(flags, settings.train)
+                run_dir = out / tr.run_name(f"{config.name}-{shield}", schedule.seed, name)
                 n_workers = _workers(workers)
-                per_update = int(tr.read_run_config(resume)["train"]["episodes_per_update"])
-                result = tr.resume(
-                    resume,
-                    factory,
-                    workers=n_workers,
-                    copies=_copies(copies, per_update, n_workers),
-                    episodes=episodes,
-                    manifest_extra=_sumo_extra(),
-                    progress=update,
-                )
-        else:
-            settings = settings_or_exit(scenario, overrides)
-            config = settings.scenario
-            if name is not None and not _SLUG.fullmatch(name):
-                raise fail(
-                    f"--name {name!r}: use letters, digits, '.', '_' and '-' only (a folder inside --out)"
-                )
-            flags = {
-                "episodes": episodes, "episodes_per_update": episodes_per_update, "eval_every": eval_every,
-                "eval_episodes": eval_episodes, "seed": seed,
-            }  # fmt: skip
-            schedule = _schedule(flags, settings.train)
-            run_name = name or f"{config.name}-{shield}-seed{schedule.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
-            run_dir = out / run_name
-            n_workers = _workers(workers)
-            tcfg = tr.TrainConfig(
-                **{**asdict(schedule), "workers": n_workers, "run_dir": str(run_dir),
-                   "copies": _copies(copies, schedule.episodes_per_update, n_workers)}
-            )  # fmt: skip
-            run_config = {
-                "scenario": config.to_dict(), "shield": shield, "overrides": list(overrides or []),
-                "command": sys.argv,
-            }  # fmt: skip
-            bar, update = _progress_printer(tcfg.episodes)
-            console.print(f"run directory: {run_dir}", highlight=False)
-            with bar:
-                result = tr.train(
-                    _env_factory(config.to_dict(), shield), settings.learner_config, tcfg, run_config=run_config,
-                    manifest_extra=_sumo_extra(), progress=update,
+                tcfg = tr.TrainConfig(
+                    **{**asdict(schedule), "workers": n_workers, "run_dir": str(run_dir),
+                       "copies": _copies(copies, schedule.episodes_per_update, n_workers)}
                 )  # fmt: skip
-    except WorkerError as err:  # the checkpoint of the last update is on disk: say how to go on from it
-        hint = (
-            f"; nothing before the last checkpoint is lost: resume with `--resume {run_dir}`"
-            if run_dir
-            else ""
-        )
-        raise fail(_short(err) + hint) from None
-    except (SumoError, ScenarioError, FileNotFoundError, FileExistsError, ValueError) as err:
-        raise fail(_short(err)) from None
-    finally:
-        signal.signal(signal.SIGTERM, previous_handler)
+                run_config = {
+                    "scenario": config.to_dict(), "shield": shield, "overrides": list(overrides or []),
+                    "command": sys.argv,
+                }  # fmt: skip
+                bar, update = _progress_printer(tcfg.episodes)
+                console.print(f"run directory: {run_dir}", highlight=False)
+                with bar:
+                    result = tr.train(
+                        _env_factory(config.to_dict(), shield), settings.learner_config, tcfg, run_config=run_config,
+                        manifest_extra=_sumo_extra(), progress=update,
+                    )  # fmt: skip
+        except WorkerError as err:  # the checkpoint of the last update is on disk: say how to go on from it
+            hint = (
+                f"; nothing before the last checkpoint is lost: resume with `--resume {run_dir}`"
+                if run_dir
+                else ""
+            )
+            raise fail(_short(err) + hint) from None
+        except (SumoError, ScenarioError, FileNotFoundError, FileExistsError, ValueError) as err:
+            raise fail(_short(err)) from None
     console.print(
         f"{result.status}: {result.episodes_done} episodes in {result.run_dir}"
         + (
@@ -216,24 +196,6 @@ def train(
         console.print(f"best evaluation: {_eval_line(result.best_eval)}", highlight=False)
     if result.status != "completed":  # interrupted: scripts must not mistake it for a finished run
         raise typer.Exit(143 if terminated else 130)  # 128 + SIGTERM / SIGINT, as a shell reports them
-
-
-def _schedule(flags: dict, from_set: dict):
-    """The TrainConfig of the command's options and its ``--set train.*`` keys (the same key twice, differently,
-    is an error)."""
-    from marl_hss_sumo.marl.trainer import TrainConfig
-    from marl_hss_sumo.settings import checked
-
-    given = {k: v for k, v in flags.items() if v is not None}
-    for key in sorted(set(given) & set(from_set)):
-        if given[key] != from_set[key]:
-            raise fail(
-                f"--{key.replace('_', '-')} {given[key]} and --set train.{key}={from_set[key]} disagree; give one"
-            )
-    try:
-        return checked(TrainConfig, {**given, **from_set}, "train")
-    except ScenarioError as err:
-        raise fail(str(err)) from None
 
 
 def _read_run(run: Path) -> dict:

@@ -44,10 +44,12 @@ import json
 import math
 import os
 import platform
+import re
+import signal
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, fields, replace
 from datetime import UTC, datetime
 from importlib import metadata
@@ -716,6 +718,39 @@ def train(
         progress=progress,
     )
     return trainer.run()
+
+
+RUN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")  # a run directory's name: one folder, never a path
+
+
+def run_name(label: str, seed: int, name: str | None = None) -> str:
+    """The name of a new run directory: ``name`` when given (a slug, so that the run stays inside its parent
+    folder; anything else is a ValueError), else ``LABEL-seedSEED-YYYYmmdd-HHMMSS`` in local time."""
+    if name is None:
+        return f"{label}-seed{seed}-{time.strftime('%Y%m%d-%H%M%S')}"
+    if not RUN_NAME.fullmatch(name):
+        raise ValueError(
+            f"--name {name!r}: use letters, digits, '.', '_' and '-' only (a folder inside --out)"
+        )
+    return name
+
+
+@contextlib.contextmanager
+def sigterm_as_interrupt() -> Iterator[list[int]]:
+    """Inside, SIGTERM (Slurm, Ray, `docker stop`) stops a training as Ctrl-C does: the trainer keeps the last
+    update's checkpoint and returns an interrupted result. Yields the list of the SIGTERMs received (empty when
+    none came), so a caller can exit with 143 rather than 130; the previous handler is back afterwards."""
+    received: list[int] = []
+
+    def _terminate(signum, frame) -> None:
+        received.append(signum)
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, _terminate)
+    try:
+        yield received
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def read_run_config(run_dir: str | Path) -> dict[str, Any]:
