@@ -41,9 +41,13 @@ class MergeTask(PettingZooClass):
                 config["scenario"], config["shield"], max_cycles=config["max_cycles"], seed=seed
             )
             # every agent is in every step until the end, so TorchRL needs no agent mask here
-            return PettingZooWrapper(
+            wrapped = PettingZooWrapper(
                 env, categorical_actions=True, return_state=True, device=device, seed=seed
             )
+            # the wrapper reset the env to read its specs: close that SUMO until the next reset, so that the env
+            # BenchMARL collects with, built after its test env, gets this process's libsumo (not traci)
+            env.close()
+            return wrapped
 
         return make
 
@@ -67,15 +71,21 @@ class MergeTask(PettingZooClass):
         return "marl_hss_sumo"
 
 
-def make_experiment(frames: int = 400, frames_per_batch: int = 200, scenario: str = "moderate",
-                    seed: int = 0, folder: str | None = None) -> Experiment:  # fmt: skip
+def make_experiment(frames: int = 400, frames_per_batch: int | None = 200, scenario: str = "moderate",
+                    seed: int = 0, folder: str | None = None, minibatch_iters: int | None = 2,
+                    minibatch_size: int | None = 100) -> Experiment:  # fmt: skip
+    """BenchMARL's MAPPO on the task. ``frames_per_batch``, ``minibatch_iters`` and ``minibatch_size``: None keeps
+    BenchMARL's own default (6000, 45 and 400); the small defaults here are a smoke run's."""
     task = MergeTask(name="MERGE", config={"scenario": scenario, "shield": "hss", "max_cycles": 100})
     config = ExperimentConfig.get_from_yaml()
     config.max_n_frames = frames
-    config.on_policy_collected_frames_per_batch = frames_per_batch
+    if frames_per_batch is not None:
+        config.on_policy_collected_frames_per_batch = frames_per_batch
+    if minibatch_iters is not None:
+        config.on_policy_n_minibatch_iters = minibatch_iters
+    if minibatch_size is not None:
+        config.on_policy_minibatch_size = min(minibatch_size, config.on_policy_collected_frames_per_batch)
     config.on_policy_n_envs_per_worker = 1  # one SUMO (more would run on traci in this process)
-    config.on_policy_n_minibatch_iters = 2
-    config.on_policy_minibatch_size = min(100, frames_per_batch)
     config.evaluation = False
     config.render = False
     config.loggers = ["csv"]
