@@ -6,8 +6,8 @@
 BenchMARL runs its tasks through TorchRL: :class:`MergeTask` wraps ``merge_v0.parallel_env`` (all 8 possible
 agents in every episode, ``agents="all"``; the absent and departed cars masked to IDLE with reward 0) in
 ``PettingZooWrapper``, with the global state for MAPPO's centralised critic. A frame is one policy step of the
-whole env (8 agent-steps). The defaults are a smoke run; a comparison with this repository's MAPPO at equal
-environment steps is still to be made.
+whole env (8 agent-steps). The defaults are a smoke run; BenchMARL's MAPPO against this repository's at equal
+environment steps: docs/results.md, "BenchMARL's MAPPO against ours" (scripts/compare_benchmarl.py).
 """
 
 from __future__ import annotations

@@ -61,3 +61,32 @@ def test_benchmarl_trains_its_mappo_on_the_merge_task():
     assert result["frames"] == 400 and result["iterations"] == 2  # 2 batches of 200 env steps (4 episodes)
     assert result["groups"] == {"cav": [f"cav_{i}" for i in range(8)]}  # one group, every possible agent
     assert math.isfinite(result["mean_return"])
+
+
+def test_compare_benchmarl_puts_both_learners_on_the_same_frames_and_seeds(tmp_path):
+    pytest.importorskip("benchmarl")
+    import pandas as pd
+
+    from marl_hss_sumo.marl.trainer import heldout_seeds
+
+    spec = importlib.util.spec_from_file_location(
+        "compare_benchmarl", EXAMPLES.parent / "scripts" / "compare_benchmarl.py"
+    )
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    out = tmp_path / "out"
+    result = script.main(
+        ["--frames", "400", "--frames-per-batch", "200", "--minibatch-iters", "1", "--minibatch-size", "100",
+         "--episodes-per-update", "2", "--eval-episodes", "2", "--out", str(out), "--work", str(tmp_path / "w")]
+    )  # fmt: skip
+    assert [row["learner"] for row in result["table"]] == ["BenchMARL MAPPO", "marl-hss-sumo MAPPO"]
+    assert result["benchmarl"]["train"]["frames"] == result["ours"]["train"]["frames"] == 400
+    assert result["ours"]["train"]["episodes"] == 4
+    heldout = pd.read_csv(out / "heldout.csv")
+    for learner in ("benchmarl", "ours"):
+        rows = heldout[heldout["learner"] == learner]
+        assert rows["env_seed"].tolist() == heldout_seeds(2)
+        assert result[learner]["heldout"]["reward_mean"] == pytest.approx(
+            rows["reward"].mean(), rel=1e-4
+        )  # the CSV keeps 6 digits
+    assert "BenchMARL MAPPO" in (out / "table.md").read_text()
