@@ -256,6 +256,7 @@ def test_learning_check_on_a_tiny_run(tmp_path):
 @pytest.mark.sumo
 def test_compare_shield_on_a_tiny_schedule(tmp_path):
     # scripts/reproduce_paper.py runs in tests/test_sweep.py (the whole sweep pipeline, with Ray and without)
+    # scripts/compare_benchmarl.py runs in tests/test_examples.py (it needs the benchmarl extra)
     compare = [
         "bash",
         str(ROOT / "scripts" / "compare_shield.sh"),
