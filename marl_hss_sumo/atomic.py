@@ -25,7 +25,8 @@ def replacing(path: str | Path) -> Iterator[Path]:
     an error it is flushed to disk and renamed to ``path``, and otherwise removed."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}-{secrets.token_hex(4)}.tmp")
+    # the target's suffix last: programs that write it (ffmpeg) choose the format by the name
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}-{secrets.token_hex(4)}.tmp{path.suffix}")
     try:
         yield tmp
         fd = os.open(tmp, os.O_RDONLY)

@@ -60,3 +60,11 @@ def test_nothing_else_in_the_package_renames_files_into_place():
         if path != Path(atomic.__file__) and "os.replace(" in path.read_text(encoding="utf-8")
     ]
     assert others == []
+
+
+def test_the_temporary_file_ends_with_the_targets_suffix(tmp_path):
+    # programs that write the temporary file (ffmpeg, netconvert) choose the format by its name
+    with atomic.replacing(tmp_path / "episode.mp4") as tmp:
+        assert tmp.suffix == ".mp4" and tmp.parent == tmp_path and tmp.name.startswith(".")
+        tmp.write_bytes(b"x")
+    assert (tmp_path / "episode.mp4").read_bytes() == b"x"
