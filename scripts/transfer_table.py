@@ -41,9 +41,11 @@ def run_config(run: Path) -> dict:
     return json.loads((run / "config.json").read_text())["run"]
 
 
-def evaluate(run: Path, traffic: str, barrier: str | None, episodes: int, workers: int) -> dict:
+def evaluate(run: Path, traffic: str, barrier: str, episodes: int, workers: int) -> dict:
+    """One cell: RUN's best checkpoint on TRAFFIC with BARRIER. The barrier is always set: --scenario replaces
+    the run's scenario, barrier included, by the named one."""
     scenario, sets = TRAFFIC[traffic]
-    sets = [*sets, *([f"shield.barrier={barrier}"] if barrier else [])]
+    sets = [*sets, f"shield.barrier={barrier}"]
     args = [
         "evaluate",
         str(run),
@@ -83,7 +85,7 @@ def evaluate(run: Path, traffic: str, barrier: str | None, episodes: int, worker
         "policy": run.name,
         "trained_on": cfg["scenario"]["name"],
         "trained_barrier": cfg["scenario"]["shield"]["barrier"],
-        "eval_barrier": barrier or cfg["scenario"]["shield"]["barrier"],
+        "eval_barrier": barrier,
         "traffic": traffic,
         "episodes": int(summary["episodes"]),
         "cavs": summary["cavs_mean"],
@@ -141,12 +143,12 @@ def main() -> None:
     done = {(r["policy"], r["eval_barrier"], r["traffic"]) for r in rows}
     for run in args.runs:
         barrier = run_config(run)["scenario"]["shield"]["barrier"]
-        swaps = [None] + (["braking"] if barrier == "paper" and not args.no_swap else [])
-        for swap in swaps:
+        barriers = [barrier] + (["braking"] if barrier == "paper" and not args.no_swap else [])
+        for chosen in barriers:
             for traffic in args.traffic:
-                if (run.name, swap or barrier, traffic) in done:
+                if (run.name, chosen, traffic) in done:
                     continue
-                row = evaluate(run, traffic, swap, args.episodes, args.workers)
+                row = evaluate(run, traffic, chosen, args.episodes, args.workers)
                 rows.append(row)
                 write(rows, args.out)
                 print(
