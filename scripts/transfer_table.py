@@ -117,12 +117,34 @@ def write(rows: list[dict], out: Path) -> None:
             f"| {r['avg_speed']:.2f} | {r['crashed_per_100']:.0f} | {r['min_th']:.3f} ({r['min_th_episode']}) "
             f"| {r['mean_min_th']:.3f} | {r['merge_rate']:.3f} | {r['infeasible_qps']:.2f} |"
         )
+    lines += ["", *summary_lines(frame)]
     policies = sorted({r["policy"] for r in rows})
     lines += [
         "",
         f"{rows[0]['episodes'] if rows else 100} held-out episodes per cell; runs: {', '.join(policies)}.",
     ]
     (out / "table.md").write_text("\n".join(lines) + "\n")
+
+
+def summary_lines(frame: pd.DataFrame) -> list[str]:
+    """One row per policy and evaluation barrier: its worst cell of each metric, and its speed on each traffic."""
+    traffic = [t for t in TRAFFIC if t in set(frame["traffic"])]
+    lines = [
+        f"| policy (trained on, barrier) | evaluated with | crashed /100 (sum) | lowest min TH [s] | speed [m/s] "
+        f"{' / '.join(traffic)} | lowest merge rate | infeasible QPs / episode |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    keys = ["trained_on", "trained_barrier", "eval_barrier"]
+    for (on, trained, chosen), group in frame.groupby(keys, sort=False):
+        by = group.set_index("traffic")
+        speeds = " / ".join(f"{by.loc[t, 'avg_speed']:.2f}" if t in by.index else "-" for t in traffic)
+        th, merge = by["min_th"].idxmin(), by["merge_rate"].idxmin()
+        lines.append(
+            f"| {on}, {trained} | {chosen} | {by['crashed_per_100'].sum():.0f} | {by.loc[th, 'min_th']:.3f} ({th}) "
+            f"| {speeds} | {by.loc[merge, 'merge_rate']:.3f} ({merge}) "
+            f"| {by['infeasible_qps'].min():.2f}-{by['infeasible_qps'].max():.2f} |"
+        )
+    return lines
 
 
 def main() -> None:
