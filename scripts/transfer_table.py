@@ -2,7 +2,8 @@
 
 Each run's best checkpoint is evaluated with ``marl-hss-sumo evaluate RUN --scenario ... --set ...`` on the
 100 held-out seeds (only the actor plays, so the agent count, density and spawn grid may differ from the
-training's). A run trained with the paper's barrier is also evaluated with the braking barrier swapped in.
+training's). The barrier is set in every cell, since --scenario brings the named scenario's own; a run trained
+with the paper's barrier is also evaluated with the braking barrier swapped in.
 
     python scripts/transfer_table.py RUN [RUN ...] --out docs/results/transfer --workers 1
 

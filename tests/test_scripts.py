@@ -365,3 +365,26 @@ def test_profile_shares_counts_each_frame_once_per_stack_within_the_frame(tmp_pa
         [*script, "--within", "nowhere"], capture_output=True, text=True, check=False, timeout=60
     )
     assert proc.returncode != 0 and "no sample" in proc.stderr
+
+
+@pytest.mark.e2e
+@pytest.mark.sumo
+def test_transfer_table_on_a_tiny_run(tiny_run_copy, tmp_path):
+    out = tmp_path / "transfer"
+    command = [sys.executable, str(ROOT / "scripts" / "transfer_table.py"), str(tiny_run_copy), "--out", str(out),
+               "--traffic", "light", "dense", "--episodes", "2", "--workers", "1"]  # fmt: skip
+    proc = subprocess.run(command, capture_output=True, text=True, check=False, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    table = pd.read_csv(out / "table.csv")
+    # a paper-barrier run: both barriers on both traffics, the barrier set in every command
+    assert sorted(zip(table["eval_barrier"], table["traffic"], strict=True)) == [
+        ("braking", "dense"), ("braking", "light"), ("paper", "dense"), ("paper", "light")
+    ]  # fmt: skip
+    assert all(
+        f"shield.barrier={b}" in c for b, c in zip(table["eval_barrier"], table["command"], strict=True)
+    )
+    assert (table.loc[table["traffic"] == "dense", "cavs"] >= 10).all() and (table["episodes"] == 2).all()
+    assert "| light, paper | braking | 0 |" in (out / "table.md").read_text()
+    # run again: every cell is in table.csv already, nothing is evaluated
+    again = subprocess.run(command, capture_output=True, text=True, check=False, timeout=600)
+    assert again.returncode == 0 and again.stdout == "", again.stderr[-3000:]
