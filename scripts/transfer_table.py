@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -119,6 +120,8 @@ def write(rows: list[dict], out: Path) -> None:
             f"| {r['mean_min_th']:.3f} | {r['merge_rate']:.3f} | {r['infeasible_qps']:.2f} |"
         )
     lines += ["", *summary_lines(frame)]
+    commands = sorted({re.sub(r"evaluate \S+ ", "evaluate RUN ", r["command"]) for r in rows})
+    lines += ["", "Each cell's command (RUN: a copy of the run directory):", "", "```", *commands, "```"]
     policies = sorted({r["policy"] for r in rows})
     lines += [
         "",
