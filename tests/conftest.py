@@ -11,6 +11,12 @@
 from __future__ import annotations
 
 import os
+
+# Idle OpenMP threads sleep instead of spinning: beside the other test worker (and whatever else runs), torch's
+# spinning threads made a toy training 5x slower (7.8 s against 1.1 s). It changes no number, only the waiting.
+# Set before anything imports torch; subprocesses and spawned workers inherit it.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 import shutil
 import sys
 from dataclasses import dataclass

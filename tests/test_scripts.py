@@ -148,7 +148,10 @@ def _check_bench_sim(out: str) -> None:
     _line(out, r"8 CAVs, 1 episodes$")
     step_us = float(_line(out, r"^sim step +median +([\d.]+) µs")[1])
     steps_per_s = float(_line(out, r"^sim steps/s \(median\): ([\d,]+)$")[1].replace(",", ""))
-    assert abs(steps_per_s - 1e6 / step_us) <= 1, out  # the median step, inverted (to its rounding)
+    # the median step, inverted: the step is printed to 0.05 µs, which moves its inverse by up to 1e6·0.05/step²,
+    # and the inverse is printed to the nearest integer
+    tolerance = 1e6 * 0.05 / step_us**2 + 0.5
+    assert abs(steps_per_s - 1e6 / step_us) <= tolerance, out
 
 
 def _check_bench_train(out: str) -> None:

@@ -12,6 +12,14 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
+from toy_envs import (
+    HANG_S,
+    make_failing_env,
+    make_hanging_env,
+    make_interrupting_env,
+    make_nan_reward_env,
+    make_options_env,
+)
 
 from marl_hss_sumo.marl.mappo import MAPPOConfig
 from marl_hss_sumo.marl.toy_env import CueMatchEnv, make_cue_match_env
@@ -24,64 +32,6 @@ from marl_hss_sumo.marl.trainer import (
     train,
 )
 from marl_hss_sumo.marl.workers import EpisodeTask, RolloutWorkers, WorkerError
-
-# --- env factories: top-level functions, so that spawned workers can unpickle them ---------------------------
-
-
-class _OptionsEnv(CueMatchEnv):
-    """Reports whether reset() received an ``fcd_file`` option."""
-
-    def reset(self, seed=None, options=None):
-        self._got_fcd = float(bool(options and "fcd_file" in options))
-        return super().reset(seed=seed, options=options)
-
-    def episode_metrics(self) -> dict[str, float]:
-        return {**super().episode_metrics(), "got_fcd": self._got_fcd}
-
-
-def make_options_env() -> CueMatchEnv:
-    return _OptionsEnv()
-
-
-class _FailingEnv(CueMatchEnv):
-    def reset(self, seed=None, options=None):
-        if seed == 3:
-            raise RuntimeError("boom at seed 3")
-        return super().reset(seed=seed, options=options)
-
-
-def make_failing_env() -> CueMatchEnv:
-    return _FailingEnv()
-
-
-HANG_S = (
-    3600.0  # the hanging worker's hang: far beyond any timeout below, so only the timeout can end the batch
-)
-
-
-class _HangingEnv(CueMatchEnv):
-    def reset(self, seed=None, options=None):
-        if seed == 3:
-            time.sleep(HANG_S)
-        return super().reset(seed=seed, options=options)
-
-
-def make_hanging_env() -> CueMatchEnv:
-    return _HangingEnv()
-
-
-class _InterruptingEnv(CueMatchEnv):
-    """Simulates Ctrl-C in the middle of the third batch (episode 20)."""
-
-    def reset(self, seed=None, options=None):
-        if seed == 20:
-            raise KeyboardInterrupt
-        return super().reset(seed=seed, options=options)
-
-
-def make_interrupting_env() -> CueMatchEnv:
-    return _InterruptingEnv()
-
 
 # --- helpers ----------------------------------------------------------------------------------------------------
 
@@ -362,16 +312,6 @@ def test_resume_refuses_a_run_whose_scenario_was_edited(tmp_path):
     (run / "config.json").write_text(json.dumps(config))
     with pytest.raises(ValueError, match="trained on another scenario"):
         resume(run, make_cue_match_env, episodes=16)
-
-
-class _NanRewardEnv(CueMatchEnv):
-    def step(self, actions):
-        obs, rewards, terminations, truncations, infos = super().step(actions)
-        return obs, {a: float("nan") for a in rewards}, terminations, truncations, infos
-
-
-def make_nan_reward_env() -> CueMatchEnv:
-    return _NanRewardEnv()
 
 
 def test_a_non_finite_reward_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path):
