@@ -7,16 +7,49 @@
 # the install, e.g. `TEST_EXTRAS=sb3,rllib,benchmarl bash scripts/test.sh -m e2e` runs the other libraries' examples.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+
+# pip install, through uv: the same packages in a tenth of the time (a fresh venv with every extra of the default
+# tier: 24 s against pip's 314 s on a 2-core machine). uv does not read pip's configuration, so pip's find-links,
+# constraints and existing extra indexes (where a machine keeps wheels, e.g. the CPU build of torch) are passed
+# on. Where uv cannot be had, pip does it.
+install() {
+    local python=$1
+    shift
+    if "$python" -m pip install -q uv 2>/dev/null; then
+        local options=() key value
+        while IFS= read -r line; do
+            key=${line#*.}
+            key=${key%%=*}
+            value=${line#*=\'}
+            value=${value%\'}
+            for item in $value; do
+                case "$key" in
+                    find-links) options+=(--find-links "$item") ;;
+                    constraint) options+=(--constraint "$item") ;;
+                    extra-index-url)
+                        # pip skips a local index that is not there; uv would stop
+                        if [[ $item != file://* || -d ${item#file://} ]]; then options+=(--extra-index-url "$item"); fi ;;
+                esac
+            done
+        done < <("$python" -m pip config list 2>/dev/null | grep -E "^(global|install|:env:)\.(find-links|constraint|extra-index-url)=")
+        if "$python" -m uv pip install -q --python "$python" "${options[@]}" "$@"; then
+            return
+        fi
+        echo "uv could not install the packages; pip installs them" >&2
+    fi
+    "$python" -m pip install -q "$@"
+}
+
 if [ "${1:-}" = "--debian" ]; then
     shift
     venv=.venv-debian
     # Debian's libsumo is built for /usr/bin/python3 and lives in its dist-packages
     [ -x "$venv/bin/python" ] || /usr/bin/python3 -m venv --system-site-packages "$venv"
-    "$venv/bin/python" -m pip install -q -e ".[test,ray,video${TEST_EXTRAS:+,$TEST_EXTRAS}]"
+    install "$venv/bin/python" -e ".[test,ray,video${TEST_EXTRAS:+,$TEST_EXTRAS}]"
 else
     venv=.venv
     [ -x "$venv/bin/python" ] || python3 -m venv "$venv"
-    "$venv/bin/python" -m pip install -q -e ".[sumo,test,ray,video${TEST_EXTRAS:+,$TEST_EXTRAS}]"
+    install "$venv/bin/python" -e ".[sumo,test,ray,video${TEST_EXTRAS:+,$TEST_EXTRAS}]"
 fi
 "$venv/bin/ruff" check .
 "$venv/bin/ruff" format --check .
