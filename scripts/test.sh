@@ -32,7 +32,8 @@ install() {
                 esac
             done
         done < <("$python" -m pip config list 2>/dev/null | grep -E "^(global|install|:env:)\.(find-links|constraint|extra-index-url)=")
-        if "$python" -m uv pip install -q --python "$python" "${options[@]}" "$@"; then
+        # pip takes the best match over all indexes, uv by default the first index that has the package
+        if "$python" -m uv pip install -q --python "$python" --index-strategy unsafe-best-match "${options[@]}" "$@"; then
             return
         fi
         echo "uv could not install the packages; pip installs them" >&2
