@@ -35,6 +35,7 @@ def test_supersuit_and_sb3_train_one_shared_ppo_policy():
     assert math.isfinite(result["value_loss"]) and result["actions_in_range"] == 1.0
 
 
+@pytest.mark.xdist_group("ray")  # one Ray cluster at a time: under `--dist loadgroup` on one worker
 def test_rllib_runs_a_ppo_iteration_with_one_shared_policy():
     pytest.importorskip("ray.rllib")
     pytest.importorskip("torch")

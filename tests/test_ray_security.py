@@ -204,6 +204,7 @@ def _client(address: str, env: dict[str, str]) -> str:
     return lines[-1]
 
 
+@pytest.mark.xdist_group("ray")  # one Ray cluster at a time: under `--dist loadgroup` on one worker
 @pytest.mark.e2e
 def test_the_cluster_a_sweep_starts_listens_on_loopback_and_refuses_clients_without_its_token(
     tmp_path, ray_tmp
@@ -260,6 +261,7 @@ def _one_error_line(stderr: str) -> str:
     return errors[0]
 
 
+@pytest.mark.xdist_group("ray")  # one Ray cluster at a time: under `--dist loadgroup` on one worker
 @pytest.mark.e2e
 def test_a_sweep_refuses_an_unauthenticated_address_unless_told_to_join_it(tmp_path, ray_tmp):
     cluster = Cluster(_env(tmp_path / "head", ray_tmp, RAY_AUTH_MODE="disabled"), allow=True)

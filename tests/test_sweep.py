@@ -268,6 +268,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.xdist_group("ray")  # one Ray cluster at a time: under `--dist loadgroup` on one worker
 @pytest.mark.e2e
 @pytest.mark.sumo
 def test_reproduce_paper_on_a_local_ray_cluster(tmp_path):
@@ -282,6 +283,7 @@ def test_reproduce_paper_on_a_local_ray_cluster(tmp_path):
     assert meta["executor"] == "ray" and meta["resources"]["CPU"] >= 1
 
 
+@pytest.mark.xdist_group("ray")  # one Ray cluster at a time: under `--dist loadgroup` on one worker
 @pytest.mark.e2e
 @pytest.mark.sumo
 def test_a_sweep_joins_a_cluster_started_with_ray_start(tmp_path):
