@@ -24,6 +24,8 @@ from marl_hss_sumo.sumo.network import MERGE_END_X, ROAD_END_X
 
 # Road extents for validating spawn points (networks/onramp.*.xml; x is the main road's coordinate).
 ShieldMode = Literal["hss", "none"]
+Kind = Literal["cav", "hdv"]
+"""A car's kind: ``cav``, an agent (MARL acts, the shield certifies); ``hdv``, background (SUMO drives it)."""
 """``hss``: the Hybrid Safety Shield certifies every command; ``none``: the unsafe-MARL baseline."""
 
 
@@ -40,6 +42,107 @@ class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)  # every number finite
 
 
+CarFollowing = Literal["Krauss", "IDM", "EIDM"]
+"""SUMO's car-following models a human driver may use (``carFollowModel``)."""
+Behaviour = Literal["cautious", "normal", "aggressive"]
+
+HDV_PRESETS: dict[str, dict[str, float]] = {
+    # normal: SUMO's own defaults for a passenger car (Krauss, SL2015)
+    "normal": {"accel": 2.6, "decel": 4.5, "emergency_decel": 9.0, "tau": 1.0, "sigma": 0.5,
+               "speed_factor": 1.0, "speed_dev": 0.1, "lc_assertive": 1.0, "lc_speed_gain": 1.0,
+               "lc_cooperative": 1.0},
+    # cautious: gentle, long reaction time, keeps below the limit, yields
+    "cautious": {"accel": 2.0, "decel": 3.5, "emergency_decel": 9.0, "tau": 1.5, "sigma": 0.2,
+                 "speed_factor": 0.9, "speed_dev": 0.05, "lc_assertive": 0.7, "lc_speed_gain": 0.5,
+                 "lc_cooperative": 1.0},
+    # aggressive: small tau, high sigma, above the limit, assertive cut-ins into small gaps, rarely cooperates
+    "aggressive": {"accel": 3.5, "decel": 6.0, "emergency_decel": 9.0, "tau": 0.6, "sigma": 0.8,
+                   "speed_factor": 1.1, "speed_dev": 0.1, "lc_assertive": 3.0, "lc_speed_gain": 2.0,
+                   "lc_cooperative": 0.2},
+}  # fmt: skip
+"""What each ``traffic.hdv.behaviour`` sets: the value of every driver parameter the scenario leaves out (one it
+gives wins). The keys are :class:`HdvConfig`'s; each maps onto one SUMO vType attribute (:data:`HDV_VTYPE_KEYS`)."""
+HDV_VTYPE_KEYS = {
+    "accel": "accel", "decel": "decel", "emergency_decel": "emergencyDecel", "tau": "tau", "sigma": "sigma",
+    "speed_factor": "speedFactor", "speed_dev": "speedDev", "lc_assertive": "lcAssertive",
+    "lc_speed_gain": "lcSpeedGain", "lc_cooperative": "lcCooperative",
+}  # fmt: skip
+
+
+class HdvConfig(_Section):
+    """Human-driven vehicles (HDVs): background cars that SUMO's own car-following and SL2015 lane-change models
+    drive, with SUMO's own safety on. Off by default (no HDVs: the paper's pure-CAV traffic).
+
+    Where they come from: ``share`` turns that fraction of the cars drawn by ``traffic.cav_count_draws`` into
+    HDVs (rounded, always leaving one CAV), and ``main_count_draws``/``ramp_count_draws`` add HDVs on the grid
+    points left free on the main road and the ramp. Both place HDVs on the CAVs' seeded spawn grid, with the same
+    noise, initial speeds and spawn validation (docs/shield.md §5b)."""
+
+    share: float = Field(0.0, ge=0.0, lt=1.0, description="fraction of the drawn cars that are human")
+    main_count_draws: list[tuple[int, int]] = Field(
+        [(0, 0)], min_length=1, description="extra HDVs, main road"
+    )
+    ramp_count_draws: list[tuple[int, int]] = Field([(0, 0)], min_length=1, description="extra HDVs, ramp")
+    behaviour: Behaviour = "normal"
+    car_following: CarFollowing = "Krauss"
+    accel: float | None = Field(None, gt=0.0, le=10.0, description="[m/s^2]")
+    decel: float | None = Field(None, gt=0.0, le=12.5, description="[m/s^2], its usual braking")
+    emergency_decel: float | None = Field(None, gt=0.0, le=12.5, description="[m/s^2], its hardest braking")
+    tau: float | None = Field(None, gt=0.0, le=5.0, description="[s] desired time headway (reaction time)")
+    sigma: float | None = Field(None, ge=0.0, le=1.0, description="driver imperfection (Krauss, EIDM)")
+    speed_factor: float | None = Field(None, gt=0.0, le=2.0, description="desired speed / the speed limit")
+    speed_dev: float | None = Field(
+        None, ge=0.0, le=1.0, description="spread of speed_factor between drivers"
+    )
+    lc_assertive: float | None = Field(None, gt=0.0, le=10.0, description="SL2015: accepts smaller gaps > 1")
+    lc_speed_gain: float | None = Field(None, ge=0.0, le=100.0, description="SL2015: eagerness to overtake")
+    lc_cooperative: float | None = Field(None, ge=-1.0, le=1.0, description="SL2015: yielding to others")
+
+    @model_validator(mode="after")
+    def _consistent(self) -> HdvConfig:
+        for key in ("main_count_draws", "ramp_count_draws"):
+            for low, high in getattr(self, key):
+                if not 0 <= low <= high:
+                    raise ValueError(
+                        f"traffic.hdv.{key}: each range needs 0 <= low <= high, got [{low}, {high}]; "
+                        f"e.g. {key} = [[0, 2]]"
+                    )
+        driver = self.driver()
+        if driver["decel"] > driver["emergency_decel"]:
+            raise ValueError(
+                f"traffic.hdv.decel = {driver['decel']:g} exceeds traffic.hdv.emergency_decel = "
+                f"{driver['emergency_decel']:g} m/s^2: a driver's hardest braking is at least its usual one; "
+                "raise emergency_decel or lower decel"
+            )
+        return self
+
+    def driver(self) -> dict[str, float]:
+        """Every driver parameter: the ones given, the rest from the ``behaviour`` preset (:data:`HDV_PRESETS`)."""
+        given = {key: getattr(self, key) for key in HDV_PRESETS["normal"]}
+        return {
+            key: value if value is not None else HDV_PRESETS[self.behaviour][key]
+            for key, value in given.items()
+        }
+
+    @property
+    def enabled(self) -> bool:
+        """Whether an episode can have HDVs at all."""
+        return self.share > 0 or self.max_main > 0 or self.max_ramp > 0
+
+    @property
+    def max_main(self) -> int:
+        return sum(high for _, high in self.main_count_draws)
+
+    @property
+    def max_ramp(self) -> int:
+        return sum(high for _, high in self.ramp_count_draws)
+
+    def from_share(self, count: int) -> int:
+        """How many of ``count`` drawn cars are human: ``share`` of them, rounded to the nearest (ties to even),
+        and always at least one CAV."""
+        return min(count - 1, round(self.share * count)) if count > 0 else 0
+
+
 class TrafficConfig(_Section):
     cav_count_draws: list[tuple[int, int]] = Field(
         min_length=1, description="inclusive ranges of uniform draws"
@@ -48,6 +151,7 @@ class TrafficConfig(_Section):
     ramp_spawn_x: list[float] = Field(min_length=1)
     spawn_noise: float = Field(4.0, ge=0.0, le=20.0)
     initial_speed: tuple[float, float] = (25.0, 27.0)
+    hdv: HdvConfig = HdvConfig()
 
     @model_validator(mode="after")
     def _consistent(self) -> TrafficConfig:
@@ -81,7 +185,29 @@ class TrafficConfig(_Section):
                     f"cav_count_draws allow {count} CAVs, of which {count - n_main} start on the ramp, but "
                     f"ramp_spawn_x has {len(self.ramp_spawn_x)} points: add ramp points or lower the counts"
                 )
+        hdv = self.hdv
+        if hdv.max_main or hdv.max_ramp:  # the extra HDVs take grid points the CAVs left free
+            for count in range(self.min_cavs, self.max_cavs + 1):
+                for n_main in (0, 1) if count == 1 else (min(count // 2, len(self.main_spawn_x)),):
+                    for key, taken, extra, points in (
+                        ("main", n_main, hdv.max_main, self.main_spawn_x),
+                        ("ramp", count - n_main, hdv.max_ramp, self.ramp_spawn_x),
+                    ):
+                        if taken + extra > len(points):
+                            raise ValueError(
+                                f"traffic.hdv.{key}_count_draws allow {extra} HDVs on the {key} grid, but with "
+                                f"{count} drawn cars {taken} of its {len(points)} points (traffic.{key}_spawn_x) "
+                                f"are taken: lower traffic.hdv.{key}_count_draws or add points to "
+                                f"traffic.{key}_spawn_x"
+                            )
         return self
+
+    @property
+    def max_hdvs(self) -> int:
+        """The most HDVs an episode can have (0: pure-CAV traffic)."""
+        hdv = self.hdv
+        shared = max(hdv.from_share(count) for count in range(self.min_cavs, self.max_cavs + 1))
+        return shared + hdv.max_main + hdv.max_ramp
 
     @property
     def max_cavs(self) -> int:
@@ -133,6 +259,9 @@ class ObservationConfig(_Section):
     y_scale: float = Field(12.0, gt=0.0)
     v_scale: float = Field(45.0, gt=0.0)
     heading_scale: float = Field(math.pi / 2, gt=0.0)
+    connected: bool = Field(
+        False, description="a last column per row: 1 for a connected car (CAV), 0 for a human-driven one"
+    )
 
 
 class RewardConfig(_Section):
@@ -168,6 +297,13 @@ class Scenario(_Section):
 
     @model_validator(mode="after")
     def _spawns_are_what_they_say(self) -> Scenario:
+        hdv = self.traffic.hdv
+        if hdv.enabled and hdv.driver()["emergency_decel"] > -self.shield.a_min + 1e-9:
+            raise ValueError(
+                f"traffic.hdv.emergency_decel = {hdv.driver()['emergency_decel']:g} m/s^2 is harsher than the "
+                f"shield's worst case for any leader, shield.a_min = {self.shield.a_min:g} m/s^2: the barrier would "
+                "not cover a human leader's emergency stop; lower traffic.hdv.emergency_decel or shield.a_min"
+            )
         limit = spawn_noise_limit(self)
         if self.traffic.spawn_noise > limit.noise + 1e-9:
             raise ValueError(
@@ -178,12 +314,32 @@ class Scenario(_Section):
         return self
 
     def to_dict(self) -> dict[str, Any]:
-        return self.model_dump(mode="json")
+        """The scenario as JSON data. A setting added after 0.3.0 is left out while it holds its "off" default
+        (:data:`LATER_SETTINGS`): the resolved scenario of a pure-CAV run, its config.json, its checkpoints'
+        provenance hash and its sweep cell's key (``sweep.Cell.key``) stay those of 0.3.0, whose results
+        (docs/results/paper) a sweep resumes by that key. Leaving one out changes nothing: it validates back to
+        the same default."""
+        data = self.model_dump(mode="json")
+        for path, off in LATER_SETTINGS:
+            *sections, key = path
+            node = data
+            for section in sections:
+                node = node[section]
+            if node[key] == off:
+                del node[key]
+        return data
 
     @property
     def step_length(self) -> float:
         """The step SUMO will run: the requested one in whole milliseconds."""
         return max(1, round(self.simulation.step_length * 1000)) / 1000
+
+
+LATER_SETTINGS: tuple[tuple[tuple[str, ...], Any], ...] = (
+    (("traffic", "hdv"), HdvConfig().model_dump(mode="json")),  # mixed traffic, since 0.3.0
+    (("observation", "connected"), False),
+)
+"""Settings that 0.3.0 did not have, each with its "off" value (:meth:`Scenario.to_dict`)."""
 
 
 @dataclass(frozen=True)
@@ -358,16 +514,22 @@ def load_scenario(name_or_path: str | Path = "moderate", overrides: list[str] | 
 
 @dataclass(frozen=True)
 class Spawn:
-    """One CAV's initial state: on the main road (``on_ramp=False``) or the ramp, at longitudinal x."""
+    """One car's initial state: on the main road (``on_ramp=False``) or the ramp, at longitudinal x; ``kind``
+    ``"cav"`` (an agent) or ``"hdv"`` (a human driver, SUMO drives it)."""
 
     on_ramp: bool
     x: float
     speed: float
+    kind: Kind = "cav"
 
 
 def draw_spawns(traffic: TrafficConfig, seed: int) -> list[Spawn]:
     """The reference's spawn rule: count = sum of uniform draws; half (rounded down) on the main road;
-    grid points without replacement, ±noise, uniform initial speeds. Main-road CAVs first, then ramp CAVs."""
+    grid points without replacement, ±noise, uniform initial speeds. Main-road cars first, then ramp cars.
+
+    Mixed traffic (``traffic.hdv``) draws more from the same generator afterwards, so the drawn cars are the
+    same: ``share`` of them become HDVs, then the extra HDVs of the main road and of the ramp follow, each on a
+    grid point of its lane that no drawn car took."""
     rng = np.random.default_rng(seed)
     count = int(sum(rng.integers(low, high + 1) for low, high in traffic.cav_count_draws))
     n_main = count // 2 if count != 1 else int(rng.integers(0, 2))
@@ -380,7 +542,30 @@ def draw_spawns(traffic: TrafficConfig, seed: int) -> list[Spawn]:
     speeds = rng.uniform(*traffic.initial_speed, size=count)
     noise = rng.uniform(-traffic.spawn_noise, traffic.spawn_noise, size=count)
     xs = np.concatenate([main_x, ramp_x]) + noise
-    return [
+    spawns = [
         Spawn(on_ramp=i >= n_main, x=float(xs[i]), speed=float(speeds[i]))
         for i in range(count)  # main-road cars first, then ramp cars, each group front-to-back sorted by grid
     ]
+    hdv = traffic.hdv
+    if not hdv.enabled:  # pure-CAV traffic: the draws above, and nothing else drawn (0.3.0's spawns)
+        return spawns
+    # mixed traffic, from the same generator after the CAVs' draws: a share of the drawn cars are human ...
+    human = rng.choice(count, size=hdv.from_share(count), replace=False) if count else []
+    for i in human:
+        spawns[i] = Spawn(spawns[i].on_ramp, spawns[i].x, spawns[i].speed, "hdv")
+    # ... and extra HDVs take grid points left free on each lane (TrafficConfig checks that there are enough)
+    for on_ramp, grid, taken, draws in (
+        (False, traffic.main_spawn_x, main_x, hdv.main_count_draws),
+        (True, traffic.ramp_spawn_x, ramp_x, hdv.ramp_count_draws),
+    ):
+        extra = int(sum(rng.integers(low, high + 1) for low, high in draws))
+        if not extra:
+            continue
+        free = [x for x in grid if x not in set(taken.tolist())]
+        points = np.sort(rng.choice(free, size=extra, replace=False))
+        speeds = rng.uniform(*traffic.initial_speed, size=extra)
+        noise = rng.uniform(-traffic.spawn_noise, traffic.spawn_noise, size=extra)
+        spawns += [
+            Spawn(on_ramp, float(x), float(v), "hdv") for x, v in zip(points + noise, speeds, strict=True)
+        ]
+    return spawns
