@@ -20,8 +20,13 @@ class Episode:
     """One group's episode so far: its agents and its totals."""
 
     no_counts: np.ndarray
+    mixed: bool = (
+        False  # the scenario may have background cars (HDVs): the metrics count them and crash causes
+    )
     agents: list[str] = field(default_factory=list)
     crash_counter: Counter[str] = field(default_factory=Counter)
+    crash_causes: Counter[str] = field(default_factory=Counter)  # "cav" or "hdv": the kind of SUMO's collider
+    hdvs: int = 0  # background cars at the start
     totals: dict[str, int] = field(default_factory=lambda: dict.fromkeys(COUNTS.names[:-1], 0))
     policy_steps: int = 0
     vehicle_steps: int = 0
@@ -72,6 +77,16 @@ class Episode:
             "merge_rate": merged / ramp if ramp else 1.0,
             "policy_steps": float(self.policy_steps),
             "vehicle_steps_per_car": self.vehicle_steps / n,
+        } | (self._mixed_metrics() if self.mixed else {})
+
+    def _mixed_metrics(self) -> dict[str, float]:
+        """Mixed traffic only (a pure-CAV episode's metrics, and the CSV columns they become, stay 0.3.0's): the
+        HDVs at the start, and the crashes by the kind of car that caused them (SUMO's collider; hitting the
+        lane's end is a CAV's)."""
+        return {
+            "hdvs": float(self.hdvs),
+            "crashes_cav_caused": float(self.crash_causes["cav"]),
+            "crashes_hdv_caused": float(self.crash_causes["hdv"]),
         }
 
 

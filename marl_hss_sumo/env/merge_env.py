@@ -147,6 +147,17 @@ class MergeEnv(ParallelEnv):
         self._slot = {
             name: g * pool + i for g, names in enumerate(self._group_names) for i, name in enumerate(names)
         }
+        # background cars (HDVs, scenario traffic.hdv): slots after every group's agents, hdv_pool per group, so
+        # the agents' slots, and everything read per agent slot, are those of pure-CAV traffic
+        self._hdv_pool = hdv_pool = cfg.traffic.max_hdvs
+        self._hdv_names = [
+            [f"hdv_{j}" if g == 0 else f"hdv_{j}#{g}" for j in range(hdv_pool)] for g in range(copies)
+        ]
+        for g, names in enumerate(self._hdv_names):
+            self._slot.update({name: copies * pool + g * hdv_pool + j for j, name in enumerate(names)})
+        self._group = np.concatenate([  # slot -> its episode (group)
+            np.repeat(np.arange(copies, dtype=np.int64), pool), np.repeat(np.arange(copies, dtype=np.int64), hdv_pool)
+        ])  # fmt: skip
         self._obs_space = obs_mod.observation_space(cfg.observation)
         self._act_space = spaces.Discrete(len(ACTION_NAMES))
         self.state_space = obs_mod.state_space(cfg.observation, len(self.possible_agents))
@@ -167,11 +178,9 @@ class MergeEnv(ParallelEnv):
         self._target_speeds = np.asarray(cfg.motion.target_speeds, dtype=float)
         self._seed_rng = np.random.default_rng(seed)
         self._reward = reward_constants(cfg.reward)
-        self._idx_cache: tuple[list[str], np.ndarray, np.ndarray] = (
-            [],
-            np.zeros(0, np.int64),
-            np.zeros(1, np.int64),
-        )
+        self._idx_cache: tuple[list[str], np.ndarray, np.ndarray, np.ndarray] = _NO_CARS
+        self._relative = obs_mod.relative(cfg.observation)
+        self._ego_cache: dict[int, np.ndarray] = {}
         self._batch = 1  # episodes of the batch being played
         self._started = False
         self._allocate()
@@ -428,19 +437,29 @@ class MergeEnv(ParallelEnv):
             self._viewer.finish_recording()  # an episode cut short still leaves its files
         self._batch = len(seeds)
         self._allocate()
-        self._idx_cache = ([], np.zeros(0, np.int64), np.zeros(1, np.int64))
-        placed, copy_of, slots, from_ramp = [], [], [], []
+        self._idx_cache = _NO_CARS
+        placed, copy_of, slots, from_ramp, background, hdv_ramp = [], [], [], [], [], []
         for g, (seed, spawns) in enumerate(zip(seeds, given, strict=True)):
             spawns = spawns or draw_spawns(self.scenario.traffic, seed)
-            if len(spawns) > self._pool:
-                raise ValueError(f"{len(spawns)} spawns but the scenario allows at most {self._pool} CAVs")
+            cavs = [s for s in spawns if s.kind == "cav"]
+            hdvs = [s for s in spawns if s.kind == "hdv"]
+            if len(cavs) > self._pool:
+                raise ValueError(f"{len(cavs)} CAV spawns but the scenario allows at most {self._pool} CAVs")
+            if len(hdvs) > self._hdv_pool:
+                raise ValueError(
+                    f"{len(hdvs)} HDV spawns but the scenario allows at most {self._hdv_pool} HDVs (traffic.hdv)"
+                )
             episode = self._episodes[g]
-            episode.agents = self._group_names[g][: len(spawns)]
-            episode.n_cars = len(spawns)
-            placed += zip(episode.agents, spawns, strict=True)
+            episode.agents = self._group_names[g][: len(cavs)]
+            episode.n_cars, episode.hdvs = len(cavs), len(hdvs)
+            hdv_names = self._hdv_names[g][: len(hdvs)]
+            # SUMO keeps its cars in insertion order: episode by episode, each episode's agents, then its HDVs
+            placed += [*zip(episode.agents, cavs, strict=True), *zip(hdv_names, hdvs, strict=True)]
             copy_of += [g] * len(spawns)
-            slots += range(g * self._pool, g * self._pool + len(spawns))
-            from_ramp += [s.on_ramp for s in spawns]
+            slots += range(g * self._pool, g * self._pool + len(cavs))
+            from_ramp += [s.on_ramp for s in cavs]
+            background += [self._slot[name] for name in hdv_names]
+            hdv_ramp += [s.on_ramp for s in hdvs]
         snap = self.sim.reset(placed, seeds[0], fcd_file, copy_of=copy_of)
         self._started = True
         self.dt = dt = self.sim.dt
@@ -454,8 +473,11 @@ class MergeEnv(ParallelEnv):
         cars["target_speed"][slot_array] = self._target_speeds[
             self.scenario.motion.initial_target_speed_index
         ]
+        cars["alive"][background] = cars["background"][background] = True
+        cars["from_ramp"][background] = hdv_ramp
+        idx = self._index(snap.names)[0]
         motion.remember(
-            self.road_constants, cars, self._lane_changes, slot_array, snap.columns, snap.lane, snap.length
+            self.road_constants, cars, self._lane_changes, idx, snap.columns, snap.lane, snap.length
         )
         return slot_array, self._observe(slot_array)
 
@@ -471,11 +493,12 @@ class MergeEnv(ParallelEnv):
         for g in active:
             self._episodes[g].policy_steps += 1
         self._after_step(crashed, ended)
+        seen = self._background_on_road()  # before they leave: as the agents, seen in the step they leave in
         crashed_mask, gone_mask = self._leave(slots, crashed, left)
-        observations = self._observe(slots, starts)
+        observations = self._observe(slots, starts, seen)
         terms, local, regional = self._rewards(slots, crashed_mask)
         terminated, truncated = self._done(
-            starts, active, gone_mask, {self._slot[n] // self._pool for n in crashed}
+            starts, active, gone_mask, {int(self._group[self._slot[n]]) for n in crashed}
         )
         rows = motion.count_rows(counts, slots)
         self._account(slots, starts, active, counts, rows, crashed, terminated | truncated)
@@ -486,13 +509,15 @@ class MergeEnv(ParallelEnv):
         An episode a crash ends stops there: its cars are read and taken out of SUMO. Returns the names that
         crashed and that left the road, and the slots of the cars of each episode a crash ended."""
         sim, crashed, left, ended = self.sim, [], [], {}
-        end_on_crash, pool = self.scenario.simulation.end_on_crash, self._pool
+        end_on_crash, group_of = self.scenario.simulation.end_on_crash, self._group
         for _ in range(self.scenario.simulation.policy_period):
             snap = sim.kinematics()
             if not len(snap):
                 break
-            idx, starts = self._index(snap.names)
-            for g, n in enumerate(np.diff(starts).tolist()):
+            idx, starts, agents = self._index(snap.names)[:3]
+            if not agents.any():
+                break  # only background cars are left: no episode goes on
+            for g, n in enumerate(self._agents_per_group(idx, starts, agents)):
                 self._episodes[g].vehicle_steps += n
             readings = motion.Readings(snap.columns, snap.lane, snap.length, np.cos(snap.heading))
             if self._solve is None:  # closed form or unshielded: one compiled call for every episode
@@ -509,14 +534,15 @@ class MergeEnv(ParallelEnv):
             ending = set()
             for crash in events.crashes:
                 crashed += crash.names
-                group = self._slot[crash.names[0]] // pool
+                group = int(group_of[self._slot[crash.names[0]]])
                 self._episodes[group].crash_counter[crash.kind] += 1
+                self._episodes[group].crash_causes[crash.cause] += 1
                 for name in crash.names:
                     self._crash_kind[self._slot[name]] = crash.kind
                 ending.add(group)
             left += events.left
             if ending and end_on_crash:
-                if not {self._slot[name] // pool for name in sim.names} - ending:
+                if not {int(group_of[self._slot[n]]) for n in sim.names if self._is_agent(n)} - ending:
                     break  # no other episode goes on: the cars stay where they are, as after any episode's end
                 ended.update(self._end_by_crash(ending))
         return crashed, left, ended
@@ -547,7 +573,7 @@ class MergeEnv(ParallelEnv):
         slots, names = self._remember_on_road(groups)
         ended: dict[int, list[int]] = {g: [] for g in groups}
         for slot in slots.tolist():
-            ended[slot // self._pool].append(slot)
+            ended[int(self._group[slot])].append(slot)
         if names:
             self.sim.remove(names)
         return ended
@@ -561,7 +587,7 @@ class MergeEnv(ParallelEnv):
         idx, names = self._index(final.names)[0], final.names
         columns, lane, length = final.columns, final.lane, final.length
         if groups is not None:
-            mine = np.flatnonzero(np.isin(idx // self._pool, list(groups)))
+            mine = np.flatnonzero(np.isin(self._group[idx], list(groups)))
             idx, columns, lane, length = idx[mine], columns[:, mine], lane[mine], length[mine]
             names = [names[i] for i in mine.tolist()]
         motion.remember(self.road_constants, self._cars, self._lane_changes, idx, columns, lane, length)
@@ -584,11 +610,11 @@ class MergeEnv(ParallelEnv):
         if crashed or ended:
             groups: list[list[int]] = [[] for _ in range(self._batch)]
             for slot in idx.tolist():
-                groups[slot // self._pool].append(slot)
+                groups[int(self._group[slot])].append(slot)
             for g, slots in ended.items():
                 groups[g] = list(slots)
             for name in crashed:
-                groups[self._slot[name] // self._pool].append(self._slot[name])
+                groups[int(self._group[self._slot[name]])].append(self._slot[name])
             idx = np.array([slot for group in groups for slot in group], dtype=np.int64)
         topology.regional_neighbours_groups(
             self.road_constants, self._cars, self._lane_changes, idx, self._starts(idx)
@@ -605,13 +631,48 @@ class MergeEnv(ParallelEnv):
         gone_mask = np.array([s in gone_set for s in slot_list], dtype=bool)
         return crashed_mask, gone_mask
 
-    def _observe(self, slots: np.ndarray, starts: np.ndarray | None = None) -> np.ndarray:
+    def _observe(
+        self, slots: np.ndarray, starts: np.ndarray | None = None, background: np.ndarray | None = None
+    ) -> np.ndarray:
+        """The observations of the agents ``slots``: each sees the nearest of them and of the ``background``
+        slots (default: the HDVs on the road), of its own episode."""
         centre, kin = self._kinematics()
         cfg = self.scenario.observation
+        if background is None:
+            background = self._background_on_road()
+        rows, ego = slots, self._all_egos(len(slots))
+        if starts is None:
+            starts = self._starts(slots)
+        if len(background):  # each episode's agents, then its background cars
+            rows, ego = self._with_background(slots, starts, background)
+            starts = self._starts(rows)
         return obs_mod.observations_groups(
-            kin[slots], centre[slots], self._cars["y"][slots], cfg.neighbours, cfg.perception_range,
-            obs_mod.RELATIVE, self._starts(slots) if starts is None else starts,
+            kin[rows], centre[rows], self._cars["y"][rows], cfg.neighbours, cfg.perception_range,
+            self._relative, starts, ego,
         )  # fmt: skip
+
+    def _all_egos(self, n: int) -> np.ndarray:
+        ego = self._ego_cache.get(n)
+        if ego is None:
+            ego = self._ego_cache[n] = np.ones(n, bool)
+        return ego
+
+    def _background_on_road(self) -> np.ndarray:
+        """The slots of the background cars (HDVs) still on the road, episode by episode."""
+        if not self._hdv_pool:
+            return _NO_SLOTS
+        first = self.copies * self._pool
+        return first + np.flatnonzero(self._cars["alive"][first:])
+
+    def _with_background(self, slots, starts, background) -> tuple[np.ndarray, np.ndarray]:
+        """(each episode's ``slots`` followed by its ``background`` slots, True where a row is one of ``slots``)."""
+        groups = self._group[background]
+        rows, ego = [], []
+        for g in range(self._batch):
+            mine = background[groups == g]
+            rows += [slots[starts[g] : starts[g + 1]], mine]
+            ego += [np.ones(starts[g + 1] - starts[g], bool), np.zeros(len(mine), bool)]
+        return np.concatenate(rows), np.concatenate(ego)
 
     def _rewards(
         self, slots: np.ndarray, crashed: np.ndarray
@@ -648,12 +709,14 @@ class MergeEnv(ParallelEnv):
             a, b = starts[g], starts[g + 1]
             episode = self._episodes[g]
             episode.accumulate(self._cars["speed"][slots[a:b]], rows[:, a:b])
-            episode.last_step = (counts, [n for n in crashed if self._slot[n] // self._pool == g])
+            episode.last_step = (
+                counts, [n for n in crashed if self._group[self._slot[n]] == g and self._is_agent(n)]
+            )  # fmt: skip
             episode.agents = [n for n, over in zip(names[a:b], done[a:b], strict=True) if not over]
 
     # -- bookkeeping ----------------------------------------------------------------------------------------
     def _allocate(self) -> None:
-        n = self.copies * self._pool
+        n = self.copies * (self._pool + self._hdv_pool)
         self._cars = np.zeros(n, CAR)
         self._cars["headway_gap"] = np.inf
         for neighbour in ("leader", "follower", "ahead", "behind"):
@@ -663,32 +726,49 @@ class MergeEnv(ParallelEnv):
         self._kinematics_cache: tuple[np.ndarray, np.ndarray] | None = None
         self._no_counts = np.zeros(n, COUNTS)  # a policy step's counters before it starts
         self._no_counts["min_th"] = np.inf
-        self._episodes = [Episode(self._no_counts) for _ in range(self.copies)]
+        self._episodes = [Episode(self._no_counts, mixed=self._hdv_pool > 0) for _ in range(self.copies)]
 
     def _name_of(self, slot: int) -> str:
         return self._group_names[slot // self._pool][slot % self._pool]
 
     def _starts(self, slots: np.ndarray) -> np.ndarray:
         """Where each episode's slots begin in ``slots`` (ordered episode by episode), and their end."""
-        return np.searchsorted(slots // self._pool, np.arange(self._batch + 1)).astype(np.int64)
+        return np.searchsorted(self._group[slots], np.arange(self._batch + 1)).astype(np.int64)
 
-    def _index(self, names: list[str]) -> tuple[np.ndarray, np.ndarray]:
-        """(slots of ``names``, where each episode's begin), cached while the cars stay the same: do not modify
-        the arrays. SUMO keeps its cars in the order they were inserted, episode by episode."""
-        cached_names, cached, starts = self._idx_cache
+    def _index(self, names: list[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(slots of ``names``, where each episode's begin, which are agents), cached while the cars stay the same:
+        do not modify the arrays. SUMO keeps its cars in the order they were inserted, episode by episode."""
+        cached_names, cached, starts, agents = self._idx_cache
         if names != cached_names:
             cached = np.array([self._slot[n] for n in names], dtype=np.int64)
-            if (np.diff(cached // self._pool) < 0).any():
+            if (np.diff(self._group[cached]) < 0).any():
                 raise RuntimeError("SUMO's cars are not in the order of their episodes")
             starts = self._starts(cached)
-            self._idx_cache = (list(names), cached, starts)
-        return cached, starts
+            agents = ~self._cars["background"][cached]
+            self._idx_cache = (list(names), cached, starts, agents)
+        return cached, starts, agents
+
+    def _is_agent(self, name: str) -> bool:
+        """Whether the car ``name`` is an agent (its record's kind: :mod:`.state`)."""
+        return not self._cars["background"][self._slot[name]]
+
+    def _agents_per_group(self, idx: np.ndarray, starts: np.ndarray, agents: np.ndarray) -> list[int]:
+        """How many of each episode's cars ``idx`` (``starts``: :meth:`_index`) are agents."""
+        if not self._hdv_pool:
+            return np.diff(starts).tolist()
+        return [
+            int(agents[a:b].sum()) for a, b in zip(starts[:-1].tolist(), starts[1:].tolist(), strict=True)
+        ]
 
     def _kinematics(self) -> tuple[np.ndarray, np.ndarray]:
         """(x of each slot's centre, normalised kinematics (N, 5)) of every slot, kept until the cars move."""
         if self._kinematics_cache is None:
             self._kinematics_cache = obs_mod.of_cars(self._cars, self.scenario.observation)
         return self._kinematics_cache
+
+
+_NO_CARS = ([], np.zeros(0, np.int64), np.zeros(1, np.int64), np.zeros(0, bool))
+_NO_SLOTS = np.zeros(0, np.int64)
 
 
 def _chosen(acting: list[str], actions: Mapping[str, int]) -> np.ndarray:

@@ -66,7 +66,8 @@ def remember(road, cars, lane_changes, idx, columns, lane, length):
 @jit
 def prepare(road, cars, lane_changes, counts, idx, snap):
     """One SUMO step up to the shield: remember the :data:`Readings` ``snap``, search the neighbours, update the
-    headways, run the motion layer and build the shield's :data:`Rows`."""
+    headways, run the motion layer and build the shield's :data:`Rows`. Every car is an obstacle to the agents;
+    a background car's own row asks for its current speed with no obstacle, so the shield leaves it alone."""
     columns, lane, length, cos_heading = snap.columns, snap.lane, snap.length, snap.cos_heading
     remember(road, cars, lane_changes, idx, columns, lane, length)
     n = idx.shape[0]
@@ -79,6 +80,10 @@ def prepare(road, cars, lane_changes, counts, idx, snap):
     for i in range(n):  # each car's own leader (or nobody: gap inf) is its first row
         t, car = topo[i], cars[idx[i]]
         car.headway_gap = t.physical_gap
+        if car.background:  # background (SUMO drives it): it requests its own speed and has no obstacle
+            v_ll[i], tl_gap[i], tr_gap[i] = v[i], math.inf, math.inf
+            owner[i], gap[i], lead_v[i] = i, math.inf, 0.0
+            continue
         counts[idx[i]].min_th = min(counts[idx[i]].min_th, t.physical_gap / max(v[i], road.min_speed))
         a_ll = min(max(road.gain * (car.target_speed - v[i]), road.a_min), road.a_max)
         v_ll[i] = max(0.0, v[i] + a_ll * road.dt)
@@ -97,6 +102,8 @@ def prepare(road, cars, lane_changes, counts, idx, snap):
     rows = n
     for kind in range(3):
         for i in range(n):
+            if cars[idx[i]].background:
+                continue
             t = topo[i]
             j, g = (t.origin_leader, t.origin_gap) if kind == 0 else (t.goal_leader, t.goal_gap)
             if kind == 2:

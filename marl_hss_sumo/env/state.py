@@ -1,4 +1,9 @@
-"""The env's state: numpy record arrays with named fields, one entry per agent *slot*, that every kernel reads.
+"""The env's state: numpy record arrays with named fields, one entry per car *slot*, that every kernel reads.
+
+A car's kind is its record's ``background`` field, the env's one place for it: False for an agent (a CAV: the
+policy acts, the shield certifies; a record's zero, so every record is an agent unless marked), True for a
+background car (an HDV: SUMO's own models drive it, and the kernels only see it). Every kernel
+that relates two cars sees both kinds; only agents request, are certified, commanded and rewarded.
 
 :data:`CAR` (kinematics, targets, regional neighbours), :data:`LANE_CHANGE` (the lane-change state machine) and
 :data:`COUNTS` (one policy step's counters); :data:`ROAD`, the constants of the road and the motion layer. Kernels
@@ -24,7 +29,7 @@ NONE = -1  # slot or index of "no vehicle"
 
 CAR = record_dtype([
     ("x", "f8"), ("y", "f8"), ("speed", "f8"), ("heading", "f8"), ("length", "f8"), ("lane", "i8"),
-    ("alive", "?"), ("from_ramp", "?"), ("merged", "?"), ("target_speed", "f8"),
+    ("alive", "?"), ("background", "?"), ("from_ramp", "?"), ("merged", "?"), ("target_speed", "f8"),
     ("headway_gap", "f8"),  # bumper gap to the physical leader (reward, time headway)
     ("leader", "i8"), ("follower", "i8"), ("ahead", "i8"), ("behind", "i8"),  # the regional reward's neighbours
 ])  # fmt: skip

@@ -23,7 +23,7 @@ import numpy as np
 from marl_hss_sumo import atomic
 from marl_hss_sumo.jit import jit
 from marl_hss_sumo.paths import cache_dir
-from marl_hss_sumo.scenario import Scenario, Spawn
+from marl_hss_sumo.scenario import HDV_VTYPE_KEYS, Scenario, Spawn
 from marl_hss_sumo.sumo import network as road
 from marl_hss_sumo.sumo.locate import SumoError, SumoInstall, find_sumo, import_backend, import_sumolib
 
@@ -34,6 +34,8 @@ _LIBSUMO_OWNER: weakref.ref | None = None  # the Simulation holding this process
 SPAWN_TOLERANCE = 0.1  # [m] how far from its requested position SUMO may insert a car
 LANE_END_TOLERANCE = 0.05  # [m] SUMO stops a car exactly at the dead end; within this it has hit the wall
 VTYPE_ID = "cav"
+# human drivers (scenario traffic.hdv): SUMO's car-following and SL2015 models, its safety on
+HDV_VTYPE_ID = "hdv"
 ROUTES = {  # route id -> edges; a car departs on the first edge
     "r_main": (road.MAIN_IN, road.MERGE, road.MAIN_OUT),
     "r_ramp": (road.RAMP_IN, road.RAMP_MERGE, road.MERGE, road.MAIN_OUT),
@@ -114,6 +116,9 @@ class Crash:
     names: tuple[str, ...]
     kind: str  # "rear-end", "side" or "lane-end"
     time: float
+    cause: str = (
+        "cav"  # the kind of the car that caused it (SUMO's collider), "cav" or "hdv"; a lane end: "cav"
+    )
 
 
 @dataclass
@@ -130,6 +135,14 @@ def _routes_file(scenario: Scenario, copies: int = 1) -> Path:
         'accel="6" decel="12.5" emergencyDecel="12.5" sigma="0" latAlignment="center" '
         'lcStrategic="-1" lcCooperative="-1" lcSpeedGain="0" lcKeepRight="0"/>\n'
     )
+    hdv = scenario.traffic.hdv
+    if hdv.enabled:  # only mixed scenarios: a pure-CAV scenario's routes file stays the one it always was
+        driver = " ".join(f'{HDV_VTYPE_KEYS[key]}="{value:g}"' for key, value in hdv.driver().items())
+        vtype += (
+            f'    <vType id="{HDV_VTYPE_ID}" length="{vehicle.length}" width="{vehicle.width}" minGap="2.5" '
+            f'maxSpeed="{vehicle.max_speed}" carFollowModel="{hdv.car_following}" laneChangeModel="SL2015" '
+            f'{driver} latAlignment="center" color="0.55,0.55,0.55" guiShape="passenger/sedan"/>\n'
+        )
     routes = "".join(
         f'    <route id="{road.copy_id(rid, c)}" edges="{" ".join(road.copy_id(e, c) for e in edges)}"/>\n'
         for c in range(copies)
@@ -292,6 +305,10 @@ class Simulation:
         self._episode = 0
         self._sumo_id: dict[str, str] = {}  # caller's name -> SUMO vehicle id of this episode
         self._name: dict[str, str] = {}
+        # the kinds kept apart here, in one place: the background cars (HDVs) by name; every other car is an agent
+        self._background: set[str] = set()
+        self._agent_ids: list[str] | None = None  # the SUMO ids of the present agents, while the cars stay
+        self._agent_rows: np.ndarray | None = None  # where they are in the present cars' order
         self._roster: tuple[list[str], list[str]] | None = (
             None  # (names, SUMO ids) while the cars do not change
         )
@@ -353,6 +370,7 @@ class Simulation:
         self.dt = float(self.api.simulation.getDeltaT())
         self._sumo_id.clear()
         self._name.clear()
+        self._background.clear()
         self._changed()
 
     def _changed(self, roster: bool = True) -> None:
@@ -360,7 +378,7 @@ class Simulation:
         self._generation += 1
         self._kinematics = None
         if roster:
-            self._roster = None
+            self._roster = self._agent_ids = self._agent_rows = None
 
     def _ids(self) -> tuple[list[str], list[str]]:
         """(names, SUMO ids) of the present cars, rebuilt only when cars are added or removed."""
@@ -393,7 +411,8 @@ class Simulation:
         copy_of: list[int] | None = None,
     ) -> Snapshot:
         """Start a new episode with ``cars`` = [(name, spawn)], car k on copy ``copy_of[k]`` of the road (default:
-        all on copy 0); returns the snapshot after insertion, the cars in the order given."""
+        all on copy 0); returns the snapshot after insertion, the cars in the order given. A spawn of kind
+        ``"hdv"`` is a background car: SUMO's own models drive it (:meth:`is_agent`)."""
         if copy_of is not None and any(not 0 <= c < self.copies for c in copy_of):
             raise ValueError(
                 f"copy_of: every copy must lie in 0..{self.copies - 1}, got {sorted(set(copy_of))}"
@@ -407,6 +426,7 @@ class Simulation:
                     self.api.vehicle.remove(sumo_id)
             self._sumo_id.clear()
             self._name.clear()
+            self._background.clear()
             self._changed()
         self._episode += 1
         for k, (name, spawn) in enumerate(cars):
@@ -437,13 +457,22 @@ class Simulation:
         route, lane, pos = self._place(
             spawn.on_ramp, spawn.x + half
         )  # spawns are centres; SUMO uses the front
+        agent = spawn.kind == "cav"
+        if not agent and not self.scenario.traffic.hdv.enabled:
+            raise SumoError(
+                f"{name} is a human-driven car, but the scenario has no HDVs (traffic.hdv): set "
+                "traffic.hdv.share or traffic.hdv.*_count_draws, whose vType the routes then hold"
+            )
         api.vehicle.add(
-            sumo_id, road.copy_id(route, copy), typeID=VTYPE_ID, depart="now", departLane=str(lane),
-            departPos=f"{pos:.6f}", departSpeed="0",
+            sumo_id, road.copy_id(route, copy), typeID=VTYPE_ID if agent else HDV_VTYPE_ID, depart="now",
+            departLane=str(lane), departPos=f"{pos:.6f}", departSpeed="0",
         )  # fmt: skip
-        api.vehicle.setSpeedMode(sumo_id, 0)  # no safe speed, no accel limits: the shield alone keeps it safe
-        api.vehicle.setLaneChangeMode(sumo_id, 0)  # no lane changes of SUMO's own; ours are never vetoed
-        api.vehicle.setSpeed(sumo_id, spawn.speed)
+        if agent:
+            api.vehicle.setSpeedMode(sumo_id, 0)  # no safe speed, no accel limits: the shield keeps it safe
+            api.vehicle.setLaneChangeMode(sumo_id, 0)  # no lane changes of SUMO's own; ours are never vetoed
+            api.vehicle.setSpeed(sumo_id, spawn.speed)
+        else:  # SUMO's own driver, with SUMO's own safety (speed and lane-change modes left at their defaults)
+            self._background.add(name)
         self._sumo_id[name] = sumo_id
         self._name[sumo_id] = name
         self._changed()
@@ -469,6 +498,16 @@ class Simulation:
     @property
     def names(self) -> list[str]:
         return list(self._sumo_id)
+
+    def is_agent(self, name: str) -> bool:
+        """Whether the car ``name`` is an agent (a CAV, commanded through this object) rather than background
+        (an HDV, which SUMO drives: :meth:`set_speeds` and :meth:`move_lateral` leave it alone)."""
+        return name not in self._background
+
+    @property
+    def background(self) -> frozenset[str]:
+        """The names of the background cars (HDVs) of this episode still in the simulation."""
+        return frozenset(self._background)
 
     def sumo_id(self, name: str) -> str:
         """SUMO's vehicle id of the car ``name`` in this episode (for calls to :attr:`api` by hand)."""
@@ -552,18 +591,31 @@ class Simulation:
         return cached
 
     def set_speeds(self, names: list[str], speeds: np.ndarray) -> None:
+        """Command the speeds of the cars ``names``; background cars among them are skipped (SUMO drives them)."""
         set_speed = self._calls.set_speed
         present, ids = self._ids()
-        if names != present:
-            ids = [self._sumo_id[name] for name in names]
         values = speeds.tolist() if isinstance(speeds, np.ndarray) else [float(v) for v in speeds]
+        if self._background:
+            if names == present:
+                if self._agent_ids is None:
+                    rows = [i for i, name in enumerate(present) if name not in self._background]
+                    self._agent_rows, self._agent_ids = np.array(rows, np.int64), [ids[i] for i in rows]
+                ids, values = self._agent_ids, [values[i] for i in self._agent_rows.tolist()]
+            else:
+                pairs = [(n, v) for n, v in zip(names, values, strict=True) if n not in self._background]
+                ids, values = [self._sumo_id[n] for n, _ in pairs], [v for _, v in pairs]
+        elif names != present:
+            ids = [self._sumo_id[name] for name in names]
         self._changed(roster=False)
         for sumo_id, speed in zip(ids, values, strict=True):
             set_speed(sumo_id, speed)
 
     def move_lateral(self, name: str, lateral_distance: float) -> None:
         """Ask SUMO to shift the car sideways by ``lateral_distance`` (m, + = left), at its lateral limits.
-        Calling it again with the distance back to the origin lane aborts a manoeuvre midway."""
+        Calling it again with the distance back to the origin lane aborts a manoeuvre midway. A background car
+        is an error: SUMO's lane-change model moves it."""
+        if name in self._background:
+            raise ValueError(f"move_lateral: {name} is a background car (an HDV): SUMO's own model steers it")
         self._changed(roster=False)
         self.api.vehicle.changeSublane(self._sumo_id[name], float(lateral_distance))
 
@@ -574,19 +626,22 @@ class Simulation:
             sumo_id = self._sumo_id.pop(name, None)
             if sumo_id is not None:
                 self._name.pop(sumo_id, None)
+                self._background.discard(name)
                 if sumo_id in present:
                     self.api.vehicle.remove(sumo_id)
 
     def step(self, before: Snapshot | Kinematics | None = None) -> StepEvents:
         """Advance SUMO one step and report crashes (contact, lane end) and cars that left the road.
         Crashed cars are removed from the simulation and from ``names``. ``before``, the snapshot taken
-        before this step, tells a rear-end from a side collision (SUMO 1.15 does not)."""
+        before this step, tells a rear-end from a side collision (SUMO 1.15 does not). A crash's ``cause`` is the
+        kind of SUMO's collider. Only an agent can hit the lane's end: SUMO stops a background car before it."""
         self._advance()
         self._changed(roster=False)
         events = StepEvents()
         calls = self._calls
         collisions = calls.collisions()
-        # only our cars are in the simulation: when SUMO still holds as many, none has left (the set is skipped)
+        # only our cars (of both kinds) are in the simulation: when SUMO still holds as many, none has left
+        # (the set is skipped)
         alive = None if calls.id_count() == len(self._name) else set(self.api.vehicle.getIDList())
         near_wall = None
         if before is not None:  # only cars that were on the acceleration lane within a step of its end
@@ -615,13 +670,19 @@ class Simulation:
                 if pair[0] in where and pair[1] in where:
                     lateral = abs(before.y[where[pair[0]]] - before.y[where[pair[1]]])
                     kind = "rear-end" if lateral < 0.5 * self.scenario.vehicle.width else "side"
-            events.crashes.append(Crash(new, kind, time))
+            collider = self._name.get(collision.collider)
+            cause = "hdv" if collider in self._background else "cav"
+            events.crashes.append(Crash(new, kind, time, cause))
         for sumo_id, name in list(self._name.items()):
             if name in seen:
                 continue
             if alive is not None and sumo_id not in alive:
                 events.left.append(name)
-            elif (near_wall is None or name in near_wall) and self._at_lane_end(sumo_id):
+            elif (
+                (near_wall is None or name in near_wall)
+                and name not in self._background
+                and self._at_lane_end(sumo_id)
+            ):
                 seen.add(name)
                 events.crashes.append(Crash((name,), "lane-end", time))
         if seen or events.left:
