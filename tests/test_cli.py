@@ -48,7 +48,10 @@ def test_every_command_explains_its_options(invoke, command):
 @pytest.mark.parametrize(
     "args, message",
     [
-        (["stress", "--scenario", "heavy"], "unknown scenario 'heavy'; use one of [light, moderate]"),
+        (
+            ["stress", "--scenario", "heavy"],
+            "unknown scenario 'heavy'; use one of [light, mixed-light, mixed-moderate, mixed-moderate-aggressive, moderate]",
+        ),
         (
             ["stress", "--set", "traffic.ramp_spawn_x=[500.0]"],
             "ramp_spawn_x: every point must be in [0, 420)",

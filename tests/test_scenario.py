@@ -81,7 +81,10 @@ def test_malformed_file_and_unknown_key_in_file(tmp_path):
 
 
 def test_unknown_scenario_name_lists_known_ones():
-    with pytest.raises(ScenarioError, match=r"unknown scenario 'heavy'.*light, moderate"):
+    with pytest.raises(
+        ScenarioError,
+        match=r"unknown scenario 'heavy'.*light, mixed-light, mixed-moderate, mixed-moderate-aggressive, moderate",
+    ):
         load_scenario("heavy")
 
 

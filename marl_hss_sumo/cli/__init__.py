@@ -47,7 +47,12 @@ def main(
 
 
 ScenarioOpt = Annotated[
-    str, typer.Option("--scenario", "-s", help="Scenario name (light, moderate) or path to a .toml file.")
+    str,
+    typer.Option(
+        "--scenario",
+        "-s",
+        help="Scenario name (light, moderate; mixed traffic: mixed-light, mixed-moderate, mixed-moderate-aggressive) or path to a .toml file.",
+    ),
 ]
 VideoFormatOpt = Annotated[
     Literal["gif", "mp4"],
