@@ -130,6 +130,13 @@ class HdvConfig(_Section):
         return self.share > 0 or self.max_main > 0 or self.max_ramp > 0
 
     @property
+    def random(self) -> bool:
+        """Whether the drivers draw random numbers in SUMO: driver imperfection (sigma) or a spread of desired
+        speeds (speed_dev)."""
+        driver = self.driver()
+        return self.enabled and (driver["sigma"] > 0 or driver["speed_dev"] > 0)
+
+    @property
     def max_main(self) -> int:
         return sum(high for _, high in self.main_count_draws)
 
@@ -349,6 +356,21 @@ class NoiseLimit:
     noise: float
     key: str
     reason: str
+
+
+def one_copy_only(scenario: Scenario) -> str | None:
+    """Why ``scenario``'s episodes cannot be played side by side on copies of the road (``MergeEnv(copies=K)``,
+    ``--copies``), or None when they can. SUMO draws its drivers' random numbers from streams of the whole
+    simulation, seeded by its one ``--seed``: random human drivers would make an episode depend on the ones
+    beside it (docs/architecture.md decision 16)."""
+    if not scenario.traffic.hdv.random:
+        return None
+    return (
+        "the scenario's human drivers are random (traffic.hdv.sigma > 0 or traffic.hdv.speed_dev > 0), and SUMO "
+        "draws their random numbers from streams of the whole simulation (one --seed), so episodes played side by "
+        "side on copies of the road would not be independent: play one copy (--copies 1), or set "
+        "traffic.hdv.sigma=0 and traffic.hdv.speed_dev=0"
+    )
 
 
 def spawn_noise_limit(scenario: Scenario) -> NoiseLimit:

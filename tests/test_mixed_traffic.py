@@ -236,3 +236,37 @@ def test_every_behaviour_preset_sets_every_driver_parameter():
     given = load_scenario("mixed-moderate-aggressive", ["traffic.hdv.tau=2.0"]).traffic.hdv.driver()
     assert given["tau"] == 2.0 and given["sigma"] == HDV_PRESETS["aggressive"]["sigma"]
     assert HDV_PRESETS["aggressive"]["tau"] < HDV_PRESETS["normal"]["tau"] < HDV_PRESETS["cautious"]["tau"]
+
+
+DETERMINISTIC = ["traffic.hdv.sigma=0", "traffic.hdv.speed_dev=0", "traffic.hdv.main_count_draws=[[0, 1]]"]
+
+
+def test_episodes_with_deterministic_hdvs_are_the_same_beside_others():
+    scenario = load_scenario("mixed-moderate", DETERMINISTIC)
+    seeds, steps = [5, 6], 15
+    batch = MergeEnv(scenario, copies=2, backend="traci")
+    try:
+        first = batch.reset_batch(seeds)
+        assert len(batch.sim.background) >= 4  # both episodes have HDVs, on their own copies of the road
+        played = [batch.step_batch(np.full((2, batch._pool), 3)) for _ in range(steps)]
+    finally:
+        batch.close()
+    alone = MergeEnv(scenario, backend="traci")
+    try:
+        for b, seed in enumerate(seeds):
+            assert np.array_equal(alone.reset_batch([seed])[0], first[b])
+            for step in played:
+                own = alone.step_batch(np.full((1, alone._pool), 3))
+                assert np.array_equal(own.observations[0], step.observations[b])
+                assert np.array_equal(own.rewards[0], step.rewards[b])
+    finally:
+        alone.close()
+
+
+def test_random_hdvs_refuse_copies_with_the_reason_and_the_fix(invoke):
+    with pytest.raises(ValueError, match=r"copies=2: .*traffic.hdv.sigma.*--copies 1"):
+        MergeEnv("mixed-moderate", copies=2)
+    result = invoke(
+        "train", "--scenario", "mixed-moderate", "--copies", "2", "--episodes", "2", "--workers", "1"
+    )
+    assert result.returncode != 0 and "--copies 2" in result.stderr and "Traceback" not in result.stderr

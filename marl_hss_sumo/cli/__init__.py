@@ -11,7 +11,7 @@ of this file); the work it does belongs in a library function that a test can ca
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 import typer
 from rich.console import Console
@@ -108,7 +108,17 @@ def _short(err: Exception) -> str:
     return str(err).strip()
 
 
-def _copies(requested: int | None, episodes: int, workers: int) -> int:
+def _copies(requested: int | None, episodes: int, workers: int, scenario: Any = None) -> int:
+    """The copies of the road each worker plays: ``requested``, or the default; one for a ``scenario`` (a
+    Scenario or its dict) whose episodes cannot be played side by side (``scenario.one_copy_only``)."""
+    from marl_hss_sumo.scenario import Scenario, one_copy_only
+
+    if scenario is not None:
+        reason = one_copy_only(Scenario.model_validate(scenario) if isinstance(scenario, dict) else scenario)
+        if reason:
+            if requested not in (None, 1):
+                raise fail(f"--copies {requested}: {reason}")
+            return 1
     return requested if requested is not None else default_copies(episodes, workers)
 
 

@@ -144,7 +144,7 @@ def train(
                         resume,
                         factory,
                         workers=n_workers,
-                        copies=_copies(copies, per_update, n_workers),
+                        copies=_copies(copies, per_update, n_workers, run["scenario"]),
                         episodes=episodes,
                         manifest_extra=_sumo_extra(),
                         progress=update,
@@ -161,7 +161,7 @@ def train(
                 n_workers = _workers(workers)
                 tcfg = tr.TrainConfig(
                     **{**asdict(schedule), "workers": n_workers, "run_dir": str(run_dir),
-                       "copies": _copies(copies, schedule.episodes_per_update, n_workers)}
+                       "copies": _copies(copies, schedule.episodes_per_update, n_workers, config)}
                 )  # fmt: skip
                 run_config = {
                     "scenario": config.to_dict(), "shield": shield, "overrides": list(overrides or []),
@@ -323,7 +323,7 @@ def evaluate(
     try:
         frame, summary = tr.evaluate_checkpoint(
             path, _env_factory(env_scenario, cfg["shield"]), tr.heldout_seeds(episodes),
-            n_workers, copies=_copies(copies, episodes, n_workers), deterministic=False if stochastic else None,
+            n_workers, copies=_copies(copies, episodes, n_workers, env_scenario), deterministic=False if stochastic else None,
             options=options, run_config=cfg, observation=env_scenario.get("observation"),
         )  # fmt: skip
     except (SumoError, ValueError, WorkerError) as err:

@@ -49,7 +49,7 @@ from marl_hss_sumo.env.motion import (
 from marl_hss_sumo.env.reward import reward_constants
 from marl_hss_sumo.env.state import CAR, COUNTS, LANE_CHANGE, NONE
 from marl_hss_sumo.env.view import EpisodeView, episode_view
-from marl_hss_sumo.scenario import Scenario, ShieldMode, Spawn, draw_spawns, load_scenario
+from marl_hss_sumo.scenario import Scenario, ShieldMode, Spawn, draw_spawns, load_scenario, one_copy_only
 from marl_hss_sumo.shield.barriers import RESULT
 from marl_hss_sumo.shield.barriers import constants as shield_constants
 from marl_hss_sumo.shield.shield import HybridSafetyShield
@@ -130,6 +130,8 @@ class MergeEnv(ParallelEnv):
         if copies > 1 and (gui or render_mode is not None):
             raise ValueError("a view shows one episode: use copies=1 with gui or render_mode")
         self.scenario = cfg = load_scenario(scenario) if isinstance(scenario, str) else scenario
+        if copies > 1 and (reason := one_copy_only(cfg)):
+            raise ValueError(f"copies={copies}: {reason}")
         self._init_args = {"scenario": cfg, "shield": shield, "seed": seed, "backend": backend, "gui": gui,
                            "render_mode": render_mode, "follow": follow, "copies": copies, "agents": agents}  # fmt: skip
         self.agent_set: AgentSet = agents
@@ -528,8 +530,8 @@ class MergeEnv(ParallelEnv):
             else:  # the same kernels, with the solver between them: one problem per episode
                 commands = self._solved_substep(counts, idx, starts, readings)
             self._actuate(snap.names, commands)
-            for listener in self._command_listeners:
-                listener(snap.names, commands.speed, snap.speed)
+            if self._command_listeners:
+                self._tell_listeners(snap, commands, agents)
             events = sim.step(snap)
             ending = set()
             for crash in events.crashes:
@@ -546,6 +548,18 @@ class MergeEnv(ParallelEnv):
                     break  # no other episode goes on: the cars stay where they are, as after any episode's end
                 ended.update(self._end_by_crash(ending))
         return crashed, left, ended
+
+    def _tell_listeners(self, snap, commands: motion.Commands, agents: np.ndarray) -> None:
+        """The command listeners hear the agents' commands (SUMO drives the background cars)."""
+        names, speed, current = snap.names, commands.speed, snap.speed
+        if not agents.all():
+            names, speed, current = (
+                [n for n, a in zip(names, agents, strict=True) if a],
+                speed[agents],
+                current[agents],
+            )
+        for listener in self._command_listeners:
+            listener(names, speed, current)
 
     def _solved_substep(self, counts, idx, starts, readings: motion.Readings) -> motion.Commands:
         n = len(idx)
