@@ -270,3 +270,24 @@ def test_random_hdvs_refuse_copies_with_the_reason_and_the_fix(invoke):
         "train", "--scenario", "mixed-moderate", "--copies", "2", "--episodes", "2", "--workers", "1"
     )
     assert result.returncode != 0 and "--copies 2" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_random_hdvs_play_the_same_episode_for_the_same_seed_whatever_came_before():
+    scenario = load_scenario("mixed-moderate-aggressive", ["simulation.episode_policy_steps=20"])
+
+    def play(env, seed):
+        env.reset(seed=seed)
+        out = []
+        while env.agents:
+            observations, *_ = env.step({a: 3 for a in env.agents})
+            out.append(np.concatenate(list(observations.values())))
+        return np.concatenate(out)
+
+    fresh, used = MergeEnv(scenario, backend="traci"), MergeEnv(scenario, backend="traci")
+    try:
+        alone = play(fresh, 3)
+        play(used, 1)  # SUMO's random streams moved on: the next reset starts them from its own seed
+        assert np.array_equal(play(used, 3), alone)
+    finally:
+        fresh.close()
+        used.close()

@@ -1,7 +1,8 @@
 """One SUMO simulation run: start, seeded reset, step, read a numpy snapshot, actuate, close.
 
 SUMO does not protect anyone here (docs/architecture.md): every CAV runs with speed mode 0 and lane-change mode 0, so an
-unsafe controller really crashes. Collisions are physical contact (``--collision.mingap-factor 0``), and reaching
+unsafe controller really crashes. Human-driven cars (HDVs, scenario ``traffic.hdv``) are background: SUMO's own
+car-following and SL2015 models drive them with SUMO's safety on, and this class keeps the kinds apart. Collisions are physical contact (``--collision.mingap-factor 0``), and reaching
 the dead end of the acceleration lane, which SUMO would silently stop at, is reported as a crash.
 Lateral motion uses the sublane model and ``changeSublane``: the only lateral command that can be aborted midway.
 """
@@ -307,6 +308,7 @@ class Simulation:
         self._name: dict[str, str] = {}
         # the kinds kept apart here, in one place: the background cars (HDVs) by name; every other car is an agent
         self._background: set[str] = set()
+        self._reseed = scenario.traffic.hdv.random  # SUMO draws random numbers: every episode reloads it
         self._agent_ids: list[str] | None = None  # the SUMO ids of the present agents, while the cars stay
         self._agent_rows: np.ndarray | None = None  # where they are in the present cars' order
         self._roster: tuple[list[str], list[str]] | None = (
@@ -417,8 +419,10 @@ class Simulation:
             raise ValueError(
                 f"copy_of: every copy must lie in 0..{self.copies - 1}, got {sorted(set(copy_of))}"
             )
-        if not self._running or fcd_file is not None or self._fcd_file is not None:
-            self.start(seed, fcd_file)  # a fresh run, so the FCD file holds just this episode
+        # a fresh run: so the FCD file holds just this episode; and, with random human drivers, so that SUMO's
+        # random streams start from this episode's seed (in a running simulation they go on from the last one)
+        if not self._running or fcd_file is not None or self._fcd_file is not None or self._reseed:
+            self.start(seed, fcd_file)
         else:
             present = set(self.api.vehicle.getIDList())
             for sumo_id in self._sumo_id.values():
