@@ -28,9 +28,17 @@ if TYPE_CHECKING:
     from marl_hss_sumo.sumo.simulation import RoadGeometry
 
 # a car's state in one policy step, most important first (a crashed car that also intervened is drawn crashed)
-CRASHED, REFUSED, CHANGING, INTERVENED, NORMAL = range(5)
-STATE_NAMES = ("crashed", "refused/aborted", "changing lanes", "shield intervening", "free")
-STATE_COLOURS = ((220, 30, 30), (200, 0, 200), (40, 110, 240), (255, 150, 0), (30, 170, 70))  # RGB
+# HUMAN: a human-driven car (an HDV, SUMO drives it), in its own colour and outline, with no state of the shield's
+CRASHED, REFUSED, CHANGING, INTERVENED, NORMAL, HUMAN = range(6)
+STATE_NAMES = ("crashed", "refused/aborted", "changing lanes", "shield intervening", "free", "human-driven")
+STATE_COLOURS = (
+    (220, 30, 30),
+    (200, 0, 200),
+    (40, 110, 240),
+    (255, 150, 0),
+    (30, 170, 70),
+    (140, 140, 140),
+)  # RGB
 ASPHALT, MARKING, GRASS, TEXT = (70, 70, 76), (235, 235, 235), (226, 236, 220), (20, 20, 20)
 
 
@@ -47,6 +55,7 @@ class FrameState:
     labels: list[str]
     """The cars' names."""
     slots: np.ndarray
+    """The view's row of each car; -1 for a background car (HDV), drawn after the agents."""
     mean_speed: float
     min_time_headway: float
     interventions: int
@@ -124,10 +133,12 @@ class TopDown:
             corners += [front - along * length - side * half_w, front - along * length + side * half_w]
             px, py = self._px([c[0] for c in corners], [c[1] for c in corners])
             draw.polygon(
-                list(zip(px.tolist(), py.tolist(), strict=True)), fill=STATE_COLOURS[state], outline=TEXT
-            )
+                list(zip(px.tolist(), py.tolist(), strict=True)), fill=STATE_COLOURS[state],
+                outline=MARKING if state == HUMAN else TEXT,
+            )  # fmt: skip
             if self.sx >= 1.0 and label:
-                draw.text((float(px[0]) - 8, float(py.min()) - 11), label.rsplit("_", 1)[-1], fill=TEXT)
+                text = ("h" if state == HUMAN else "") + label.rsplit("_", 1)[-1]  # h0: hdv_0
+                draw.text((float(px[0]) - 8, float(py.min()) - 11), text, fill=TEXT)
         th = "-" if not np.isfinite(frame.min_time_headway) else f"{frame.min_time_headway:.2f} s"
         draw.rectangle([0, 0, self.width, self.overlay - 2], fill=(255, 255, 255))
         draw.text(
@@ -137,7 +148,8 @@ class TopDown:
             fill=TEXT,
         )
         legend_x = self.width - 6
-        for state in (NORMAL, INTERVENED, CHANGING, REFUSED, CRASHED):
+        shown = (NORMAL, INTERVENED, CHANGING, REFUSED, CRASHED)
+        for state in (HUMAN, *shown) if (frame.state == HUMAN).any() else shown:
             name = STATE_NAMES[state]
             legend_x -= 12 + draw.textlength(name) + 13
             draw.rectangle([legend_x, 6, legend_x + 10, 15], fill=STATE_COLOURS[state])
@@ -208,11 +220,20 @@ def frame_state(view: EpisodeView, geometry: RoadGeometry) -> FrameState:
     state[(counts["refused"][slots] + counts["aborted"][slots]) > 0] = REFUSED
     state[np.isin(slots, [view.slot(a) for a in view.crashed])] = CRASHED
     x, lane, alive = cars["x"][slots], cars["lane"][slots], cars["alive"][slots]
+    mean_speed = float(cars["speed"][slots][alive].mean()) if alive.any() else 0.0  # the agents'
+    y, heading, length, labels = cars["y"][slots], cars["heading"][slots], cars["length"][slots], None
+    background = view.background_cars
+    if background is not None and len(background):  # the human drivers, after the agents
+        x, lane = np.concatenate([x, background["x"]]), np.concatenate([lane, background["lane"]])
+        y, heading = np.concatenate([y, background["y"]]), np.concatenate([heading, background["heading"]])
+        length = np.concatenate([length, background["length"]])
+        state = np.concatenate([state, np.full(len(background), HUMAN)])
+        labels = [view.agents[s] for s in slots] + list(view.background)
+        slots = np.concatenate([slots, np.full(len(background), -1, np.int64)])
     return FrameState(
-        time=view.time, x=x, y=geometry.world_lateral(x, cars["y"][slots], lane), heading=cars["heading"][slots],
-        length=cars["length"][slots], state=state, labels=[view.agents[s] for s in slots], slots=slots,
-        mean_speed=float(cars["speed"][slots][alive].mean()) if alive.any() else 0.0,
-        min_time_headway=view.min_time_headway, interventions=int(view.totals["intervened"]),
+        time=view.time, x=x, y=geometry.world_lateral(x, y, lane), heading=heading, length=length, state=state,
+        labels=labels if labels is not None else [view.agents[s] for s in slots], slots=slots,
+        mean_speed=mean_speed, min_time_headway=view.min_time_headway, interventions=int(view.totals["intervened"]),
     )  # fmt: skip
 
 
@@ -241,7 +262,7 @@ class Viewer:
         env, sim = self.env, self.env.sim
         frame = self.frame_state()
         for name, state in zip(frame.labels, frame.state.tolist(), strict=True):
-            if name in sim.names:
+            if name in sim.names and state != HUMAN:  # an HDV keeps its vType's colour (the same)
                 sim.api.vehicle.setColor(sim.sumo_id(name), (*STATE_COLOURS[state], 255))
         follow = env.follow or (env.agents[0] if env.agents else None)
         if follow in sim.names:
@@ -267,6 +288,8 @@ class Viewer:
         cars, counts, changing, crashed = view.cars, view.counts, view.changing_lane(), set(view.crashed)
         rows = []
         for i, (name, slot) in enumerate(zip(frame.labels, frame.slots.tolist(), strict=True)):
+            if slot < 0:  # a background car: the telemetry is the agents'
+                continue
             count = counts[slot]
             rows.append((
                 frame.time, name, float(frame.x[i]), float(frame.y[i]), LANE_NAMES[int(cars["lane"][slot])],

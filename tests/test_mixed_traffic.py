@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from marl_hss_sumo import render
 from marl_hss_sumo.env import MergeEnv, motion
 from marl_hss_sumo.env.motion import road_constants
 from marl_hss_sumo.env.observation import features
@@ -291,3 +292,25 @@ def test_random_hdvs_play_the_same_episode_for_the_same_seed_whatever_came_befor
     finally:
         fresh.close()
         used.close()
+
+
+def test_frames_draw_the_hdvs_in_their_own_colour_and_the_telemetry_stays_the_agents(tmp_path):
+    env = MergeEnv("mixed-moderate", render_mode="rgb_array", backend="traci")
+    try:
+        env.reset(seed=3, options={"telemetry_file": str(tmp_path / "t.csv")})
+        frame = env.render()
+        state = env.frame_state()
+        hdvs = sorted(env.sim.background)
+        assert sorted(state.labels[len(state.labels) - len(hdvs) :]) == hdvs
+        assert (state.state == render.HUMAN).sum() == len(hdvs) and (
+            state.slots[state.state == render.HUMAN] < 0
+        ).all()
+        grey = np.all(frame == np.array(render.STATE_COLOURS[render.HUMAN], np.uint8), axis=-1)
+        assert grey.sum() > 20 * len(hdvs)
+        env.step({a: 1 for a in env.agents})
+        while env.agents:
+            env.step({a: 1 for a in env.agents})
+    finally:
+        env.close()
+    rows = (tmp_path / "t.csv").read_text().splitlines()[1:]
+    assert rows and all(row.split(",")[1].startswith("cav_") for row in rows)

@@ -385,10 +385,17 @@ class MergeEnv(ParallelEnv):
         self._check_started("view")
         episode, pool = self._episodes[0], self._pool
         counts, crashed = episode.last_step
+        background, background_cars = None, None
+        if self._hdv_pool:  # the first episode's HDVs on the road
+            first = self.copies * pool
+            records = self._cars[first : first + self._hdv_pool]
+            on_road = np.flatnonzero(records["alive"])
+            background, background_cars = [self._hdv_names[0][j] for j in on_road.tolist()], records[on_road]
         return episode_view(
             self.possible_agents, self._cars[:pool], self._lane_changes[:pool], counts[:pool], crashed,
             self._crash_kind[:pool], episode.agents, episode.policy_steps,
-            self.scenario.simulation.policy_period, self.dt, episode.min_th, episode.totals,
+            self.scenario.simulation.policy_period, self.dt, episode.min_th, episode.totals, background,
+            background_cars,
         )  # fmt: skip
 
     def add_command_listener(self, listener: CommandListener) -> None:

@@ -43,6 +43,10 @@ class EpisodeView:
     """The smallest time headway of any agent so far (inf before the first step)."""
     totals: Mapping[str, int]
     """The shield's counters summed over the episode so far."""
+    background: tuple[str, ...] = ()
+    """The background cars (human-driven, HDVs) on the road; row i of :attr:`background_cars` is background[i]'s."""
+    background_cars: np.ndarray | None = None
+    """Their per-car records (``state.CAR``), as :attr:`cars` (None: pure-CAV traffic)."""
 
     def slot(self, agent: str) -> int:
         """The row of ``agent`` in the arrays."""
@@ -71,14 +75,16 @@ def read_only(array: np.ndarray) -> np.ndarray:
 def episode_view(
     agents: list[str], cars: np.ndarray, lane_changes: np.ndarray, counts: np.ndarray, crashed: list[str],
     crash_kinds: list[str | None], active: list[str], policy_steps: int, policy_period: int, dt: float, min_th: float,
-    totals: Mapping[str, int],
+    totals: Mapping[str, int], background: list[str] | None = None, background_cars: np.ndarray | None = None,
 ) -> EpisodeView:  # fmt: skip
-    """The view of one episode's rows (``cars``, ``lane_changes``, ``counts``: its slots' records)."""
+    """The view of one episode's rows (``cars``, ``lane_changes``, ``counts``: its slots' records), and of its
+    background cars on the road (``background``, their records ``background_cars``)."""
     return EpisodeView(
         agents=tuple(agents), active=tuple(active), cars=read_only(cars), lane_changes=read_only(lane_changes),
         counts=read_only(counts), crashed=tuple(crashed), crash_kinds=tuple(crash_kinds),
         policy_steps=policy_steps, time=policy_steps * policy_period * dt, min_time_headway=min_th,
-        totals=MappingProxyType(dict(totals)),
+        totals=MappingProxyType(dict(totals)), background=tuple(background or ()),
+        background_cars=None if background_cars is None else read_only(background_cars),
     )  # fmt: skip
 
 

@@ -37,6 +37,7 @@ LANE_END_TOLERANCE = 0.05  # [m] SUMO stops a car exactly at the dead end; withi
 VTYPE_ID = "cav"
 # human drivers (scenario traffic.hdv): SUMO's car-following and SL2015 models, its safety on
 HDV_VTYPE_ID = "hdv"
+HDV_COLOUR = "140,140,140"  # their colour in sumo-gui, as in the frames (render.STATE_COLOURS[HUMAN])
 ROUTES = {  # route id -> edges; a car departs on the first edge
     "r_main": (road.MAIN_IN, road.MERGE, road.MAIN_OUT),
     "r_ramp": (road.RAMP_IN, road.RAMP_MERGE, road.MERGE, road.MAIN_OUT),
@@ -142,7 +143,7 @@ def _routes_file(scenario: Scenario, copies: int = 1) -> Path:
         vtype += (
             f'    <vType id="{HDV_VTYPE_ID}" length="{vehicle.length}" width="{vehicle.width}" minGap="2.5" '
             f'maxSpeed="{vehicle.max_speed}" carFollowModel="{hdv.car_following}" laneChangeModel="SL2015" '
-            f'{driver} latAlignment="center" color="0.55,0.55,0.55" guiShape="passenger/sedan"/>\n'
+            f'{driver} latAlignment="center" color="{HDV_COLOUR}" guiShape="passenger/sedan"/>\n'
         )
     routes = "".join(
         f'    <route id="{road.copy_id(rid, c)}" edges="{" ".join(road.copy_id(e, c) for e in edges)}"/>\n'
