@@ -19,6 +19,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import shutil
 import sys
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -107,28 +108,31 @@ TINY_TRAIN = ["--scenario", "light", "--episodes", "8", "--episodes-per-update",
 
 
 @pytest.fixture(scope="session")
-def tiny_run(tmp_path_factory) -> Path:
+def tiny_run(tmp_path_factory, worker_id) -> Path:
     """A run of 8 training episodes on light (two updates, two evaluations, best and last checkpoints), trained
-    once per session in a subprocess of the real entry point. Read it; to change it, use ``tiny_run_copy``."""
+    once per session in a subprocess of the real entry point, and shared by every pytest-xdist worker (the first
+    one trains it, the others wait for it). Read it; to change it, use ``tiny_run_copy``."""
+    import fcntl
     import subprocess
 
     if problem := _sumo_problem():
         pytest.skip(f"no SUMO: {problem}")
-    out = tmp_path_factory.mktemp("tiny-run")
-    command = [
-        sys.executable,
-        "-m",
-        "marl_hss_sumo.cli",
-        "train",
-        *TINY_TRAIN,
-        "--out",
-        str(out),
-        "--name",
-        "run",
-    ]
-    proc = subprocess.run(command, capture_output=True, text=True, timeout=600, check=False)
-    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
-    return out / "run"
+    # the session's folder: pytest-xdist's workers each have a folder in it; without xdist it is the base itself
+    shared = tmp_path_factory.getbasetemp()
+    if worker_id != "master":
+        shared = shared.parent
+    done = shared / "tiny-run" / "run"
+    with open(shared / "tiny-run.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not done.is_dir():
+            out = Path(tempfile.mkdtemp(prefix="tiny-run-", dir=shared))
+            command = [sys.executable, "-m", "marl_hss_sumo.cli", "train", *TINY_TRAIN, "--out", str(out),
+                       "--name", "run"]  # fmt: skip
+            proc = subprocess.run(command, capture_output=True, text=True, timeout=600, check=False)
+            assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+            # whole, or not at all: a failed training leaves no half run behind for the next worker
+            out.rename(shared / "tiny-run")
+    return done
 
 
 @pytest.fixture

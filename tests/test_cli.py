@@ -129,10 +129,10 @@ def test_plot_draws_a_runs_curves_and_a_broken_checkpoint_is_one_line(invoke, ti
 
 
 @pytest.mark.sumo
-def test_resume_continues_the_run_without_duplicating_a_row(tiny_run_copy):
-    run(
-        "train", "--resume", str(tiny_run_copy), "--episodes", "12", "--workers", "1"
-    )  # the real train process
+def test_resume_continues_the_run_without_duplicating_a_row(invoke, tiny_run_copy):
+    # in this process: the tiny run itself was trained by the real entry point
+    result = invoke("train", "--resume", tiny_run_copy, "--episodes", "12", "--workers", "1")
+    assert result.returncode == 0, result.stderr
     episodes = pd.read_csv(tiny_run_copy / "metrics/episodes.csv")
     assert list(episodes["episode"]) == list(range(12))  # continued, nothing duplicated
     manifest = json.loads((tiny_run_copy / "manifest.json").read_text())
