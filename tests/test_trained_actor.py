@@ -44,6 +44,16 @@ def test_a_checkpoint_evaluates_on_more_cavs_than_it_trained_with(invoke, tiny_r
     (folder,) = (tiny_run_copy / "evaluation").glob("best-on-moderate-*")
     episodes = pd.read_csv(folder / "episodes.csv")
     assert len(episodes) == 2 and episodes["n_agents"].between(10, 12).all(), episodes["n_agents"]
+    assert "shield differs" not in result.stderr  # both use the paper's barrier
+
+
+def test_another_scenarios_shield_is_named_and_how_to_keep_the_runs(invoke, tiny_run_copy):
+    result = invoke("evaluate", tiny_run_copy, "--scenario", "light", "--set", "shield.barrier=braking",
+                    "--episodes", "1", "--fcd", "0", "--workers", "1")  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    note = " ".join(result.stderr.split())  # rich wraps the line
+    assert "shield differs from the run's (barrier = 'braking' here, 'paper' in training)" in note
+    assert "add --set shield.barrier=paper" in note
 
 
 @pytest.mark.parametrize(

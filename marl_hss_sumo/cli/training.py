@@ -25,6 +25,7 @@ from marl_hss_sumo.cli import (
     _workers,
     app,
     console,
+    err_console,
     fail,
     scenario_or_exit,
     settings_or_exit,
@@ -219,6 +220,26 @@ def _read_run(run: Path) -> dict:
     return run
 
 
+def _note_another_shield(trained: dict, here: dict) -> None:
+    """``evaluate --scenario`` takes that scenario's shield too; say so where it is not the run's (the barrier
+    above all: a braking-barrier run evaluated on `moderate` would run the paper's barrier)."""
+    changed = [f"{key} = {here.get(key)!r} here, {trained.get(key)!r} in training"
+               for key in sorted(set(trained) | set(here)) if trained.get(key) != here.get(key)]  # fmt: skip
+    if changed:
+        keep = " ".join(f"--set shield.{key}={_set_value(trained[key])}" for key in sorted(trained)
+                        if trained[key] != here.get(key))  # fmt: skip
+        err_console.print(
+            f"note: this scenario's shield differs from the run's ({'; '.join(changed)}); the evaluation uses this "
+            f"scenario's. To evaluate with the run's shield, add {keep}",
+            highlight=False,
+        )
+
+
+def _set_value(value) -> str:
+    """A value as ``--set`` takes it: a string bare, anything else in JSON."""
+    return value if isinstance(value, str) else json.dumps(value)
+
+
 def _changed_scenario(scenario: dict, overrides: list[str], run: Path) -> dict:
     """A run's scenario with ``--set`` scenario keys applied and validated (the caller refused training keys)."""
     from pydantic import ValidationError
@@ -299,6 +320,7 @@ def evaluate(
     # the env changes; provenance still checks the checkpoint against its own run
     if scenario is not None:
         env_scenario = scenario_or_exit(scenario, overrides).to_dict()
+        _note_another_shield(cfg["scenario"]["shield"], env_scenario["shield"])
         resolved = json.dumps(env_scenario, sort_keys=True).encode()
         label += f"-on-{env_scenario['name']}-{hashlib.sha256(resolved).hexdigest()[:8]}"
     elif overrides:
