@@ -134,7 +134,7 @@ def trained_policy(name: str) -> TrainedPolicy:
     """The policy ``trained:PATH[:stochastic]``: the actor of a run directory's best checkpoint, or of a checkpoint
     file inside a run directory (``RUN/checkpoints/last.pt``), greedy or sampling (``:stochastic``). The run's
     config.json gives the observation settings the actor was trained on; ValueError when there is none."""
-    from marl_hss_sumo.marl.trainer import load_actor  # here: torch only for a trained policy
+    from marl_hss_sumo.marl.checkpoints import load_actor  # here: torch only for a trained policy
 
     if not name.startswith(TRAINED):
         raise ValueError(f"{name!r} is not a trained policy: write trained:RUN or trained:RUN:stochastic")

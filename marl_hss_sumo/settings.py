@@ -17,7 +17,7 @@ from dataclasses import dataclass, fields
 from typing import Any
 
 from marl_hss_sumo.marl import learner as registry
-from marl_hss_sumo.marl.trainer import TrainConfig
+from marl_hss_sumo.marl.schedule import TrainConfig
 from marl_hss_sumo.scenario import TRAINING_SECTIONS, Scenario, ScenarioError, load_scenario, parse_value
 
 LEARNER_KEY = "learner"  # --set learner=NAME

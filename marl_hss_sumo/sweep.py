@@ -70,7 +70,7 @@ class Cell:
 
     @functools.cached_property
     def _settings(self) -> dict[str, Any]:
-        from marl_hss_sumo.marl.trainer import TrainConfig
+        from marl_hss_sumo.marl.schedule import TrainConfig
         from marl_hss_sumo.settings import checked, resolve
 
         resolved = resolve(self.scenario, self.overrides)

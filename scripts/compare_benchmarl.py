@@ -44,8 +44,10 @@ import pandas as pd
 import torch
 
 from marl_hss_sumo.env.merge_env import env_from_config
+from marl_hss_sumo.marl.evaluation import evaluate_checkpoint, summarize
 from marl_hss_sumo.marl.rollout import EnvSpec, run_episode
-from marl_hss_sumo.marl.trainer import evaluate_checkpoint, heldout_seeds, read_run_config, summarize
+from marl_hss_sumo.marl.run_dir import read_run_config
+from marl_hss_sumo.marl.schedule import heldout_seeds
 
 ROOT = Path(__file__).resolve().parent.parent
 EPISODE_STEPS = 100

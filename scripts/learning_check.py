@@ -49,7 +49,7 @@ def main() -> None:
              str(args.episodes), "--workers", str(args.workers), "--out", str(args.out), "--name", "run"],
             check=True,
         )  # fmt: skip
-    from marl_hss_sumo.marl.trainer import eval_seeds
+    from marl_hss_sumo.marl.schedule import eval_seeds
 
     evaluations = pd.read_csv(run_dir / "metrics" / "evaluations.csv")
     n_eval = int(evaluations["episodes"].iloc[0])

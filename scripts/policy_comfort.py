@@ -13,8 +13,10 @@ from pathlib import Path
 
 from marl_hss_sumo.audit import CommandProbe
 from marl_hss_sumo.env.merge_env import env_from_config
+from marl_hss_sumo.marl.checkpoints import load_actor
 from marl_hss_sumo.marl.rollout import EnvSpec, run_episode
-from marl_hss_sumo.marl.trainer import heldout_seeds, load_actor, read_run_config
+from marl_hss_sumo.marl.run_dir import read_run_config
+from marl_hss_sumo.marl.schedule import heldout_seeds
 
 
 def comfort(run: Path, checkpoint: str = "best", episodes: int = 100) -> dict[str, float]:

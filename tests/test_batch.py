@@ -12,7 +12,8 @@ import torch
 
 from marl_hss_sumo.env.merge_env import NO_ACTION, MergeEnv, env_from_config
 from marl_hss_sumo.marl.rollout import EnvSpec, NumpyActor, _BatchOfOne, run_batch
-from marl_hss_sumo.marl.trainer import TrainConfig, train
+from marl_hss_sumo.marl.schedule import TrainConfig
+from marl_hss_sumo.marl.trainer import train
 from marl_hss_sumo.marl.workers import EpisodeTask, RolloutWorkers, chunks
 from marl_hss_sumo.scenario import load_scenario
 from marl_hss_sumo.sumo import network as road

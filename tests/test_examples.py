@@ -68,7 +68,7 @@ def test_compare_benchmarl_puts_both_learners_on_the_same_frames_and_seeds(tmp_p
     pytest.importorskip("benchmarl")
     import pandas as pd
 
-    from marl_hss_sumo.marl.trainer import heldout_seeds
+    from marl_hss_sumo.marl.schedule import heldout_seeds
 
     spec = importlib.util.spec_from_file_location(
         "compare_benchmarl", EXAMPLES.parent / "scripts" / "compare_benchmarl.py"

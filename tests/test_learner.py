@@ -12,11 +12,13 @@ import torch
 
 from marl_hss_sumo import sweep as sw
 from marl_hss_sumo.marl import learner as registry
+from marl_hss_sumo.marl.checkpoints import load_actor, load_checkpoint
 from marl_hss_sumo.marl.mappo import MAPPO, MAPPOConfig
 from marl_hss_sumo.marl.mappo_actor import NumpyActor
 from marl_hss_sumo.marl.rollout import EnvSpec
+from marl_hss_sumo.marl.schedule import TrainConfig
 from marl_hss_sumo.marl.toy_env import CueMatchEnv, make_cue_match_env
-from marl_hss_sumo.marl.trainer import TrainConfig, load_actor, load_checkpoint, resume, train
+from marl_hss_sumo.marl.trainer import resume, train
 from marl_hss_sumo.scenario import TRAINING_SECTIONS, ScenarioError
 from marl_hss_sumo.settings import resolve
 

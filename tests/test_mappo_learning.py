@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from marl_hss_sumo.marl.evaluation import evaluate_checkpoint
 from marl_hss_sumo.marl.mappo import MAPPOConfig
 from marl_hss_sumo.marl.rollout import EnvSpec, NumpyActor, run_episode
+from marl_hss_sumo.marl.schedule import TrainConfig, heldout_seeds
 from marl_hss_sumo.marl.toy_env import CueMatchEnv, make_cue_match_env
-from marl_hss_sumo.marl.trainer import TrainConfig, evaluate_checkpoint, heldout_seeds, train
+from marl_hss_sumo.marl.trainer import train
 
 
 def _random_policy_return(seeds: list[int]) -> float:

@@ -135,13 +135,13 @@ def _run_dir(tmp_path: Path) -> Path:
 
 def test_evaluate_json_and_summary_are_strict(tmp_path, monkeypatch):
     """The evaluation itself is replaced by one whose summary has an infinite headway and an undefined mean."""
-    from marl_hss_sumo.marl import trainer
+    from marl_hss_sumo.marl import evaluation
 
-    def evaluation(*args, **kwargs):
+    def fake(*args, **kwargs):
         summary = {"avg_speed_mean": 27.5, "min_time_headway_min": math.inf, "reward_mean": math.nan}
         return pd.DataFrame([{"episode": 0, "avg_speed": 27.5}]), summary
 
-    monkeypatch.setattr(trainer, "evaluate_checkpoint", evaluation)
+    monkeypatch.setattr(evaluation, "evaluate_checkpoint", fake)
     run = _run_dir(tmp_path)
     result = invoke("evaluate", str(run), "--episodes", "1", "--fcd", "0", "--workers", "1", "--json")
     assert result.exit_code == 0, result.stderr

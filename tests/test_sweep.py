@@ -331,7 +331,7 @@ def test_an_interrupted_sweep_keeps_the_checkpoint_and_resumes_from_it(tmp_path)
     sweep = subprocess.Popen([*CLI, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                              preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # fmt: skip
 
-    from marl_hss_sumo.marl.trainer import load_checkpoint  # here: torch only for this test
+    from marl_hss_sumo.marl.checkpoints import load_checkpoint  # here: torch only for this test
 
     def episodes_done() -> int:  # of the cell's last checkpoint; 0 before there is one (last.pt at episode 0)
         checkpoint = next(out.glob("runs/*/checkpoints/last.pt"), None)

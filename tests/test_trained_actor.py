@@ -16,9 +16,9 @@ DENSE = "traffic.cav_count_draws=[[5, 6], [5, 6]]"  # 10-12 CAVs
 
 
 def test_load_actor_gives_the_weights_mappo_plays(tiny_run):
+    from marl_hss_sumo.marl.checkpoints import load_actor, load_checkpoint
     from marl_hss_sumo.marl.mappo import MAPPO, MAPPOConfig
     from marl_hss_sumo.marl.rollout import EnvSpec
-    from marl_hss_sumo.marl.trainer import load_actor, load_checkpoint
 
     ckpt = load_checkpoint(tiny_run / "checkpoints" / "best.pt")
     agent = MAPPO(

@@ -21,16 +21,12 @@ from toy_envs import (
     make_options_env,
 )
 
+from marl_hss_sumo.marl.checkpoints import load_checkpoint
+from marl_hss_sumo.marl.evaluation import evaluate_checkpoint
 from marl_hss_sumo.marl.mappo import MAPPOConfig
+from marl_hss_sumo.marl.schedule import TrainConfig
 from marl_hss_sumo.marl.toy_env import CueMatchEnv, make_cue_match_env
-from marl_hss_sumo.marl.trainer import (
-    Progress,
-    TrainConfig,
-    evaluate_checkpoint,
-    load_checkpoint,
-    resume,
-    train,
-)
+from marl_hss_sumo.marl.trainer import Progress, resume, train
 from marl_hss_sumo.marl.workers import EpisodeTask, RolloutWorkers, WorkerError
 
 # --- helpers ----------------------------------------------------------------------------------------------------
@@ -252,25 +248,26 @@ def test_learns_with_two_workers_and_stochastic_evaluation(tmp_path):
 
 
 def test_a_second_train_on_a_run_directory_in_use_is_refused(tmp_path):
-    from marl_hss_sumo.marl.trainer import RunDirectoryLocked, _lock_run_dir
+    from marl_hss_sumo.marl.run_dir import RunDirectory, RunDirectoryLocked
 
     run = tmp_path / "run"
-    holder = _lock_run_dir(run)  # as a running train holds it
+    holder = RunDirectory(run)
+    holder.lock()  # as a running train holds it
     try:
         with pytest.raises(RunDirectoryLocked, match="is in use by pid"):
             train(make_cue_match_env, MAPPOConfig(), _cfg(run, episodes=8, eval_every=8))
     finally:
-        holder.close()
+        holder.unlock()
     result = train(make_cue_match_env, MAPPOConfig(), _cfg(run, episodes=8, eval_every=8))  # free again
     assert result.status == "completed"
 
 
 def test_metric_columns_added_by_newer_code_are_kept(tmp_path):
-    from marl_hss_sumo.marl.trainer import _CsvLog
+    from marl_hss_sumo.marl.run_dir import CsvLog
 
     path = tmp_path / "episodes.csv"
-    _CsvLog(path).append([{"episode": 0, "reward": 1.5}])
-    log = _CsvLog(path)  # a resume with newer code
+    CsvLog(path).append([{"episode": 0, "reward": 1.5}])
+    log = CsvLog(path)  # a resume with newer code
     log.append([{"episode": 1, "reward": 2.5, "solver_fallbacks": 0}])
     rows = _rows(path)
     assert list(rows[0]) == ["episode", "reward", "solver_fallbacks"]
@@ -278,8 +275,6 @@ def test_metric_columns_added_by_newer_code_are_kept(tmp_path):
 
 
 def test_checkpoints_record_their_provenance_and_refuse_another_scenario(tmp_path):
-    from marl_hss_sumo.marl.trainer import load_checkpoint
-
     scenario = {"name": "toy", "shield": {"barrier": "braking"}}
     run = tmp_path / "run"
     train(
@@ -315,7 +310,7 @@ def test_resume_refuses_a_run_whose_scenario_was_edited(tmp_path):
 
 
 def test_a_non_finite_reward_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path):
-    from marl_hss_sumo.marl.trainer import NonFiniteError, load_checkpoint
+    from marl_hss_sumo.marl.trainer import NonFiniteError
 
     run = tmp_path / "run"
     with pytest.raises(NonFiniteError, match="non-finite reward"):
@@ -329,8 +324,6 @@ def test_a_failing_replace_during_a_checkpoint_corrupts_nothing(tmp_path, monkey
     import errno
     import os
 
-    from marl_hss_sumo.marl import trainer as tr
-
     run = tmp_path / "run"
     train(make_cue_match_env, MAPPOConfig(), _cfg(run, episodes=8, eval_every=8))
     before = (run / "checkpoints" / "last.pt").read_bytes()
@@ -341,16 +334,16 @@ def test_a_failing_replace_during_a_checkpoint_corrupts_nothing(tmp_path, monkey
             raise OSError(errno.ENOSPC, "No space left on device", str(dst))
         return real_replace(src, dst)
 
-    monkeypatch.setattr(tr.os, "replace", full_disk)
+    monkeypatch.setattr(os, "replace", full_disk)
     with pytest.raises(OSError, match="No space left"):
         resume(run, make_cue_match_env, episodes=16)
     assert (run / "checkpoints" / "last.pt").read_bytes() == before  # the old checkpoint, whole
-    assert tr.load_checkpoint(run / "checkpoints" / "last.pt")["episodes_done"] == 8
+    assert load_checkpoint(run / "checkpoints" / "last.pt")["episodes_done"] == 8
     assert not list((run / "checkpoints").glob(".*tmp*"))  # no half-written leftovers
 
 
 def test_a_run_is_named_by_its_label_seed_and_time_or_by_a_slug():
-    from marl_hss_sumo.marl.trainer import run_name
+    from marl_hss_sumo.marl.run_dir import run_name
 
     assert run_name("light-hss", 3, "mine.v2") == "mine.v2"
     assert re.fullmatch(r"light-hss-seed3-\d{8}-\d{6}", run_name("light-hss", 3))

@@ -6,7 +6,9 @@ import functools
 
 import pytest
 
-from marl_hss_sumo.marl.trainer import TrainConfig, evaluate_checkpoint, resume, train
+from marl_hss_sumo.marl.evaluation import evaluate_checkpoint
+from marl_hss_sumo.marl.schedule import TrainConfig
+from marl_hss_sumo.marl.trainer import resume, train
 
 pytestmark = pytest.mark.sumo
 

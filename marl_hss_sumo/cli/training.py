@@ -127,6 +127,8 @@ def train(
     Ctrl-C stops cleanly: the checkpoint of the last update is kept (checkpoints are written after every update)
     and `--resume RUN` replays the unfinished batch, so the result is the same as an uninterrupted run."""
     from marl_hss_sumo.marl import trainer as tr
+    from marl_hss_sumo.marl.run_dir import read_run_config, run_name
+    from marl_hss_sumo.marl.schedule import TrainConfig
     from marl_hss_sumo.settings import train_config
 
     run_dir: Path | None = resume
@@ -135,11 +137,11 @@ def train(
             if resume is not None:
                 run = _read_run(resume)
                 factory = _env_factory(run["scenario"], run["shield"])
-                total = episodes or int(tr.read_run_config(resume)["train"]["episodes"])
+                total = episodes or int(read_run_config(resume)["train"]["episodes"])
                 bar, update = _progress_printer(total)
                 with bar:
                     n_workers = _workers(workers)
-                    per_update = int(tr.read_run_config(resume)["train"]["episodes_per_update"])
+                    per_update = int(read_run_config(resume)["train"]["episodes_per_update"])
                     result = tr.resume(
                         resume,
                         factory,
@@ -157,9 +159,9 @@ def train(
                     "eval_episodes": eval_episodes, "seed": seed,
                 }  # fmt: skip
                 schedule = train_config(flags, settings.train)
-                run_dir = out / tr.run_name(f"{config.name}-{shield}", schedule.seed, name)
+                run_dir = out / run_name(f"{config.name}-{shield}", schedule.seed, name)
                 n_workers = _workers(workers)
-                tcfg = tr.TrainConfig(
+                tcfg = TrainConfig(
                     **{**asdict(schedule), "workers": n_workers, "run_dir": str(run_dir),
                        "copies": _copies(copies, schedule.episodes_per_update, n_workers, config)}
                 )  # fmt: skip
@@ -285,7 +287,8 @@ def evaluate(
 
     Only the checkpoint's actor plays, so the scenario may have more or fewer CAVs, another density or spawn grid
     than the training's (--set, --scenario); its observation size, actions and feature scales must be the same."""
-    from marl_hss_sumo.marl import trainer as tr
+    from marl_hss_sumo.marl import evaluation
+    from marl_hss_sumo.marl.schedule import heldout_seeds
 
     _refuse_training_keys(overrides or [])
     cfg = _read_run(run)
@@ -321,8 +324,8 @@ def evaluate(
 
     n_workers = _workers(workers)
     try:
-        frame, summary = tr.evaluate_checkpoint(
-            path, _env_factory(env_scenario, cfg["shield"]), tr.heldout_seeds(episodes),
+        frame, summary = evaluation.evaluate_checkpoint(
+            path, _env_factory(env_scenario, cfg["shield"]), heldout_seeds(episodes),
             n_workers, copies=_copies(copies, episodes, n_workers, env_scenario), deterministic=False if stochastic else None,
             options=options, run_config=cfg, observation=env_scenario.get("observation"),
         )  # fmt: skip

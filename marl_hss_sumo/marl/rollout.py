@@ -69,7 +69,7 @@ FEATURE_SCALES = ("x_scale", "y_scale", "v_scale", "heading_scale")
 @dataclass(frozen=True, eq=False)
 class TrainedActor:
     """What playing a checkpoint's shared actor needs, and nothing of its critic: its rollout policy, the sizes of its input and output, and the observation settings it trained on. Built by
-    :func:`marl_hss_sumo.marl.trainer.load_actor`; picklable without torch (worker processes get it as it is).
+    :func:`marl_hss_sumo.marl.checkpoints.load_actor`; picklable without torch (worker processes get it as it is).
 
     Each CAV acts on its own observation, so the actor drives any number of cars: an env fits it when its
     observation size and action count are the actor's, and its feature scales the training's (:meth:`check`).

@@ -37,7 +37,7 @@ from benchlib.replay import record_commands, replay_bare
 from marl_hss_sumo.env import MergeEnv
 from marl_hss_sumo.marl.mappo import MAPPO, MAPPOConfig
 from marl_hss_sumo.marl.rollout import EnvSpec, NumpyActor, run_batch
-from marl_hss_sumo.marl.trainer import TrainConfig
+from marl_hss_sumo.marl.schedule import TrainConfig
 from marl_hss_sumo.scenario import load_scenario
 
 TRAIN = TrainConfig()

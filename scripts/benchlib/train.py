@@ -25,7 +25,8 @@ from pathlib import Path
 
 from benchlib.runs import PERF_TAGS, perf_split, tree_rss_mb
 from marl_hss_sumo.env.merge_env import env_from_config
-from marl_hss_sumo.marl.trainer import TrainConfig, train
+from marl_hss_sumo.marl.schedule import TrainConfig
+from marl_hss_sumo.marl.trainer import train
 from marl_hss_sumo.marl.workers import default_copies
 from marl_hss_sumo.scenario import load_scenario
 
