@@ -130,12 +130,55 @@ class RunDirectory:
             manifest["status"] = {"status": status, "episodes_done": episodes_done, "at": _now()}
             atomic.write_json(self.manifest_file, manifest)
 
-    # --- the CSV logs ----------------------------------------------------------------------------------------------
-    def episodes_log(self) -> CsvLog:
-        return CsvLog(self.path / "metrics" / "episodes.csv")
+    # --- the logs ---------------------------------------------------------------------------------------------------
+    def open_logs(self, resumed_at: int | None = None) -> RunLogs:
+        """The metrics logs, for a new run or one resumed from its checkpoint at ``resumed_at`` episodes."""
+        return RunLogs(self, resumed_at)
 
-    def evaluations_log(self) -> CsvLog:
-        return CsvLog(self.path / "metrics" / "evaluations.csv")
+
+class RunLogs:
+    """A training's metrics as it goes: metrics/episodes.csv, metrics/evaluations.csv and the TensorBoard events
+    in tb/ (``train/*``, ``loss/*``, ``perf/*``, ``eval/*``), each at the step of the training episodes done."""
+
+    def __init__(self, run: RunDirectory, resumed_at: int | None = None):
+        self.episodes = CsvLog(run.path / "metrics" / "episodes.csv")
+        self.evaluations = CsvLog(run.path / "metrics" / "evaluations.csv")
+        if resumed_at is not None:  # drop what was logged after the checkpoint: it is played again
+            self.episodes.truncate(lambda k: k < resumed_at)
+            self.evaluations.truncate(lambda k: k <= resumed_at)
+        # Lazy import: tensorboard is slow to import (and loads torch), and only a training writes events.
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.events = SummaryWriter(str(run.tensorboard), purge_step=resumed_at)
+
+    def batch(
+        self,
+        step: int,
+        rows: list[dict[str, Any]],
+        means: Mapping[str, float],
+        losses: Mapping[str, float],
+        perf: Mapping[str, float],
+    ) -> None:
+        """One batch: its episodes' rows, their mean metrics, the update's losses and the batch's timings."""
+        self.episodes.append(rows)
+        for group, values in (("train", means), ("loss", losses), ("perf", perf)):
+            for key, value in values.items():
+                self.events.add_scalar(f"{group}/{key}", value, step)
+
+    def evaluation(
+        self, step: int, row: dict[str, Any], summary: Mapping[str, float], seconds: float
+    ) -> None:
+        """One evaluation: its row of evaluations.csv, and its summary and wall time as events."""
+        self.evaluations.append([row])
+        for key, value in summary.items():
+            self.events.add_scalar(f"eval/{key}", value, step)
+        self.events.add_scalar("perf/eval_s", seconds, step)
+
+    def flush(self) -> None:
+        self.events.flush()
+
+    def close(self) -> None:
+        self.events.close()
 
 
 class CsvLog:

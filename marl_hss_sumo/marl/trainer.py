@@ -33,43 +33,23 @@ import torch
 
 from . import checkpoints
 from . import learner as registry
-from .checkpoints import (
-    CHECKPOINT_FORMAT,
-    check_provenance,
-    checkpoint_learner,
-    checkpoint_learner_config,
-    checkpoint_run,
-    load_actor,
-    load_checkpoint,
-    provenance,
-)
-from .evaluation import evaluate, evaluate_checkpoint, is_better, summarize
+from .evaluation import evaluate, is_better, summarize
 from .learner import Learner
 from .rollout import EnvSpec
-from .run_dir import RunDirectory, RunDirectoryLocked, read_run_config, run_name
-from .schedule import (
-    EVAL_SEED_BASE,
-    HELDOUT_SEED_BASE,
-    TRAIN_SEED_STRIDE,
-    TrainConfig,
-    eval_seeds,
-    heldout_seeds,
-    seed_notes,
-    train_env_seed,
-)
+from .run_dir import RunDirectory, RunLogs
+from .schedule import TrainConfig, eval_seeds, seed_notes, train_env_seed
 from .workers import EnvFactory, EpisodeTask, RolloutWorkers
 
-__all__ = [
-    # the loop
-    "NonFiniteError", "Progress", "ProgressCallback", "TrainConfig", "TrainResult", "Trainer", "resume",
-    "sigterm_as_interrupt", "train",
-    # Re-exported: these moved to .schedule, .run_dir, .checkpoints and .evaluation, and stay importable from
-    # here for the code outside this package that imported them from the trainer.
-    "CHECKPOINT_FORMAT", "EVAL_SEED_BASE", "HELDOUT_SEED_BASE", "TRAIN_SEED_STRIDE", "RunDirectoryLocked",
-    "check_provenance", "checkpoint_learner", "checkpoint_learner_config", "checkpoint_run", "eval_seeds",
-    "evaluate_checkpoint", "heldout_seeds", "load_actor", "load_checkpoint", "provenance", "read_run_config",
-    "run_name", "summarize", "train_env_seed",
-]  # fmt: skip
+# isort: split
+# Re-exported for the code outside this package that imported them from here before they had modules of their own
+# (new code imports them from those): a run directory's checkpoint and actor, its evaluation, its config and name.
+from .checkpoints import load_actor as load_actor
+from .checkpoints import load_checkpoint as load_checkpoint
+from .evaluation import evaluate_checkpoint as evaluate_checkpoint
+from .run_dir import RunDirectoryLocked as RunDirectoryLocked
+from .run_dir import read_run_config as read_run_config
+from .run_dir import run_name as run_name
+from .schedule import heldout_seeds as heldout_seeds
 
 # ---------------------------------------------------------------------------------------------- results, progress
 
@@ -161,7 +141,7 @@ class Trainer:
         self.mcfg = learner_config
         self.cfg = train_config
         self.run_config = dict(run_config or {})
-        self._provenance = provenance(self.run_config)
+        self._provenance = checkpoints.provenance(self.run_config)
         self.manifest_extra = dict(manifest_extra or {})
         self.progress = progress
         self.resuming = resuming
@@ -199,12 +179,12 @@ class Trainer:
         self._save(agent, best=False)  # episode 0: a run interrupted in its first batch can resume
 
     def _continue(self, agent: Learner, spec: EnvSpec) -> None:
-        ckpt = load_checkpoint(self.dir.last_checkpoint)
+        ckpt = checkpoints.load_checkpoint(self.dir.last_checkpoint)
         if checkpoints.env_spec(ckpt) != spec:
             raise ValueError(
                 f"the env built for resuming differs from the run's: {spec} vs {ckpt['env_spec']}"
             )
-        check_provenance(ckpt, self.run_config, self.dir.last_checkpoint)
+        checkpoints.check_provenance(ckpt, self.run_config, self.dir.last_checkpoint)
         agent.load_state_dict(ckpt["agent"])
         torch.set_rng_state(ckpt["torch_rng"])
         self.episodes_done = int(ckpt["episodes_done"])
@@ -232,7 +212,7 @@ class Trainer:
         t_start = time.perf_counter()
         episodes_at_start = 0
         status = "interrupted"
-        writer = None
+        logs = None
         self.dir.lock()  # before anything is written: a second train on it is refused
         try:
             with RolloutWorkers(self.env_factory, cfg.workers, copies=cfg.copies) as pool:
@@ -242,18 +222,9 @@ class Trainer:
                 else:
                     self._create(agent, pool.spec)
                 episodes_at_start = self.episodes_done
-                episodes_log, evals_log = self.dir.episodes_log(), self.dir.evaluations_log()
-                if self.resuming:  # drop what was logged after the checkpoint: it is played again
-                    episodes_log.truncate(lambda k: k < self.episodes_done)
-                    evals_log.truncate(lambda k: k <= self.episodes_done)
-                # Lazy import: tensorboard is slow to import and only the trainer needs it.
-                from torch.utils.tensorboard import SummaryWriter
-
-                writer = SummaryWriter(
-                    str(self.dir.tensorboard), purge_step=self.episodes_done if self.resuming else None
-                )
+                logs = self.dir.open_logs(self.episodes_done if self.resuming else None)
                 t_start = time.perf_counter()  # rates and ETA from here: worker start-up is a one-off
-                self._loop(pool, agent, episodes_log, evals_log, writer, t_start, episodes_at_start)
+                self._loop(pool, agent, logs, t_start, episodes_at_start)
                 status = "completed"
         except KeyboardInterrupt:
             status = "interrupted"
@@ -264,8 +235,8 @@ class Trainer:
                 raise
             status = "interrupted"
         finally:
-            if writer is not None:
-                writer.close()
+            if logs is not None:
+                logs.close()
         try:
             with contextlib.suppress(KeyboardInterrupt):  # a second Ctrl-C while reporting must not raise
                 self.dir.note_status(status, self.episodes_done)
@@ -275,7 +246,7 @@ class Trainer:
         return TrainResult(status, self.run_dir, self.episodes_done, self.last_eval, self.best)
 
     def _loop(
-        self, pool, agent, episodes_log, evals_log, writer, t_start: float, episodes_at_start: int
+        self, pool: RolloutWorkers, agent: Learner, logs: RunLogs, t_start: float, episodes_at_start: int
     ) -> None:
         cfg = self.cfg
         last_eval_at = int(self.last_eval["episode"]) if self.last_eval else 0
@@ -306,21 +277,15 @@ class Trainer:
                 }
                 for k, task, (_, m) in zip(range(first, first + n), tasks, results, strict=True)
             ]
-            episodes_log.append(rows)
             batch = pd.DataFrame([m for _, m in results])
-            self.last_batch = {
-                "reward_mean": float(batch["reward"].mean()),
-                "length_mean": float(batch["length"].mean()),
-                **stats,
+            means = {col: float(batch[col].mean()) for col in batch.columns}
+            self.last_batch = {"reward_mean": means["reward"], "length_mean": means["length"], **stats}
+            perf = {
+                "rollout_s": t_rollout - t_batch,
+                "update_s": t_update - t_rollout,
+                "episodes_per_s": n / max(t_update - t_batch, 1e-9),
             }
-            step = self.episodes_done
-            for col in batch.columns:
-                writer.add_scalar(f"train/{col}", float(batch[col].mean()), step)
-            for key, value in stats.items():
-                writer.add_scalar(f"loss/{key}", value, step)
-            writer.add_scalar("perf/rollout_s", t_rollout - t_batch, step)
-            writer.add_scalar("perf/update_s", t_update - t_rollout, step)
-            writer.add_scalar("perf/episodes_per_s", n / max(t_update - t_batch, 1e-9), step)
+            logs.batch(self.episodes_done, rows, means, stats, perf)
 
             is_best = evaluated = False
             due = (
@@ -344,14 +309,10 @@ class Trainer:
                 is_best = is_better(summary, self.best)
                 if is_best:
                     self.best = dict(self.last_eval)
-                evals_log.append(
-                    [{"episode": self.episodes_done, "time_s": round(self.train_time_s, 3), **summary}]
-                )
-                for key, value in summary.items():
-                    writer.add_scalar(f"eval/{key}", value, step)
-                writer.add_scalar("perf/eval_s", time.perf_counter() - t_eval, step)
+                row = {"episode": self.episodes_done, "time_s": round(self.train_time_s, 3), **summary}
+                logs.evaluation(self.episodes_done, row, summary, time.perf_counter() - t_eval)
             self._save(agent, best=is_best)
-            writer.flush()
+            logs.flush()
             self._report("eval" if evaluated else "train", t_start, episodes_at_start)
 
     def _report(self, phase: str, t_start: float, episodes_at_start: int) -> None:
@@ -432,7 +393,7 @@ def resume(
         raise FileNotFoundError(
             f"{last} does not exist: {run_dir} is not a run directory, or it never reached its first checkpoint"
         )
-    ckpt = load_checkpoint(last)
+    ckpt = checkpoints.load_checkpoint(last)
     tcfg = TrainConfig.from_dict(ckpt["train_config"])
     if episodes is not None and episodes < int(ckpt["episodes_done"]):
         raise ValueError(
@@ -449,7 +410,7 @@ def resume(
     run_config = directory.read_config().get("run", {}) if directory.config_file.exists() else {}
     trainer = Trainer(
         env_factory,
-        checkpoint_learner_config(ckpt),
+        checkpoints.checkpoint_learner_config(ckpt),
         tcfg,
         run_config=run_config,
         manifest_extra=manifest_extra,
