@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from collections import defaultdict
 from pathlib import Path
 
@@ -10,10 +9,11 @@ import numpy as np
 import pandas as pd
 
 from marl_hss_sumo import atomic
+from marl_hss_sumo.marl.run_dir import read_run_config
 
 
 def _run_config(run: Path) -> dict:
-    return json.loads((run / "config.json").read_text())["run"]
+    return read_run_config(run)["run"]
 
 
 def _label(run: Path) -> str:

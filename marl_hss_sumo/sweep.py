@@ -42,6 +42,7 @@ from pathlib import Path
 from typing import Any
 
 from marl_hss_sumo import __version__, atomic
+from marl_hss_sumo.marl.run_dir import RunDirectory
 from marl_hss_sumo.marl.workers import usable_cpus
 from marl_hss_sumo.scenario import ScenarioError
 
@@ -183,7 +184,7 @@ def run_cell(
         return done
     cli = list(cli or [sys.executable, "-m", "marl_hss_sumo.cli"])
     run.parent.mkdir(parents=True, exist_ok=True)
-    resumed = (run / "checkpoints" / "last.pt").is_file()
+    resumed = RunDirectory(run).last_checkpoint.is_file()
     if run.exists() and not resumed:  # died before its first checkpoint: nothing to keep
         shutil.rmtree(run)
     if resumed:

@@ -272,3 +272,12 @@ def test_marl_never_imports_sumo_or_env():
 def test_rollout_workers_do_not_load_torch():
     code = "import sys, marl_hss_sumo.marl.workers, marl_hss_sumo.marl.toy_env; assert 'torch' not in sys.modules"
     subprocess.run([sys.executable, "-c", code], check=True, cwd=MARL_DIR.parents[1])
+
+
+def test_the_schedule_and_the_run_directory_do_not_load_torch():
+    """The settings, the sweep and the CLI's options read them without loading the learner."""
+    code = (
+        "import sys, marl_hss_sumo.marl.schedule, marl_hss_sumo.marl.run_dir, marl_hss_sumo.settings; "
+        "assert 'torch' not in sys.modules, 'torch'"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=MARL_DIR.parents[1])

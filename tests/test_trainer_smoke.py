@@ -379,3 +379,20 @@ def test_the_schedule_of_options_and_set_keys_refuses_a_disagreement():
         train_config({"episodes": 2}, {"episodes": 3})
     with pytest.raises(ScenarioError, match="--set train.eval_every"):
         train_config({}, {"eval_every": 0})
+
+
+def test_the_names_that_moved_out_of_the_trainer_are_still_importable_from_it():
+    from marl_hss_sumo.marl import checkpoints, evaluation, run_dir, schedule, trainer
+
+    assert (
+        trainer.load_actor is checkpoints.load_actor
+        and trainer.load_checkpoint is checkpoints.load_checkpoint
+    )
+    assert (
+        trainer.evaluate_checkpoint is evaluation.evaluate_checkpoint
+        and trainer.summarize is evaluation.summarize
+    )
+    assert trainer.read_run_config is run_dir.read_run_config and trainer.run_name is run_dir.run_name
+    assert trainer.RunDirectoryLocked is run_dir.RunDirectoryLocked
+    assert trainer.TrainConfig is schedule.TrainConfig and trainer.heldout_seeds is schedule.heldout_seeds
+    assert trainer.eval_seeds is schedule.eval_seeds

@@ -29,6 +29,8 @@ from marl_hss_sumo.cli import (
     scenario_or_exit,
     settings_or_exit,
 )
+from marl_hss_sumo.marl.run_dir import RunDirectory, read_run_config, run_name
+from marl_hss_sumo.marl.schedule import TrainConfig, heldout_seeds
 from marl_hss_sumo.marl.workers import WorkerError
 from marl_hss_sumo.scenario import ScenarioError, ShieldMode, load_scenario
 from marl_hss_sumo.sumo.locate import SumoError, find_sumo
@@ -127,8 +129,6 @@ def train(
     Ctrl-C stops cleanly: the checkpoint of the last update is kept (checkpoints are written after every update)
     and `--resume RUN` replays the unfinished batch, so the result is the same as an uninterrupted run."""
     from marl_hss_sumo.marl import trainer as tr
-    from marl_hss_sumo.marl.run_dir import read_run_config, run_name
-    from marl_hss_sumo.marl.schedule import TrainConfig
     from marl_hss_sumo.settings import train_config
 
     run_dir: Path | None = resume
@@ -202,11 +202,11 @@ def train(
 
 def _read_run(run: Path) -> dict:
     """The ``run`` part of RUN/config.json (scenario, shield), or a clear error."""
-    path = run / "config.json"
+    path = RunDirectory(run).config_file
     if not path.is_file():
         raise fail(f"{run} is not a run directory (no config.json); give the folder `train` created")
     try:
-        run_config = json.loads(path.read_text()).get("run", {})
+        run_config = read_run_config(run).get("run", {})
         run = {"scenario": run_config["scenario"], "shield": run_config["shield"], **run_config}
     except (json.JSONDecodeError, KeyError, AttributeError, UnicodeDecodeError) as err:
         raise fail(f"{path} is not a marl-hss-sumo run config ({type(err).__name__}: {err})") from None
@@ -240,7 +240,8 @@ def _eval_line(summary: dict) -> str:
 
 
 def _checkpoint_path(run: Path, checkpoint: str) -> Path:
-    path = run / "checkpoints" / f"{checkpoint}.pt" if checkpoint in ("best", "last") else Path(checkpoint)
+    named = checkpoint in ("best", "last")
+    path = RunDirectory(run).checkpoints / f"{checkpoint}.pt" if named else Path(checkpoint)
     if not path.is_file():
         raise fail(f"checkpoint {path} does not exist (use best, last or a path to a .pt file)")
     return path
@@ -288,7 +289,6 @@ def evaluate(
     Only the checkpoint's actor plays, so the scenario may have more or fewer CAVs, another density or spawn grid
     than the training's (--set, --scenario); its observation size, actions and feature scales must be the same."""
     from marl_hss_sumo.marl import evaluation
-    from marl_hss_sumo.marl.schedule import heldout_seeds
 
     _refuse_training_keys(overrides or [])
     cfg = _read_run(run)
