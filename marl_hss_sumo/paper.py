@@ -14,6 +14,7 @@ import numpy as np
 import pandas as pd
 
 from marl_hss_sumo import atomic
+from marl_hss_sumo.marl.run_dir import RunDirectory
 from marl_hss_sumo.sweep import RUNS, cell_record
 
 # Table I of the paper (Hegde & Bouroche): average speed [m/s] and crashed episodes per 100.
@@ -228,7 +229,7 @@ def _curves(cells: pd.DataFrame, column: str, smooth: int) -> tuple[np.ndarray, 
     evaluations all of them reached."""
     frames = []
     for run in cells["run"]:
-        evaluations = pd.read_csv(Path(run) / "metrics" / "evaluations.csv").set_index("episode")[column]
+        evaluations = pd.read_csv(RunDirectory(run).evaluations_csv).set_index("episode")[column]
         frames.append(evaluations.rolling(smooth, min_periods=1).mean() if smooth > 1 else evaluations)
     merged = pd.concat(frames, axis=1, join="inner").sort_index()
     return merged.index.to_numpy(), merged.to_numpy().T

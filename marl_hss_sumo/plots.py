@@ -9,7 +9,7 @@ import numpy as np
 import pandas as pd
 
 from marl_hss_sumo import atomic
-from marl_hss_sumo.marl.run_dir import read_run_config
+from marl_hss_sumo.marl.run_dir import RunDirectory, read_run_config
 
 
 def _run_config(run: Path) -> dict:
@@ -27,7 +27,7 @@ def _label(run: Path) -> str:
 def load_evaluations(runs: list[Path]) -> dict[str, list[pd.DataFrame]]:
     groups: dict[str, list[pd.DataFrame]] = defaultdict(list)
     for run in runs:
-        path = run / "metrics" / "evaluations.csv"
+        path = RunDirectory(run).evaluations_csv
         if not path.is_file():
             raise FileNotFoundError(
                 f"{path} does not exist: is {run} a run directory with an evaluation yet?"

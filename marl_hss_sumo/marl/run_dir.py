@@ -48,6 +48,8 @@ class RunDirectory:
         self.path = Path(path)
         self.config_file = self.path / "config.json"
         self.manifest_file = self.path / "manifest.json"
+        self.episodes_csv = self.path / "metrics" / "episodes.csv"
+        self.evaluations_csv = self.path / "metrics" / "evaluations.csv"
         self.checkpoints = self.path / "checkpoints"
         self.last_checkpoint = self.checkpoints / "last.pt"
         self.best_checkpoint = self.checkpoints / "best.pt"
@@ -90,8 +92,8 @@ class RunDirectory:
             raise FileExistsError(
                 f"run directory {self.path} exists and is not empty; use resume() or another --out"
             )
-        for sub in ("metrics", "tb", "checkpoints"):
-            (self.path / sub).mkdir(parents=True, exist_ok=True)
+        for folder in (self.episodes_csv.parent, self.tensorboard, self.checkpoints):
+            folder.mkdir(parents=True, exist_ok=True)
         self.write_config(config)
         made_by = {
             "created": _now(),
@@ -141,8 +143,8 @@ class RunLogs:
     in tb/ (``train/*``, ``loss/*``, ``perf/*``, ``eval/*``), each at the step of the training episodes done."""
 
     def __init__(self, run: RunDirectory, resumed_at: int | None = None):
-        self.episodes = CsvLog(run.path / "metrics" / "episodes.csv")
-        self.evaluations = CsvLog(run.path / "metrics" / "evaluations.csv")
+        self.episodes = CsvLog(run.episodes_csv)
+        self.evaluations = CsvLog(run.evaluations_csv)
         if resumed_at is not None:  # drop what was logged after the checkpoint: it is played again
             self.episodes.truncate(lambda k: k < resumed_at)
             self.evaluations.truncate(lambda k: k <= resumed_at)

@@ -197,10 +197,17 @@ class Trainer:
 
     def _save(self, agent: Learner, best: bool) -> None:
         ckpt = checkpoints.build(
-            agent, learner=self.learner, learner_config=self.mcfg, train_config=self.cfg,
-            episodes_done=self.episodes_done, updates_done=self.updates_done, train_time_s=self.train_time_s,
-            best=self.best, last_eval=self.last_eval, provenance=self._provenance,
-        )  # fmt: skip
+            agent,
+            learner=self.learner,
+            learner_config=self.mcfg,
+            train_config=self.cfg,
+            episodes_done=self.episodes_done,
+            updates_done=self.updates_done,
+            train_time_s=self.train_time_s,
+            best=self.best,
+            last_eval=self.last_eval,
+            provenance=self._provenance,
+        )
         if best:  # best before last: an interrupt in between leaves a last.pt that redoes this evaluation
             checkpoints.save(self.dir.best_checkpoint, ckpt)
         checkpoints.save(self.dir.last_checkpoint, ckpt)
