@@ -30,6 +30,8 @@ from marl_hss_sumo.cli import (
     scenario_or_exit,
     settings_or_exit,
 )
+from marl_hss_sumo.marl.run_dir import RunDirectory, read_run_config, run_name
+from marl_hss_sumo.marl.schedule import TrainConfig, heldout_seeds
 from marl_hss_sumo.marl.workers import WorkerError
 from marl_hss_sumo.scenario import ScenarioError, ShieldMode, load_scenario
 from marl_hss_sumo.sumo.locate import SumoError, find_sumo
@@ -136,11 +138,11 @@ def train(
             if resume is not None:
                 run = _read_run(resume)
                 factory = _env_factory(run["scenario"], run["shield"])
-                total = episodes or int(tr.read_run_config(resume)["train"]["episodes"])
+                total = episodes or int(read_run_config(resume)["train"]["episodes"])
                 bar, update = _progress_printer(total)
                 with bar:
                     n_workers = _workers(workers)
-                    per_update = int(tr.read_run_config(resume)["train"]["episodes_per_update"])
+                    per_update = int(read_run_config(resume)["train"]["episodes_per_update"])
                     result = tr.resume(
                         resume,
                         factory,
@@ -158,9 +160,9 @@ def train(
                     "eval_episodes": eval_episodes, "seed": seed,
                 }  # fmt: skip
                 schedule = train_config(flags, settings.train)
-                run_dir = out / tr.run_name(f"{config.name}-{shield}", schedule.seed, name)
+                run_dir = out / run_name(f"{config.name}-{shield}", schedule.seed, name)
                 n_workers = _workers(workers)
-                tcfg = tr.TrainConfig(
+                tcfg = TrainConfig(
                     **{**asdict(schedule), "workers": n_workers, "run_dir": str(run_dir),
                        "copies": _copies(copies, schedule.episodes_per_update, n_workers, config)}
                 )  # fmt: skip
@@ -201,11 +203,11 @@ def train(
 
 def _read_run(run: Path) -> dict:
     """The ``run`` part of RUN/config.json (scenario, shield), or a clear error."""
-    path = run / "config.json"
+    path = RunDirectory(run).config_file
     if not path.is_file():
         raise fail(f"{run} is not a run directory (no config.json); give the folder `train` created")
     try:
-        run_config = json.loads(path.read_text()).get("run", {})
+        run_config = read_run_config(run).get("run", {})
         run = {"scenario": run_config["scenario"], "shield": run_config["shield"], **run_config}
     except (json.JSONDecodeError, KeyError, AttributeError, UnicodeDecodeError) as err:
         raise fail(f"{path} is not a marl-hss-sumo run config ({type(err).__name__}: {err})") from None
@@ -259,7 +261,8 @@ def _eval_line(summary: dict) -> str:
 
 
 def _checkpoint_path(run: Path, checkpoint: str) -> Path:
-    path = run / "checkpoints" / f"{checkpoint}.pt" if checkpoint in ("best", "last") else Path(checkpoint)
+    named = checkpoint in ("best", "last")
+    path = RunDirectory(run).checkpoints / f"{checkpoint}.pt" if named else Path(checkpoint)
     if not path.is_file():
         raise fail(f"checkpoint {path} does not exist (use best, last or a path to a .pt file)")
     return path
@@ -306,7 +309,7 @@ def evaluate(
 
     Only the checkpoint's actor plays, so the scenario may have more or fewer CAVs, another density or spawn grid
     than the training's (--set, --scenario); its observation size, actions and feature scales must be the same."""
-    from marl_hss_sumo.marl import trainer as tr
+    from marl_hss_sumo.marl import evaluation
 
     _refuse_training_keys(overrides or [])
     cfg = _read_run(run)
@@ -343,8 +346,8 @@ def evaluate(
 
     n_workers = _workers(workers)
     try:
-        frame, summary = tr.evaluate_checkpoint(
-            path, _env_factory(env_scenario, cfg["shield"]), tr.heldout_seeds(episodes),
+        frame, summary = evaluation.evaluate_checkpoint(
+            path, _env_factory(env_scenario, cfg["shield"]), heldout_seeds(episodes),
             n_workers, copies=_copies(copies, episodes, n_workers, env_scenario), deterministic=False if stochastic else None,
             options=options, run_config=cfg, observation=env_scenario.get("observation"),
         )  # fmt: skip
