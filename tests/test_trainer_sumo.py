@@ -1,4 +1,5 @@
-"""The trainer on the real SUMO env: 2 workers, a resume and an evaluation with FCD for the first episode."""
+"""The trainer on the real SUMO env: 2 SUMO workers, a resume in this process and an evaluation with FCD for the
+first episode."""
 
 from __future__ import annotations
 
@@ -36,7 +37,7 @@ def test_trainer_on_sumo_env(tmp_path):
         run / "checkpoints" / "last.pt",
         _factory(),
         seeds=[1, 2],
-        workers=2,
+        workers=1,  # options reaching spawned workers: test_trainer_smoke's evaluation with workers
         options=lambda i, s: {"fcd_file": str(fcd)} if i == 0 else None,
     )
     assert len(df) == 2 and summary["crash_count"] == 0 and fcd.is_file()
