@@ -77,13 +77,14 @@ EPISODE_COLUMNS = ("time", "agent", "x", "lane", "speed", "time_headway", "inter
 
 def episode_from_fcd(fcd: Path) -> pd.DataFrame:
     """An FCD file as the episode table of :func:`plot_episode` (no shield telemetry: ``intervened`` is nan). The
-    time headway comes from the env's own neighbour search on each recorded step."""
+    time headway comes from the env's own neighbour search on each recorded step. A file with human drivers (the
+    HDV vType) gets the telemetry's ``kind`` column (``cav`` or ``hdv``)."""
     from marl_hss_sumo.env.motion import road_constants
     from marl_hss_sumo.env.topology import snapshot_neighbours
     from marl_hss_sumo.scenario import load_scenario
     from marl_hss_sumo.sumo import network as road
     from marl_hss_sumo.sumo.replay import parse_vehicle, read_fcd
-    from marl_hss_sumo.sumo.simulation import LANE_NAMES, MAIN, _road_geometry
+    from marl_hss_sumo.sumo.simulation import HDV_VTYPE_ID, LANE_NAMES, MAIN, _road_geometry
 
     geometry = _road_geometry(str(road.build_network().net_file))
     scenario = load_scenario("moderate")  # the vehicle type and the road are the same in every scenario
@@ -100,17 +101,20 @@ def episode_from_fcd(fcd: Path) -> pd.DataFrame:
         kin = pd.DataFrame({"x": x, "y": geometry.road_lateral(x, y.copy(), code), "length": 5.0})
         gap = snapshot_neighbours(constants, kin.to_records())["physical_gap"]
         th = gap / np.maximum(speed, 0.1)
+        kinds = ["hdv" if v.get("type") == HDV_VTYPE_ID else "cav" for v in vehicles]
         rows += [
-            (time, ids[i], x[i], LANE_NAMES[int(code[i])], speed[i], th[i], np.nan, False)
+            (time, ids[i], x[i], LANE_NAMES[int(code[i])], speed[i], th[i], np.nan, False, kinds[i])
             for i in range(len(ids))
         ]
-    return pd.DataFrame(rows, columns=list(EPISODE_COLUMNS))
+    table = pd.DataFrame(rows, columns=[*EPISODE_COLUMNS, "kind"])
+    return table if (table["kind"] == "hdv").any() else table.drop(columns="kind")
 
 
 def plot_episode(episode: pd.DataFrame, out: Path, title: str = "") -> list[Path]:
     """The space-time diagram (x against t per car, coloured by speed, lane changes marked), every car's time
     headway with the 0.5 s line, and the shield's interventions over time; written as PNG and PDF. ``title``
-    names the source in the figure and in the error for a table that lacks columns."""
+    names the source in the figure and in the error for a table that lacks columns. In mixed traffic (a ``kind``
+    column) the human drivers are grey dashed lines labelled ``h0``, ``h1``…, their headways dashed."""
     missing = set(EPISODE_COLUMNS[:-1]) - set(episode.columns)  # all but changing_lanes are drawn
     if missing:
         raise ValueError(
@@ -122,14 +126,24 @@ def plot_episode(episode: pd.DataFrame, out: Path, title: str = "") -> list[Path
     import matplotlib.pyplot as plt
     from matplotlib.collections import LineCollection
 
+    from marl_hss_sumo.render import HUMAN, STATE_COLOURS
+
+    human_grey = tuple(c / 255 for c in STATE_COLOURS[HUMAN])  # the frames' colour of a human driver
+
     fig, (space, headway, shield) = plt.subplots(3, 1, figsize=(9, 9), sharex=True, height_ratios=[3, 2, 1])
     norm = plt.Normalize(0.0, max(30.0, float(episode["speed"].max())))
+    human = set(episode.loc[episode["kind"] == "hdv", "agent"]) if "kind" in episode.columns else set()
+    lines, shade = None, 0  # shade: the human drivers' headways drawn so far
     for agent, car in episode.groupby("agent", sort=True):
         points = car[["time", "x"]].to_numpy()
-        segments = np.stack([points[:-1], points[1:]], axis=1)
-        lines = LineCollection(segments, cmap="viridis", norm=norm, linewidths=2)
-        lines.set_array(car["speed"].to_numpy()[:-1])
-        space.add_collection(lines)
+        label = ("h" if agent in human else "") + agent.rsplit("_", 1)[-1]  # h0: hdv_0, as the frames
+        if agent in human:  # a human driver: SUMO drives it, so no speed colour and no shield of its own
+            space.plot(points[:, 0], points[:, 1], color=human_grey, ls="--", lw=1.2, zorder=1)
+        else:
+            segments = np.stack([points[:-1], points[1:]], axis=1)
+            lines = LineCollection(segments, cmap="viridis", norm=norm, linewidths=2)
+            lines.set_array(car["speed"].to_numpy()[:-1])
+            space.add_collection(lines)
         previous = car[
             "lane"
         ].shift()  # into or out of the main lane (the ramp runs on into the acceleration lane)
@@ -138,14 +152,20 @@ def plot_episode(episode: pd.DataFrame, out: Path, title: str = "") -> list[Path
         )
         changes = car[moved]
         space.scatter(changes["time"], changes["x"], marker="^", color="black", s=18, zorder=3)
-        space.annotate(
-            agent.rsplit("_", 1)[-1], points[-1], fontsize=7, xytext=(2, 0), textcoords="offset points"
-        )
-        headway.plot(car["time"], car["time_headway"].clip(upper=5.0), lw=1, label=agent.rsplit("_", 1)[-1])
+        space.annotate(label, points[-1], fontsize=7, xytext=(2, 0), textcoords="offset points")
+        style = {}
+        if agent in human:  # dashed, in shades of grey (never the red of the 0.5 s line)
+            style = {"ls": "--", "color": plt.cm.Greys(0.35 + 0.5 * (shade % 4) / 3)}
+            shade += 1
+        headway.plot(car["time"], car["time_headway"].clip(upper=5.0), lw=1, label=label, **style)
+    if human:
+        space.plot([], [], color=human_grey, ls="--", lw=1.2, label="human-driven (HDV)")
+        space.legend(fontsize=7, loc="upper left")
     space.autoscale_view()
     space.axhline(420.0, color="grey", ls=":", lw=1)
     space.set_ylabel("x [m]  (▲ lane change, ⋯ end of the acceleration lane)")
-    fig.colorbar(lines, ax=space, label="speed [m/s]")
+    if lines is not None:
+        fig.colorbar(lines, ax=space, label="speed [m/s]")
     headway.axhline(0.5, color="red", ls="--", lw=1, label="0.5 s")
     headway.set_ylabel("time headway [s] (≤ 5 shown)")
     headway.set_ylim(bottom=min(0.0, float(episode["time_headway"].min())))

@@ -159,16 +159,23 @@ class TopDown:
 
 TELEMETRY_COLUMNS = ("time", "agent", "x", "y", "lane", "speed", "time_headway", "intervened", "infeasible",
                      "lane_change_aborted", "lane_change_refused", "changing_lanes", "crash")  # fmt: skip
+KIND_COLUMN = "kind"
+"""The telemetry's last column in mixed traffic only: ``cav`` (an agent) or ``hdv`` (a human driver, whose row has
+no shield events: its counters are 0 and its time headway is the one it has at the step)."""
 
 
 class EpisodeRecorder:
     """One episode's frames (``video``: .gif, or .mp4 with the ``video`` extra) and per-step telemetry (``telemetry``:
-    CSV, one row per agent and policy step), each written atomically when the episode ends."""
+    CSV, one row per agent and policy step; ``mixed``: also one per human driver on the road, and the
+    :data:`KIND_COLUMN`), each written atomically when the episode ends."""
 
-    def __init__(self, video: str | Path | None, telemetry: str | Path | None, fps: float) -> None:
+    def __init__(
+        self, video: str | Path | None, telemetry: str | Path | None, fps: float, mixed: bool = False
+    ) -> None:
         self.video = Path(video) if video else None
         self.telemetry = Path(telemetry) if telemetry else None
         self.fps = fps
+        self.columns = [*TELEMETRY_COLUMNS, KIND_COLUMN] if mixed else list(TELEMETRY_COLUMNS)
         if self.video is not None and self.video.suffix.lower() not in (".gif", ".mp4"):
             raise ValueError(f"video file {self.video}: use a .gif or .mp4 name")
         self.frames: list[np.ndarray] = []
@@ -185,7 +192,7 @@ class EpisodeRecorder:
         if self.telemetry is not None:
             import pandas as pd
 
-            text = pd.DataFrame(self.rows, columns=list(TELEMETRY_COLUMNS)).to_csv(index=False)
+            text = pd.DataFrame(self.rows, columns=self.columns).to_csv(index=False)
             atomic.write_text(self.telemetry, text)
         self.frames, self.rows, self.video, self.telemetry = [], [], None, None
 
@@ -277,7 +284,8 @@ class Viewer:
             time.sleep(ahead)
 
     def start_recording(self, video: str | Path | None, telemetry: str | Path | None) -> None:
-        self.recorder = EpisodeRecorder(video, telemetry, self.env.metadata["render_fps"])
+        mixed = self.env.scenario.traffic.hdv.enabled  # a pure-CAV scenario's telemetry keeps its columns
+        self.recorder = EpisodeRecorder(video, telemetry, self.env.metadata["render_fps"], mixed)
 
     def record_step(self) -> None:
         """This step's frame and telemetry rows into the recording, if one was asked for; written at the end."""
@@ -286,9 +294,18 @@ class Viewer:
         view = self.env.view()
         frame = frame_state(view, self.env.sim.geometry)
         cars, counts, changing, crashed = view.cars, view.counts, view.changing_lane(), set(view.crashed)
+        mixed = self.recorder.columns[-1] == KIND_COLUMN
+        hdv = 0 if view.background_cars is None else len(view.background_cars)
         rows = []
         for i, (name, slot) in enumerate(zip(frame.labels, frame.slots.tolist(), strict=True)):
-            if slot < 0:  # a background car: the telemetry is the agents'
+            if slot < 0:  # a background car (an HDV, after the agents): its kinematics, no shield events
+                if mixed:
+                    car = view.background_cars[i - (len(frame.slots) - hdv)]
+                    th = float(car["headway_gap"]) / max(float(car["speed"]), 0.1)
+                    rows.append((
+                        frame.time, name, float(frame.x[i]), float(frame.y[i]), LANE_NAMES[int(car["lane"])],
+                        float(car["speed"]), th if view.policy_steps else math.nan, 0, 0, 0, 0, False, "", "hdv",
+                    ))  # fmt: skip
                 continue
             count = counts[slot]
             rows.append((
@@ -296,7 +313,7 @@ class Viewer:
                 float(cars["speed"][slot]), float(count["min_th"]) if view.policy_steps else math.nan,
                 int(count["intervened"]), int(count["infeasible"]), int(count["aborted"]), int(count["refused"]),
                 bool(changing[slot]), view.crash_kinds[slot] if name in crashed else "",
-            ))  # fmt: skip
+            ) + (("cav",) if mixed else ()))  # fmt: skip
         self.recorder.add(self.frame() if self.recorder.video else None, rows)
         if not view.active:
             self.finish_recording()

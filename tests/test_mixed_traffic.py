@@ -8,6 +8,7 @@ CAVs' seeded spawn grid with the same validation, and bad ``traffic.hdv`` input 
 from __future__ import annotations
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from marl_hss_sumo import render
@@ -15,9 +16,10 @@ from marl_hss_sumo.env import MergeEnv, motion
 from marl_hss_sumo.env.motion import road_constants
 from marl_hss_sumo.env.observation import features
 from marl_hss_sumo.env.state import CAR, COUNTS, LANE_CHANGE
+from marl_hss_sumo.plots import plot_episode
 from marl_hss_sumo.scenario import HDV_PRESETS, ScenarioError, Spawn, draw_spawns, load_scenario
 from marl_hss_sumo.sumo.network import MAIN_LANE_Y
-from marl_hss_sumo.sumo.simulation import HDV_VTYPE_ID, MAIN, VTYPE_ID
+from marl_hss_sumo.sumo.simulation import HDV_COLOUR, HDV_VTYPE_ID, MAIN, VTYPE_ID, _routes_file
 
 pytestmark = pytest.mark.sumo
 
@@ -294,7 +296,7 @@ def test_random_hdvs_play_the_same_episode_for_the_same_seed_whatever_came_befor
         used.close()
 
 
-def test_frames_draw_the_hdvs_in_their_own_colour_and_the_telemetry_stays_the_agents(tmp_path):
+def test_frames_draw_the_hdvs_in_their_own_colour_and_the_telemetry_has_their_kind(tmp_path):
     env = MergeEnv("mixed-moderate", render_mode="rgb_array", backend="traci")
     try:
         env.reset(seed=3, options={"telemetry_file": str(tmp_path / "t.csv")})
@@ -312,5 +314,28 @@ def test_frames_draw_the_hdvs_in_their_own_colour_and_the_telemetry_stays_the_ag
             env.step({a: 1 for a in env.agents})
     finally:
         env.close()
-    rows = (tmp_path / "t.csv").read_text().splitlines()[1:]
-    assert rows and all(row.split(",")[1].startswith("cav_") for row in rows)
+    rows = pd.read_csv(tmp_path / "t.csv", keep_default_na=False)
+    assert list(rows.columns) == [*render.TELEMETRY_COLUMNS, render.KIND_COLUMN]
+    assert set(rows["kind"]) == {"cav", "hdv"}
+    assert (rows["kind"] == np.where(rows["agent"].str.startswith("hdv_"), "hdv", "cav")).all()
+    assert set(rows.loc[rows["kind"] == "hdv", "agent"]) == set(
+        hdvs
+    )  # every human driver, from the first row
+    humans = rows[rows["kind"] == "hdv"]
+    assert (
+        (humans[["intervened", "infeasible", "lane_change_refused"]] == 0).all().all()
+    )  # no shield of theirs
+    assert humans.groupby("agent")["x"].apply(lambda x: x.is_monotonic_increasing).all()
+    written = plot_episode(pd.read_csv(tmp_path / "t.csv"), tmp_path / "plot")  # HDVs: dashed grey, h0, h1…
+    assert all(p.stat().st_size > 10_000 for p in written)
+
+
+def test_a_mixed_routes_file_draws_the_hdvs_in_sumo_gui_and_a_pure_cav_one_has_no_hdv_type():
+    mixed = _routes_file(load_scenario("mixed-moderate")).read_text()
+    hdv_type = next(line for line in mixed.splitlines() if f'id="{HDV_VTYPE_ID}"' in line)
+    assert f'color="{HDV_COLOUR}"' in hdv_type and 'guiShape="passenger/sedan"' in hdv_type
+    assert (
+        tuple(int(c) for c in HDV_COLOUR.split(",")) == render.STATE_COLOURS[render.HUMAN]
+    )  # as in the frames
+    pure = _routes_file(load_scenario("moderate")).read_text()
+    assert "color=" not in pure and f'id="{HDV_VTYPE_ID}"' not in pure

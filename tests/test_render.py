@@ -65,7 +65,7 @@ def test_the_unshielded_crash_is_drawn_and_logged(tmp_path):
     frames = iio.imread(video)
     rows = pd.read_csv(telemetry)
     assert len(frames) == steps + 1 == rows["time"].nunique()  # the reset's frame, then one per policy step
-    assert set(rows.columns) == set(render.TELEMETRY_COLUMNS)
+    assert list(rows.columns) == list(render.TELEMETRY_COLUMNS)  # pure-CAV traffic: no kind column
     assert rows["crash"].notna().sum() >= 1  # the aggressive unshielded merge crashes on this seed
     assert len(_car_pixels(frames[-1], render.CRASHED)) > 10  # and the last frame shows it
     assert not list(tmp_path.glob(".*tmp*"))  # written atomically: no temporary file left
