@@ -31,6 +31,7 @@ if TYPE_CHECKING:
 # HUMAN: a human-driven car (an HDV, SUMO drives it), in its own colour and outline, with no state of the shield's
 CRASHED, REFUSED, CHANGING, INTERVENED, NORMAL, HUMAN = range(6)
 STATE_NAMES = ("crashed", "refused/aborted", "changing lanes", "shield intervening", "free", "human-driven")
+SHORT_STATE_NAMES = ("crashed", "refused", "changing", "shield", "free", "human")  # legends of narrow frames
 STATE_COLOURS = (
     (220, 30, 30),
     (200, 0, 200),
@@ -141,16 +142,19 @@ class TopDown:
                 draw.text((float(px[0]) - 8, float(py.min()) - 11), text, fill=TEXT)
         th = "-" if not np.isfinite(frame.min_time_headway) else f"{frame.min_time_headway:.2f} s"
         draw.rectangle([0, 0, self.width, self.overlay - 2], fill=(255, 255, 255))
-        draw.text(
-            (6, 5),
+        overlay = (
             f"t = {frame.time:5.1f} s   mean speed {frame.mean_speed:5.1f} m/s   min TH {th}   "
-            f"interventions {frame.interventions}",
-            fill=TEXT,
+            f"interventions {frame.interventions}"
         )
-        legend_x = self.width - 6
+        draw.text((6, 5), overlay, fill=TEXT)
         shown = (NORMAL, INTERVENED, CHANGING, REFUSED, CRASHED)
-        for state in (HUMAN, *shown) if (frame.state == HUMAN).any() else shown:
-            name = STATE_NAMES[state]
+        shown = (HUMAN, *shown) if (frame.state == HUMAN).any() else shown
+        names = [STATE_NAMES[state] for state in shown]
+        # a narrow frame: the legend shortens its names rather than cover the overlay's text
+        if 6 + draw.textlength(overlay) + 12 > self.width - 6 - sum(25 + draw.textlength(n) for n in names):
+            names = [SHORT_STATE_NAMES[state] for state in shown]
+        legend_x = self.width - 6
+        for state, name in zip(shown, names, strict=True):
             legend_x -= 12 + draw.textlength(name) + 13
             draw.rectangle([legend_x, 6, legend_x + 10, 15], fill=STATE_COLOURS[state])
             draw.text((legend_x + 13, 5), name, fill=TEXT)

@@ -60,13 +60,14 @@ def test_readme_gifs_on_a_tiny_input(tmp_path):
         capture_output=True, text=True, check=False, timeout=300,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
-    assert {p.name for p in tmp_path.glob("*.gif")} == {"shielded_merge.gif", "unsafe_crash.gif"}
+    gifs = ("shielded_merge.gif", "unsafe_crash.gif", "mixed_merge.gif")
+    assert {p.name for p in tmp_path.glob("*.gif")} == set(gifs)
     from PIL import Image
 
     # moderate's policy step is 3 SUMO steps of 0.067 s: 4.975 frames per second, 201 ms a frame (GIFs keep 10 ms)
     frame_s, hold = 3 * 0.067, 4
-    for name in ("shielded_merge.gif", "unsafe_crash.gif"):
-        # both episodes outlast 3 policy steps: 4 frames, one a policy step and the first, then the last held
+    for name in gifs:
+        # every episode outlasts 3 policy steps: 4 frames, one a policy step and the first, then the last held
         assert f"{name}: {4 + hold} frames (3 policy steps + 1, the last held {hold} more)" in proc.stdout
         with Image.open(tmp_path / name) as gif:
             durations = []
