@@ -1,6 +1,6 @@
 """The benchmarks, one command each: ``python scripts/bench.py COMMAND --help`` says what one measures.
 
-    python scripts/bench.py env|shield|sim|train|floor|main-command|actor|copies|against [OPTIONS]
+    python scripts/bench.py env|shield|sim|train|floor|main-command|actor|copies|against|mixed [OPTIONS]
 
 Each command measures the package's real path (the env, the shield, the trainer, the CLI) and prints a table;
 what they share is in ``scripts/benchlib/``. An option that takes several values takes them as before, one after
@@ -177,6 +177,23 @@ def against_command(
     from benchlib.against import run
 
     raise typer.Exit(run(rev, rounds, episodes, repeats))
+
+
+@_command("mixed")
+def mixed_command(
+    shares: Annotated[list[float], typer.Option(help="traffic.hdv.share values; the first is the base.")] = [  # noqa: B006
+        0.0,
+        0.25,
+        0.5,
+        0.75,
+    ],
+    rounds: Annotated[int, typer.Option(help="Rounds over all shares (median reported).")] = 5,
+    episodes: Annotated[int, typer.Option(help="Episodes per share per round (seeds 0 … N-1).")] = 8,
+    scenario: Annotated[str, typer.Option(help="Scenario name or .toml path.")] = "moderate",
+) -> None:
+    from benchlib.mixed import run
+
+    run(shares, rounds, episodes, scenario)
 
 
 def spread_lists(argv: list[str], command) -> list[str]:

@@ -194,6 +194,21 @@ def _check_update_determinism(out: str) -> None:
     _line(out, r"^torch threads 1: 1 distinct weight digest\(s\) over 2 processes \([0-9a-f]+: 2\)")
 
 
+def _check_bench_mixed(out: str) -> None:
+    from marl_hss_sumo.scenario import draw_spawns, load_scenario
+
+    rows = {
+        r[0]: r[1:] for r in (_numbers(line) for line in out.splitlines() if re.match(r"\| 0(\.5)? \|", line))
+    }
+    assert set(rows) == {0.0, 0.5}, out
+    # the same seeds 0, 1 draw the same cars at every share; at 0.5 half of them (ties to even) are human
+    traffic = load_scenario("moderate", ["traffic.hdv.share=0.5"]).traffic
+    hdvs = [sum(s.kind == "hdv" for s in draw_spawns(traffic, seed)) for seed in (0, 1)]
+    assert rows[0.5][1] == pytest.approx(sum(hdvs) / 2) and rows[0.0][1] == 0, out
+    assert rows[0.5][0] + rows[0.5][1] == pytest.approx(rows[0.0][0]), out
+    assert rows[0.0][4] == rows[0.0][6] == 1.0, out  # the base's ratios to itself
+
+
 def _check_bench_actor(out: str) -> None:
     _line(out, r"^\| NumpyActor, row by row \(compiled\) \| [\d.]+ \| [\d.]+ \| yes \|$")  # a time per size
     assert float(_line(out, r"^largest difference between the two: (\S+) ")[1]) < 1e-5, out  # the same actor
@@ -224,6 +239,7 @@ TINY = {  # every other script (under scripts/) and benchmark on a tiny input: (
     "dev/check_update_determinism.py": (["--processes", "2", "--threads", "1", "--updates", "1"],
                                         _check_update_determinism),
     "bench.py actor": (["--rows", "1", "8", "--repeats", "10"], _check_bench_actor),
+    "bench.py mixed": (["--shares", "0", "0.5", "--rounds", "1", "--episodes", "2"], _check_bench_mixed),
     "dev/check_copies_independence.py": (["--copies", "2", "--stagger", "7"], _check_copies_independence),
 }  # fmt: skip
 
