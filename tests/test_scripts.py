@@ -60,13 +60,14 @@ def test_readme_gifs_on_a_tiny_input(tmp_path):
         capture_output=True, text=True, check=False, timeout=300,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
-    assert {p.name for p in tmp_path.glob("*.gif")} == {"shielded_merge.gif", "unsafe_crash.gif"}
+    gifs = ("shielded_merge.gif", "unsafe_crash.gif", "mixed_merge.gif")
+    assert {p.name for p in tmp_path.glob("*.gif")} == set(gifs)
     from PIL import Image
 
     # moderate's policy step is 3 SUMO steps of 0.067 s: 4.975 frames per second, 201 ms a frame (GIFs keep 10 ms)
     frame_s, hold = 3 * 0.067, 4
-    for name in ("shielded_merge.gif", "unsafe_crash.gif"):
-        # both episodes outlast 3 policy steps: 4 frames, one a policy step and the first, then the last held
+    for name in gifs:
+        # every episode outlasts 3 policy steps: 4 frames, one a policy step and the first, then the last held
         assert f"{name}: {4 + hold} frames (3 policy steps + 1, the last held {hold} more)" in proc.stdout
         with Image.open(tmp_path / name) as gif:
             durations = []
@@ -193,6 +194,21 @@ def _check_update_determinism(out: str) -> None:
     _line(out, r"^torch threads 1: 1 distinct weight digest\(s\) over 2 processes \([0-9a-f]+: 2\)")
 
 
+def _check_bench_mixed(out: str) -> None:
+    from marl_hss_sumo.scenario import draw_spawns, load_scenario
+
+    rows = {
+        r[0]: r[1:] for r in (_numbers(line) for line in out.splitlines() if re.match(r"\| 0(\.5)? \|", line))
+    }
+    assert set(rows) == {0.0, 0.5}, out
+    # the same seeds 0, 1 draw the same cars at every share; at 0.5 half of them (ties to even) are human
+    traffic = load_scenario("moderate", ["traffic.hdv.share=0.5"]).traffic
+    hdvs = [sum(s.kind == "hdv" for s in draw_spawns(traffic, seed)) for seed in (0, 1)]
+    assert rows[0.5][1] == pytest.approx(sum(hdvs) / 2) and rows[0.0][1] == 0, out
+    assert rows[0.5][0] + rows[0.5][1] == pytest.approx(rows[0.0][0]), out
+    assert rows[0.0][4] == rows[0.0][6] == 1.0, out  # the base's ratios to itself
+
+
 def _check_bench_actor(out: str) -> None:
     _line(out, r"^\| NumpyActor, row by row \(compiled\) \| [\d.]+ \| [\d.]+ \| yes \|$")  # a time per size
     assert float(_line(out, r"^largest difference between the two: (\S+) ")[1]) < 1e-5, out  # the same actor
@@ -223,6 +239,7 @@ TINY = {  # every other script (under scripts/) and benchmark on a tiny input: (
     "dev/check_update_determinism.py": (["--processes", "2", "--threads", "1", "--updates", "1"],
                                         _check_update_determinism),
     "bench.py actor": (["--rows", "1", "8", "--repeats", "10"], _check_bench_actor),
+    "bench.py mixed": (["--shares", "0", "0.5", "--rounds", "1", "--episodes", "2"], _check_bench_mixed),
     "dev/check_copies_independence.py": (["--copies", "2", "--stagger", "7"], _check_copies_independence),
 }  # fmt: skip
 
