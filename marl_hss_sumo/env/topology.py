@@ -4,7 +4,8 @@ is changing between or into.
 Lanes are found from lateral positions, not from SUMO's lane ids, because SUMO's neighbour queries do not look
 from the ramp onto the main road (docs/architecture.md §4) and a car in the middle of a lane change is in two
 lanes at once. A car *occupies* the lateral band its body covers, plus both lanes while it moves between them;
-car j is in car i's path when j's occupancy overlaps i's body.
+car j is in car i's path when j's occupancy overlaps i's body. A background car (an HDV) sends no intention:
+off both lane centres, it occupies both lanes it is between (docs/shield.md, "Among human drivers").
 """
 
 from __future__ import annotations
@@ -59,6 +60,10 @@ def neighbours(road, cars, lane_changes, idx, followers, out):
             a, b = change.origin, change.goal
             olo[i] = min(blo[i], min(a, b) - hw)
             ohi[i] = max(bhi[i], max(a, b) + hw)
+        elif car.background and road.accel_y + road.settle < car.y < road.main_y - road.settle:
+            # an HDV off both lane centres is moving between them (its intention is not sent): it occupies both
+            # lanes, as an agent does while it moves sideways, so that the cars of either lane see it in time
+            olo[i], ohi[i] = min(blo[i], road.accel_y - hw), max(bhi[i], road.main_y + hw)
     ohm, bhm = ohi + m, bhi + m
     for i in range(n):
         o = out[i]
