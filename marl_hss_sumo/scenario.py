@@ -87,7 +87,9 @@ class HdvConfig(_Section):
     car_following: CarFollowing = "Krauss"
     accel: float | None = Field(None, gt=0.0, le=10.0, description="[m/s^2]")
     decel: float | None = Field(None, gt=0.0, le=12.5, description="[m/s^2], its usual braking")
-    emergency_decel: float | None = Field(None, gt=0.0, le=12.5, description="[m/s^2], its hardest braking")
+    emergency_decel: float | None = Field(
+        None, gt=0.0, le=20.0, description="[m/s^2], its hardest braking (the shield: max(it, |a_min|))"
+    )
     tau: float | None = Field(None, gt=0.0, le=5.0, description="[s] desired time headway (reaction time)")
     sigma: float | None = Field(None, ge=0.0, le=1.0, description="driver imperfection (Krauss, EIDM)")
     speed_factor: float | None = Field(None, gt=0.0, le=2.0, description="desired speed / the speed limit")
@@ -304,13 +306,6 @@ class Scenario(_Section):
 
     @model_validator(mode="after")
     def _spawns_are_what_they_say(self) -> Scenario:
-        hdv = self.traffic.hdv
-        if hdv.enabled and hdv.driver()["emergency_decel"] > -self.shield.a_min + 1e-9:
-            raise ValueError(
-                f"traffic.hdv.emergency_decel = {hdv.driver()['emergency_decel']:g} m/s^2 is harsher than the "
-                f"shield's worst case for any leader, shield.a_min = {self.shield.a_min:g} m/s^2: the barrier would "
-                "not cover a human leader's emergency stop; lower traffic.hdv.emergency_decel or shield.a_min"
-            )
         limit = spawn_noise_limit(self)
         if self.traffic.spawn_noise > limit.noise + 1e-9:
             raise ValueError(

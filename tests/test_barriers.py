@@ -39,8 +39,9 @@ def test_an_unknown_barrier_is_refused_naming_every_registered_one() -> None:
 def test_the_switch_calls_the_selected_barriers_own_rows(name: str) -> None:
     module, s = registry.barrier(name), constants(ShieldParams(barrier=name), DT)
     for gap, v, lead_v, c in states():
-        row = dispatch.leader_row(s, gap, v, lead_v, c)
-        assert row == module.leader_row(s, gap, v, lead_v, c)
+        for lead_brake in (0.0, 15.0):  # the shield's |a_min|, and a leader that brakes harder
+            row = dispatch.leader_row(s, gap, v, lead_v, c, lead_brake)
+            assert row == module.leader_row(s, gap, v, lead_v, c, lead_brake)
         k, w, bound, _ = row
         assert dispatch.lhs(s, k, w, v) == module.lhs(s, k, w, v)
         assert dispatch.barrier_speed(s, k, w, bound) == module.barrier_speed(s, k, w, bound)
@@ -52,10 +53,11 @@ def test_the_switch_calls_the_selected_barriers_own_rows(name: str) -> None:
 def test_the_barrier_speed_is_where_the_leader_row_binds(name: str) -> None:
     module, s = registry.barrier(name), constants(ShieldParams(barrier=name), DT)
     for gap, v, lead_v, c in states(1):
-        k, w, bound, _ = module.leader_row(s, gap, v, lead_v, c)
-        v_cbf = module.barrier_speed(s, k, w, bound)
-        if np.isfinite(gap) and v_cbf > 0.0:
-            assert module.lhs(s, k, w, v_cbf) == pytest.approx(bound, rel=1e-9, abs=1e-9)
+        for lead_brake in (0.0, 15.0):
+            k, w, bound, _ = module.leader_row(s, gap, v, lead_v, c, lead_brake)
+            v_cbf = module.barrier_speed(s, k, w, bound)
+            if np.isfinite(gap) and v_cbf > 0.0:
+                assert module.lhs(s, k, w, v_cbf) == pytest.approx(bound, rel=1e-9, abs=1e-9)
 
 
 @pytest.mark.parametrize("name", registry.NAMES)

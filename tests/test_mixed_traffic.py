@@ -208,7 +208,7 @@ def test_hdvs_are_inserted_where_they_were_drawn(mixed):
         (["traffic.hdv.decel=10"], ["traffic.hdv.decel", "traffic.hdv.emergency_decel", "raise"]),
         (["traffic.hdv.main_count_draws=[[0, 5]]"], ["traffic.hdv.main_count_draws", "traffic.main_spawn_x"]),
         (["traffic.hdv.ramp_count_draws=[[2, 1]]"], ["traffic.hdv.ramp_count_draws", "low <= high"]),
-        (["shield.a_min=-8"], ["traffic.hdv.emergency_decel", "shield.a_min", "lower"]),
+        (["traffic.hdv.emergency_decel=25"], ["traffic.hdv.emergency_decel", "less than or equal to 20"]),
         (["traffic.hdv.tua=1"], ["unknown key 'tua'", "traffic.hdv.tau"]),
     ],
 )

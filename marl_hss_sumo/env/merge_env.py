@@ -484,6 +484,10 @@ class MergeEnv(ParallelEnv):
         ]
         cars["alive"][background] = cars["background"][background] = True
         cars["from_ramp"][background] = hdv_ramp
+        if background:  # the human drivers' own worst case and reaction, as the shield models them
+            driver = self.scenario.traffic.hdv.driver()
+            for field in ("emergency_decel", "tau", "decel"):
+                cars[field][background] = driver[field]
         idx = self._index(snap.names)[0]
         motion.remember(
             self.road_constants, cars, self._lane_changes, idx, snap.columns, snap.lane, snap.length
@@ -579,7 +583,7 @@ class MergeEnv(ParallelEnv):
             rows = motion.prepare(
                 self.road_constants, self._cars, self._lane_changes, counts, idx[a:b], group
             )
-            solved, fallback = self._solve(self._shield_constants, *rows[:6])
+            solved, fallback = self._solve(self._shield_constants, *rows[:7])
             self._episodes[g].solver_fallbacks += fallback  # Clarabel gave no answer: the closed form did
             result = np.empty(b - a, RESULT)
             motion.certify(self._shield_constants, rows, solved, result)

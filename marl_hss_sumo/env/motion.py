@@ -35,11 +35,16 @@ Readings = namedtuple("Readings", ["columns", "lane", "length", "cos_heading"])
 """One SUMO step's readings of the cars, in its order: ``columns`` (x, y, speed, heading × n), the lane codes, the
 lengths and the cosines of the headings (numpy's, outside the kernels)."""
 Rows = namedtuple(
-    "Rows", ["v", "c", "v_ll", "owner", "gap", "lead_v", "tl_gap", "tl_v", "tr_gap", "tr_v", "changing"]
-)
+    "Rows",
+    [
+        "v", "c", "v_ll", "owner", "gap", "lead_v", "lead_brake", "tl_gap", "tl_v", "tl_brake", "tr_gap", "tr_v",
+        "tr_tau", "tr_brake", "changing",
+    ],
+)  # fmt: skip
 """What the shield certifies (:func:`~marl_hss_sumo.shield.barriers.certify_rows`' arguments, in its order): per car
-its speed, direction cosine, requested speed, the target lane's leader and rear (gap, speed) and whether a lane
-change is requested; per obstacle row its owner, the gap and the obstacle's speed."""
+its speed, direction cosine, requested speed, the target lane's leader (gap, speed, worst-case braking) and rear
+(gap, speed, and a human driver's reaction time and braking; nan: a CAV) and whether a lane change is requested;
+per obstacle row its owner, the gap, the obstacle's speed and its own worst-case braking (0: |a_min|)."""
 Commands = namedtuple("Commands", ["speed", "lateral", "sideways"])
 """What reaches SUMO: per car the speed to command and the sideways distance (nan: none), and how many sideways
 commands there are."""
@@ -75,8 +80,10 @@ def prepare(road, cars, lane_changes, counts, idx, snap):
     neighbours(road, cars, lane_changes, idx, False, topo)
     v, c, v_ll = columns[2].copy(), np.ones(n), np.empty(n)
     tl_gap, tl_v, tr_gap, tr_v = np.empty(n), np.zeros(n), np.empty(n), np.zeros(n)
+    tl_brake, tr_tau, tr_brake = np.zeros(n), np.full(n, math.nan), np.zeros(n)
     changing = np.zeros(n, np.bool_)
     owner, gap, lead_v = np.empty(4 * n, np.int64), np.empty(4 * n), np.empty(4 * n)
+    lead_brake = np.zeros(4 * n)
     for i in range(n):  # each car's own leader (or nobody: gap inf) is its first row
         t, car = topo[i], cars[idx[i]]
         car.headway_gap = t.physical_gap
@@ -91,12 +98,17 @@ def prepare(road, cars, lane_changes, counts, idx, snap):
         if lane[i] == road.ramp:
             c[i] = cos_heading[i]
         owner[i], gap[i], lead_v[i] = i, t.leader_gap, v[t.leader] if t.leader >= 0 else 0.0
+        if t.leader >= 0:
+            lead_brake[i] = cars[idx[t.leader]].emergency_decel
         changing[i] = lane_changes[idx[i]].target == lane_changes[idx[i]].target
         tl_gap[i], tr_gap[i] = t.target_lead_gap, t.target_rear_gap
         if t.target_lead >= 0:
-            tl_v[i] = v[t.target_lead]
+            tl_v[i], tl_brake[i] = v[t.target_lead], cars[idx[t.target_lead]].emergency_decel
         if t.target_rear >= 0:
             tr_v[i] = v[t.target_rear]
+            rear = cars[idx[t.target_rear]]
+            if rear.background:  # a human follower: the lateral rule takes its reaction time and braking
+                tr_tau[i], tr_brake[i] = rear.tau, rear.decel
     # more obstacles: the leaders of the lanes a sideways-moving car is between (when not its own leader), then
     # the dead end; in this order, all cars per kind (cvxpy solves the rows as one batch, whose numerics it sets)
     rows = n
@@ -110,16 +122,20 @@ def prepare(road, cars, lane_changes, counts, idx, snap):
                 j, g = NONE, t.wall_gap
             if (j >= 0 and j != t.leader) or (j == NONE and g < math.inf):
                 owner[rows], gap[rows], lead_v[rows] = i, g, v[j] if j >= 0 else 0.0
+                lead_brake[rows] = cars[idx[j]].emergency_decel if j >= 0 else 0.0
                 rows += 1
-    return Rows(v, c, v_ll, owner[:rows], gap[:rows], lead_v[:rows], tl_gap, tl_v, tr_gap, tr_v, changing)
+    return Rows(
+        v, c, v_ll, owner[:rows], gap[:rows], lead_v[:rows], lead_brake[:rows], tl_gap, tl_v, tl_brake, tr_gap,
+        tr_v, tr_tau, tr_brake, changing,
+    )  # fmt: skip
 
 
 @jit
 def certify(shield, rows, solved, out):
     """:func:`~marl_hss_sumo.shield.barriers.certify_rows` of the :data:`Rows` ``rows`` into ``out``."""
     certify_rows(
-        shield, rows.v, rows.c, rows.v_ll, rows.owner, rows.gap, rows.lead_v, rows.tl_gap, rows.tl_v, rows.tr_gap,
-        rows.tr_v, rows.changing, solved, out,
+        shield, rows.v, rows.c, rows.v_ll, rows.owner, rows.gap, rows.lead_v, rows.lead_brake, rows.tl_gap,
+        rows.tl_v, rows.tl_brake, rows.tr_gap, rows.tr_v, rows.tr_tau, rows.tr_brake, rows.changing, solved, out,
     )  # fmt: skip
 
 

@@ -32,6 +32,9 @@ CAR = record_dtype([
     ("alive", "?"), ("background", "?"), ("from_ramp", "?"), ("merged", "?"), ("target_speed", "f8"),
     ("headway_gap", "f8"),  # bumper gap to the physical leader (reward, time headway)
     ("leader", "i8"), ("follower", "i8"), ("ahead", "i8"), ("behind", "i8"),  # the regional reward's neighbours
+    # a background car's driver, as the shield models it (0 for an agent): its worst-case braking as a leader
+    # (emergencyDecel), and as a follower its reaction time (tau) and its braking (decel)
+    ("emergency_decel", "f8"), ("tau", "f8"), ("decel", "f8"),
 ])  # fmt: skip
 LANE_CHANGE = record_dtype([("target", "f8"), ("goal", "f8"), ("origin", "f8")])
 """Lateral centres, nan when unset: ``target``, the lane a change is requested into (the lateral rule checks it);

@@ -68,12 +68,12 @@ class HybridSafetyShield:
         if not np.isfinite(v_request).all():
             raise ValueError("certify: v_ll must be finite")
         s = self.constants(float(dt))
-        owner, gap, lead_v = state.rows()
-        solved, fallback = self.solve(s, v, state.cos_heading, v_request, owner, gap, lead_v)
+        owner, gap, lead_v, lead_brake = state.rows()
+        solved, fallback = self.solve(s, v, state.cos_heading, v_request, owner, gap, lead_v, lead_brake)
         out = np.empty(v.shape[0], RESULT)
         certify_rows(
-            s, v, state.cos_heading, v_request, owner, gap, lead_v, state.tl_gap, state.tl_v, state.tr_gap,
-            state.tr_v, state.lane_change, solved, out,
+            s, v, state.cos_heading, v_request, owner, gap, lead_v, lead_brake, state.tl_gap, state.tl_v,
+            state.tl_brake, state.tr_gap, state.tr_v, state.tr_tau, state.tr_brake, state.lane_change, solved, out,
         )  # fmt: skip
         refused = state.lane_change & ~out["lc_allowed"]
         return ShieldResult(
@@ -86,7 +86,7 @@ class HybridSafetyShield:
             solver_fallback=fallback,
         )  # fmt: skip
 
-    def solve(self, s, v, c, v_ll, owner, gap, lead_v) -> tuple[np.ndarray, bool]:
+    def solve(self, s, v, c, v_ll, owner, gap, lead_v, lead_brake) -> tuple[np.ndarray, bool]:
         """(per car, the selected solver's speed before the control limits, or ``CLOSED_FORM``; whether the
         solver failed). The closed form needs no solve; cvxpy solves one variable per row and each car takes
         the minimum over its rows (exact: each row's feasible set is an interval below a bound)."""
@@ -95,7 +95,7 @@ class HybridSafetyShield:
         from .barriers import SpeedConstraint
         from .cvxpy_qp import LongitudinalProgram
 
-        k, w, bound, v_min, v_max, v_ref = program_rows(s, v, c, v_ll, owner, gap, lead_v)
+        k, w, bound, v_min, v_max, v_ref = program_rows(s, v, c, v_ll, owner, gap, lead_v, lead_brake)
         program = self._programs.get(owner.shape[0])
         if program is None:
             program = LongitudinalProgram(owner.shape[0], self.params.slack_weight, self.params.barrier)

@@ -69,6 +69,17 @@ class NeighbourState:
     ahead: Obstacles | None = None
     """Optional: more obstacles ahead than ``lead_gap`` (a lane's dead end, the leaders of both lanes while a car
     moves between them): one barrier row each, and each car's speed is certified against all of its rows."""
+    lead_brake: FloatArray | None = None
+    """Optional: the leader's own worst-case deceleration [m/s², > 0], e.g. a human driver's emergencyDecel; the
+    shield assumes the harsher of it and |a_min|. Default 0: |a_min|. (``ahead`` rows: |a_min|.)"""
+    tl_brake: FloatArray | None = None
+    """Optional: the same for the target-lane leader."""
+    tr_tau: FloatArray | None = None
+    """Optional: the target-rear vehicle's reaction time [s] where it is a human driver, who does not cooperate:
+    the lane change must be safe for it keeping its speed for ``tr_tau`` and then braking at ``tr_brake``. nan
+    (default): a CAV, the barrier's own rule."""
+    tr_brake: FloatArray | None = None
+    """Optional: the human target-rear vehicle's braking [m/s², > 0] (its decel); used where ``tr_tau`` is set."""
 
     def __post_init__(self) -> None:
         v = np.array(self.v, dtype=float, ndmin=1)
@@ -95,6 +106,18 @@ class NeighbourState:
                 )
             setattr(self, gap_name, gap)
             setattr(self, speed_name, speed)
+        for name, default in (("lead_brake", 0.0), ("tl_brake", 0.0), ("tr_tau", np.nan), ("tr_brake", 0.0)):
+            value = _vector(name, getattr(self, name), n, default)
+            if name != "tr_tau" and not (np.all(np.isfinite(value)) and np.all(value >= 0.0)):
+                raise ValueError(f"NeighbourState.{name} must be finite and >= 0 [m/s^2]")
+            setattr(self, name, value)
+        human = ~np.isnan(self.tr_tau)
+        if np.any(self.tr_tau[human] < 0.0) or np.any(~np.isfinite(self.tr_tau[human])):
+            raise ValueError("NeighbourState.tr_tau must be a reaction time >= 0 [s], or nan (a CAV)")
+        if np.any(human & ~(self.tr_brake > 0.0)):
+            raise ValueError(
+                "NeighbourState.tr_brake must be > 0 [m/s^2] where tr_tau is set (a human driver)"
+            )
         self.lane_change = _flags("lane_change", self.lane_change, n)
         self.lc_in_progress = _flags("lc_in_progress", self.lc_in_progress, n)
         if self.ahead is not None and np.any(self.ahead.vehicle >= n):
@@ -102,14 +125,16 @@ class NeighbourState:
                 f"NeighbourState.ahead.vehicle must index the {n} vehicles, got {self.ahead.vehicle}"
             )
 
-    def rows(self) -> tuple[IntArray, FloatArray, FloatArray]:
-        """(owner, gap, speed) of every obstacle row: each vehicle's leader first, then ``ahead``."""
+    def rows(self) -> tuple[IntArray, FloatArray, FloatArray, FloatArray]:
+        """(owner, gap, speed, worst-case braking) of every obstacle row: each vehicle's leader first, then
+        ``ahead``."""
         owner = np.arange(len(self))
         if self.ahead is None:
-            return owner, self.lead_gap, self.lead_v
+            return owner, self.lead_gap, self.lead_v, self.lead_brake
         more = self.ahead
         return (np.concatenate([owner, more.vehicle]), np.concatenate([self.lead_gap, more.gap]),
-                np.concatenate([self.lead_v, more.v]))  # fmt: skip
+                np.concatenate([self.lead_v, more.v]),
+                np.concatenate([self.lead_brake, np.zeros(more.vehicle.shape[0])]))  # fmt: skip
 
     def __len__(self) -> int:
         return self.v.shape[0]

@@ -15,7 +15,7 @@ import numpy as np
 
 from marl_hss_sumo.jit import jit
 
-from .common import BIG, CvxpyRows, _max, _min
+from .common import BIG, CvxpyRows, _max, _min, worst_speed
 
 if TYPE_CHECKING:
     from ..params import ShieldParams
@@ -32,15 +32,30 @@ def beta(params: ShieldParams) -> float:
 
 
 @jit
-def stopping_excess(s, v_follower, v_leader):
-    """max(0, v_f² - v_l²)/(2|a_min|): how much further the follower needs to stop when both brake at a_min."""
-    return _max(v_follower * v_follower - v_leader * v_leader, 0.0) / (2.0 * s.brake)
+def excess(v_follower, v_leader, brake):
+    """max(0, v_f² - v_l²)/(2·brake): how much further the follower needs to stop when both brake at ``brake``."""
+    return _max(v_follower * v_follower - v_leader * v_leader, 0.0) / (2.0 * brake)
 
 
 @jit
-def leader_row(s, gap, v, lead_v, c):
-    """(k, w, K, H(t)) of (*) w.r.t. a vehicle ``gap`` ahead at speed ``lead_v`` (gap = +inf: none, K = +inf)."""
-    w = _max(lead_v + s.a_min * s.dt, 0.0)
+def stopping_excess(s, v_follower, v_leader):
+    """max(0, v_f² - v_l²)/(2|a_min|): how much further the follower needs to stop when both brake at a_min."""
+    return excess(v_follower, v_leader, s.brake)
+
+
+@jit
+def leader_row(s, gap, v, lead_v, c, lead_brake):
+    """(k, w, K, H(t)) of (*) w.r.t. a vehicle ``gap`` ahead at speed ``lead_v`` (gap = +inf: none, K = +inf) that
+    brakes at worst at D = max(``lead_brake``, |a_min|).
+
+    With D > |a_min| the stopping excess is max(0, v²/(2|a_min|) - v_o²/(2D)) = beta·max(0, v² - rho·v_o²),
+    rho = |a_min|/D, so the returned w (the speed whose square enters g) is w·sqrt(rho); K keeps the true w."""
+    w = worst_speed(s, lead_v, lead_brake)
+    if lead_brake > s.brake:  # a leader that brakes harder than the ego can (docs/shield.md §5d)
+        rho = s.brake / lead_brake
+        reserve = s.tau * v + _max(v * v - rho * lead_v * lead_v, 0.0) / (2.0 * s.brake)
+        bound = s.decay * (gap - s.x_buff) + s.dt * w + (1.0 - s.decay) * reserve
+        return c * s.dt + s.tau, w * math.sqrt(rho), bound, gap - s.x_buff - reserve
     reserve = s.tau * v + stopping_excess(s, v, lead_v)  # the speed-dependent part of x_safe now
     # K = Δx + dt·w - x_buff - (1 - eta)·H(t), regrouped so that Δx = +inf gives K = +inf (not inf - inf)
     bound = s.decay * (gap - s.x_buff) + s.dt * w + (1.0 - s.decay) * reserve
@@ -69,17 +84,26 @@ def barrier_speed(s, k, w, bound):
 @jit
 def rear_row(s, gap, v_rear, v, c, v_next):
     """(H(t), H(t+1), H(t+1) + (eta - 1)·H(t)) of the target-rear vehicle ``gap`` behind the ego, the ego moving
-    at ``v_next``."""
+    at ``v_next``: a follower that reacts after tau and brakes at |a_min|, behind an ego braking at |a_min|."""
+    return follower_row(s, gap, v_rear, v, c, v_next, s.tau, s.brake)
+
+
+@jit
+def follower_row(s, gap, v_rear, v, c, v_next, tau, brake):
+    """:func:`rear_row` for a follower that keeps its speed for ``tau`` and then brakes at ``brake``, behind an ego
+    that brakes no harder than ``brake``: x_safe = tau·v_r + x_buff + max(0, v_r² - v_e²)/(2·brake), the rear
+    vehicle accelerating at a_max over the step. With (tau, |a_min|) it is the CAV follower's row; with a human
+    driver's (tau, decel), the rule for a human follower (docs/shield.md, among human drivers)."""
     v_rear_next = v_rear + s.a_max * s.dt
     closing = s.dt * (c * v_next - v_rear_next)  # change of the gap over the step
-    excess_now = stopping_excess(s, v_rear, v)
-    excess_next = stopping_excess(s, v_rear_next, v_next)
-    h_now = gap - s.tau * v_rear - s.x_buff - excess_now
-    h_next = gap + closing - s.tau * v_rear_next - s.x_buff - excess_next
+    excess_now = excess(v_rear, v, brake)
+    excess_next = excess(v_rear_next, v_next, brake)
+    h_now = gap - tau * v_rear - s.x_buff - excess_now
+    h_next = gap + closing - tau * v_rear_next - s.x_buff - excess_next
     # regrouped so that gap = +inf gives +inf, not inf - inf
     decay = (
-        s.decay * (gap - s.x_buff) + closing - s.tau * v_rear_next - excess_next
-        + (1.0 - s.decay) * (s.tau * v_rear + excess_now)
+        s.decay * (gap - s.x_buff) + closing - tau * v_rear_next - excess_next
+        + (1.0 - s.decay) * (tau * v_rear + excess_now)
     )  # fmt: skip
     return h_now, h_next, decay
 

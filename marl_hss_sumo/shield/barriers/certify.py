@@ -72,20 +72,29 @@ def next_barrier(s, h_now, decay):
 
 
 @jit
-def lane_change(s, v, c, v_safe, tl_gap, tl_v, tr_gap, tr_v):
+def lane_change(s, v, c, v_safe, tl_gap, tl_v, tl_brake, tr_gap, tr_v, tr_tau, tr_brake):
     """Paper Eq. 20-21 at the certified speed: (allowed, h_tl, h_tl(t+1), h_tr, h_tr(t+1)). Both neighbours need
-    h(t) >= 0 and the invariance condition (+inf: nobody there)."""
-    k, w, bound, h_tl = leader_row(s, tl_gap, v, tl_v, c)
+    h(t) >= 0 and the invariance condition (+inf: nobody there). The target lead brakes at worst at
+    max(``tl_brake``, |a_min|). A rear vehicle with a reaction time ``tr_tau`` (a human driver; nan: a CAV, the
+    barrier's own rule) must stay safe keeping its speed for ``tr_tau`` and then braking at ``tr_brake``."""
+    k, w, bound, h_tl = leader_row(s, tl_gap, v, tl_v, c, tl_brake)
     tl_decay = bound - lhs(s, k, w, v_safe)
-    h_tr, h_tr_next, tr_decay = rear_row(s, tr_gap, tr_v, v, c, v_safe)
+    if tr_tau == tr_tau:  # a human follower: it does not cooperate, its own reaction time and braking
+        h_tr, h_tr_next, tr_decay = braking.follower_row(s, tr_gap, tr_v, v, c, v_safe, tr_tau, tr_brake)
+    else:
+        h_tr, h_tr_next, tr_decay = rear_row(s, tr_gap, tr_v, v, c, v_safe)
     worst = _min(_min(h_tl, tl_decay), _min(h_tr, tr_decay))
     return worst >= -s.tolerance, h_tl, next_barrier(s, h_tl, tl_decay), h_tr, h_tr_next
 
 
 @jit
-def certify_rows(s, v, c, v_ll, owner, gap, lead_v, tl_gap, tl_v, tr_gap, tr_v, changing, solved, out):
+def certify_rows(
+    s, v, c, v_ll, owner, gap, lead_v, lead_brake, tl_gap, tl_v, tl_brake, tr_gap, tr_v, tr_tau, tr_brake, changing,
+    solved, out,
+):  # fmt: skip
     """The shield for n cars (``v``, ``c``, ``v_ll``, the target-lane neighbours and ``changing``: length n) and
-    their obstacle rows (``owner``, ``gap``, ``lead_v``: row r is an obstacle ahead of car ``owner[r]``). A car
+    their obstacle rows (``owner``, ``gap``, ``lead_v``, ``lead_brake``: row r is an obstacle ahead of car
+    ``owner[r]`` that brakes at worst at max(lead_brake, |a_min|); :func:`lane_change` for the others). A car
     without a row is unconstrained. ``solved``: per car, a solver's answer to use instead of the closed form
     (nan: none), or :data:`CLOSED_FORM`. Writes ``out``, a ``RESULT`` array of length n (the caller's: numba
     would rebuild the record dtype to return one, ≈ 40 µs), the lateral rule evaluated at each car's final v_safe."""
@@ -96,7 +105,7 @@ def certify_rows(s, v, c, v_ll, owner, gap, lead_v, tl_gap, tl_v, tr_gap, tr_v, 
         row.slack = 0.0
     for r in range(owner.shape[0]):
         row = out[owner[r]]
-        k, w, bound, h_now = leader_row(s, gap[r], v[owner[r]], lead_v[r], c[owner[r]])
+        k, w, bound, h_now = leader_row(s, gap[r], v[owner[r]], lead_v[r], c[owner[r]], lead_brake[r])
         row.v_barrier = _min(row.v_barrier, barrier_speed(s, k, w, bound))
         row.h_lead = _min(row.h_lead, h_now)
     for i in range(n):
@@ -117,24 +126,25 @@ def certify_rows(s, v, c, v_ll, owner, gap, lead_v, tl_gap, tl_v, tr_gap, tr_v, 
         )
         if changing[i]:
             row.lc_allowed, row.h_tl, row.h_tl_next, row.h_tr, row.h_tr_next = lane_change(
-                s, v[i], c[i], row.v_safe, tl_gap[i], tl_v[i], tr_gap[i], tr_v[i]
-            )
+                s, v[i], c[i], row.v_safe, tl_gap[i], tl_v[i], tl_brake[i], tr_gap[i], tr_v[i], tr_tau[i],
+                tr_brake[i],
+            )  # fmt: skip
     for r in range(owner.shape[0]):  # telemetry at the certified speed
         row = out[owner[r]]
-        k, w, bound, h_now = leader_row(s, gap[r], v[owner[r]], lead_v[r], c[owner[r]])
+        k, w, bound, h_now = leader_row(s, gap[r], v[owner[r]], lead_v[r], c[owner[r]], lead_brake[r])
         decay = bound - lhs(s, k, w, row.v_safe)
         row.slack = _max(row.slack, _max(-decay, 0.0))  # the barrier shortfall (1 - eta)·h(t) - h(t+1) [m]
         row.h_lead_next = _min(row.h_lead_next, next_barrier(s, h_now, decay))
 
 
 @jit
-def program_rows(s, v, c, v_ll, owner, gap, lead_v):
+def program_rows(s, v, c, v_ll, owner, gap, lead_v, lead_brake):
     """(k, w, K, v_min, v_max, v_ref) of every row, for a solver that takes (*) as data (cvxpy)."""
     rows = owner.shape[0]
     out = np.empty((6, rows))
     for r in range(rows):
         i = owner[r]
-        out[0, r], out[1, r], out[2, r], _ = leader_row(s, gap[r], v[i], lead_v[r], c[i])
+        out[0, r], out[1, r], out[2, r], _ = leader_row(s, gap[r], v[i], lead_v[r], c[i], lead_brake[r])
         out[3, r], out[4, r], out[5, r] = limits(s, v[i], v_ll[i])
     return out
 
@@ -155,10 +165,10 @@ class SpeedConstraint:
 
 
 @jit
-def _leader_rows(s, gap, v, lead_v, c):
+def _leader_rows(s, gap, v, lead_v, c, lead_brake):
     out = np.empty((5, gap.shape[0]))
     for i in range(gap.shape[0]):
-        k, w, bound, h_now = leader_row(s, gap[i], v[i], lead_v[i], c[i])
+        k, w, bound, h_now = leader_row(s, gap[i], v[i], lead_v[i], c[i], lead_brake[i])
         out[0, i], out[1, i], out[2, i], out[3, i], out[4, i] = (
             k,
             w,
@@ -170,14 +180,16 @@ def _leader_rows(s, gap, v, lead_v, c):
 
 
 def leader_constraint(
-    params: ShieldParams, dt: float, gap, v_ego, v_leader, cos_heading=1.0
+    params: ShieldParams, dt: float, gap, v_ego, v_leader, cos_heading=1.0, lead_brake=0.0
 ) -> SpeedConstraint:
-    """(*) w.r.t. a vehicle ahead, for arrays (or scalars) of gaps and speeds."""
+    """(*) w.r.t. a vehicle ahead, for arrays (or scalars) of gaps and speeds; ``lead_brake``: the leader's own
+    worst-case deceleration where it is harsher than |a_min| (0: |a_min|)."""
     s = constants(params, dt)
-    gap, v_ego, v_leader, cos_heading = (
-        np.array(a, dtype=float).reshape(-1) for a in np.broadcast_arrays(gap, v_ego, v_leader, cos_heading)
+    gap, v_ego, v_leader, cos_heading, lead_brake = (
+        np.array(a, dtype=float).reshape(-1)
+        for a in np.broadcast_arrays(gap, v_ego, v_leader, cos_heading, lead_brake)
     )
-    k, w, bound, h_now, v_cbf = _leader_rows(s, gap, v_ego, v_leader, cos_heading)
+    k, w, bound, h_now, v_cbf = _leader_rows(s, gap, v_ego, v_leader, cos_heading, lead_brake)
     return SpeedConstraint(k, float(s["beta"]), w, bound, h_now, v_cbf, params.barrier)
 
 

@@ -4,10 +4,10 @@ whose code the constants record carries (``s.barrier``, its place in :data:`.reg
 numba cannot call through a table of functions, so each switch is written out from the registry when this
 module loads; with ``paper`` and ``braking`` registered, ``leader_row`` reads
 
-    def leader_row(s, gap, v, lead_v, c):
+    def leader_row(s, gap, v, lead_v, c, lead_brake):
         if s.barrier == 0:
-            return paper_leader_row(s, gap, v, lead_v, c)
-        return braking_leader_row(s, gap, v, lead_v, c)
+            return paper_leader_row(s, gap, v, lead_v, c, lead_brake)
+        return braking_leader_row(s, gap, v, lead_v, c, lead_brake)
 
 The last barrier answers any other code; :func:`.certify.constants` writes registered codes only.
 """
@@ -21,7 +21,7 @@ from marl_hss_sumo.jit import jit
 from .registry import BARRIERS, NAMES
 
 ROW_KINDS = {
-    "leader_row": "gap, v, lead_v, c",
+    "leader_row": "gap, v, lead_v, c, lead_brake",
     "lhs": "k, w, v",
     "barrier_speed": "k, w, bound",
     "rear_row": "gap, v_rear, v, c, v_next",

@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING
 
 from marl_hss_sumo.jit import jit
 
-from .common import CvxpyRows, _max
+from .common import CvxpyRows, worst_speed
 
 if TYPE_CHECKING:
     from ..params import ShieldParams
@@ -27,9 +27,10 @@ def beta(params: ShieldParams) -> float:
 
 
 @jit
-def leader_row(s, gap, v, lead_v, c):
-    """(k, w, K, h(t)) of (*) w.r.t. a vehicle ``gap`` ahead at speed ``lead_v`` (gap = +inf: none, K = +inf)."""
-    w = _max(lead_v + s.a_min * s.dt, 0.0)
+def leader_row(s, gap, v, lead_v, c, lead_brake):
+    """(k, w, K, h(t)) of (*) w.r.t. a vehicle ``gap`` ahead at speed ``lead_v`` (gap = +inf: none, K = +inf) that
+    brakes at worst at max(``lead_brake``, |a_min|)."""
+    w = worst_speed(s, lead_v, lead_brake)
     h_now = gap - s.tau * v - s.x_buff
     return c * s.dt, w, s.decay * h_now + s.dt * w, h_now
 

@@ -5,7 +5,8 @@ its *code*, the integer that the kernels' constants record carries (``s.barrier`
 :mod:`.dispatch` switches on. What a module defines:
 
 - ``decay(params)``, ``beta(params)``: its CBF decay rate and the quadratic coefficient of (*) (0: linear);
-- ``leader_row(s, gap, v, lead_v, c) -> (k, w, K, h)``: (*) w.r.t. an obstacle ahead, with ``lhs(s, k, w, v)``,
+- ``leader_row(s, gap, v, lead_v, c, lead_brake) -> (k, w, K, h)``: (*) w.r.t. an obstacle ahead that brakes at
+  worst at max(lead_brake, |a_min|), with ``lhs(s, k, w, v)``,
   g(v), and ``barrier_speed(s, k, w, K)``, v_cbf (compiled, scalar);
 - ``rear_row(s, gap, v_rear, v, c, v_next) -> (h, h_next, h_next + (eta - 1)·h)``: the target-rear vehicle
   of the lateral rule (compiled, scalar);
