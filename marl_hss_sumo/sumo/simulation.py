@@ -34,6 +34,7 @@ LANE_NAMES = ("main", "acceleration", "ramp")  # by lane code
 _LIBSUMO_OWNER: weakref.ref | None = None  # the Simulation holding this process's one libsumo instance
 SPAWN_TOLERANCE = 0.1  # [m] how far from its requested position SUMO may insert a car
 LANE_END_TOLERANCE = 0.05  # [m] SUMO stops a car exactly at the dead end; within this it has hit the wall
+OFF_CENTRE = 0.05  # [m] a car whose centre is further than this from both lane centres is moving sideways
 VTYPE_ID = "cav"
 # human drivers (scenario traffic.hdv): SUMO's car-following and SL2015 models, its safety on
 HDV_VTYPE_ID = "hdv"
@@ -118,9 +119,32 @@ class Crash:
     names: tuple[str, ...]
     kind: str  # "rear-end", "side" or "lane-end"
     time: float
-    cause: str = (
-        "cav"  # the kind of the car that caused it (SUMO's collider), "cav" or "hdv"; a lane end: "cav"
-    )
+    cause: str = "cav"
+    """Who caused it: "cav" (a CAV was outside its own constraints: it ran into the car ahead, or moved sideways
+    into the other; a lane end; any crash between two CAVs) or "hdv" (the CAV was hit while within its own
+    constraints: a human driver ran into it from behind, or moved sideways into it). :func:`crash_cause`."""
+
+
+def _moving_sideways(y: float) -> bool:
+    """Whether a car at lateral position ``y`` is between lanes (off both lane centres by more than OFF_CENTRE)."""
+    return min(abs(y - road.MAIN_LANE_Y), abs(y - road.ACCEL_LANE_Y)) > OFF_CENTRE
+
+
+def crash_cause(kind: str, cars: tuple[tuple[bool, float, float], ...], collider_is_hdv: bool) -> str:
+    """Who caused a crash of ``kind`` between ``cars`` ((is an HDV, x, y) each, the step before): "hdv" only when a
+    human driver did it to a CAV that stayed within its own constraints, else "cav" (docs/shield.md, among human
+    drivers). A rear-end is the follower's (the car behind, by its front bumper); a side collision is the car's
+    that was moving sideways (off both lane centres) while the other was not; when both or neither were, the
+    kind of SUMO's collider decides."""
+    if len(cars) != 2 or cars[0][0] == cars[1][0]:  # one kind: two CAVs, or two human drivers
+        return "hdv" if all(car[0] for car in cars) else "cav"
+    if kind == "rear-end":
+        follower = min(cars, key=lambda car: car[1])
+        return "hdv" if follower[0] else "cav"
+    moving = [car for car in cars if _moving_sideways(car[2])]
+    if len(moving) == 1:
+        return "hdv" if moving[0][0] else "cav"
+    return "hdv" if collider_is_hdv else "cav"
 
 
 @dataclass
@@ -670,13 +694,20 @@ class Simulation:
                 continue
             seen.update(new)
             kind = "side" if collision.type == "side" else "rear-end"
+            collider = self._name.get(collision.collider)
+            cause = "hdv" if collider in self._background else "cav"
             if before is not None and len(pair) == 2:
                 where = before.index()
                 if pair[0] in where and pair[1] in where:
                     lateral = abs(before.y[where[pair[0]]] - before.y[where[pair[1]]])
                     kind = "rear-end" if lateral < 0.5 * self.scenario.vehicle.width else "side"
-            collider = self._name.get(collision.collider)
-            cause = "hdv" if collider in self._background else "cav"
+                    if self._background:  # mixed traffic: who caused it (pure CAV traffic: always a CAV)
+                        at = [where[name] for name in pair]
+                        cars = tuple(
+                            (name in self._background, float(before.x[i]), float(before.y[i]))
+                            for name, i in zip(pair, at, strict=True)
+                        )
+                        cause = crash_cause(kind, cars, collider in self._background)
             events.crashes.append(Crash(new, kind, time, cause))
         for sumo_id, name in list(self._name.items()):
             if name in seen:
