@@ -23,7 +23,9 @@ BRAKING = HybridSafetyShield(ShieldParams(barrier="braking"))
 ONE_HDV = ["traffic.hdv.main_count_draws=[[0, 1]]", "traffic.hdv.sigma=0", "shield.barrier=braking"]
 
 
-def _follow(lead_brake: float, hard: float, v0: float, gap0: float, cruise_s: float = 5.0) -> tuple[float, float]:
+def _follow(
+    lead_brake: float, hard: float, v0: float, gap0: float, cruise_s: float = 5.0
+) -> tuple[float, float, float]:
     """Ego asking for a_max behind a leader that cruises at v0 for ``cruise_s`` and then brakes at ``hard`` to a
     stop; the shield told that the leader brakes at worst at ``lead_brake``. Returns (min gap, min TH while the
     ego moves, min of the true barrier: h_b with the leader's real braking)."""
@@ -37,7 +39,9 @@ def _follow(lead_brake: float, hard: float, v0: float, gap0: float, cruise_s: fl
         min_gap = min(min_gap, gap)
         if v_e > 0.1:
             min_th = min(min_th, gap / v_e)
-        min_h = min(min_h, float(leader_constraint(BRAKING.params, DT, gap, v_e, v_l, lead_brake=hard).h_now[0]))
+        min_h = min(
+            min_h, float(leader_constraint(BRAKING.params, DT, gap, v_e, v_l, lead_brake=hard).h_now[0])
+        )
     return min_gap, min_th, min_h
 
 
@@ -79,7 +83,10 @@ def test_the_lateral_rule_takes_a_human_followers_reaction_and_braking():
 def test_a_cut_in_in_front_of_an_hdv_is_refused_in_front_of_a_cav_allowed(barrier):
     """The env's rows: a CAV on the acceleration lane asks to merge 15 m ahead of a car at its speed."""
     scenario = load_scenario("mixed-moderate", [f"shield.barrier={barrier}"])
-    road, shield = road_constants(scenario, scenario.step_length), constants(scenario.shield, scenario.step_length)
+    road, shield = (
+        road_constants(scenario, scenario.step_length),
+        constants(scenario.shield, scenario.step_length),
+    )
     verdicts = []
     for human in (False, True):
         cars = np.zeros(2, CAR)
@@ -135,7 +142,9 @@ def test_an_hdv_braking_at_its_emergency_decel_is_never_rear_ended_by_the_shield
             min_th = min(min_th, infos["cav_0"]["time_headway"])
             speeds.append(vehicle.getSpeed(hdv))
             car = env.view().cars[0]  # the braking barrier with the human driver's own hardest braking
-            h = leader_constraint(env.scenario.shield, env.dt, car["headway_gap"], car["speed"], speeds[-1], 1, 16.0)
+            h = leader_constraint(
+                env.scenario.shield, env.dt, car["headway_gap"], car["speed"], speeds[-1], 1, 16.0
+            )
             min_h = min(min_h, float(h.h_now[0]))
             if not env.agents or speeds[-1] == 0.0 and infos["cav_0"]["speed"] < 0.1:
                 break
