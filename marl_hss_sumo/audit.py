@@ -220,6 +220,20 @@ class EpisodeRecord:
     worst: Moment | None
     first_infeasible: Moment | None = None
     """The first car whose QP was infeasible (its time headway at that step)."""
+    crash_causes: dict[str, int] = field(default_factory=dict)
+    """Collisions by who caused them (``Crash.cause``): "cav" (the shield failed) and "hdv" (a human driver hit a
+    CAV within its own constraints). Empty: every collision is a CAV's (pure CAV traffic)."""
+    first_crash: dict[str, Moment] = field(default_factory=dict)
+    """Per cause, the episode's first crash of it: the crashed car at the start of that policy step."""
+
+    def caused(self, cause: str) -> int:
+        """The collisions caused by ``cause`` ("cav" or "hdv")."""
+        if not self.crash_causes:
+            return self.collisions if cause == "cav" else 0
+        return int(self.crash_causes.get(cause, 0))
+
+
+CAUSES = ("cav", "hdv")
 
 
 class CommandProbe:
@@ -292,6 +306,8 @@ def run_episode(
     if probe is not None:
         probe.reset()
     worst_th, worst, worst_moment, first_infeasible, step = math.inf, None, None, None, 0
+    first_crash: dict[str, Moment] = {}
+    caused = dict.fromkeys(CAUSES, 0.0)
     while env.agents:
         before = env.sim.kinematics()
         actions = act(env, rng, observations) if isinstance(act, ActorPolicy) else act(env, rng)
@@ -301,6 +317,15 @@ def run_episode(
                 worst_th, worst = info["time_headway"], (step, agent)
             if first_infeasible is None and info["infeasible"]:
                 first_infeasible = _moment(env, before, seed, step, agent, info["time_headway"])
+        crashed = [agent for agent, info in infos.items() if info["crash"]]
+        if crashed:  # who caused it: the episode's counts by cause, before and after this step
+            now = env.episode_metrics()
+            for cause in CAUSES:
+                count = now.get(f"crashes_{cause}_caused", now["crashes"] if cause == "cav" else 0.0)
+                if count > caused[cause] and cause not in first_crash:
+                    agent = crashed[0]
+                    first_crash[cause] = _moment(env, before, seed, step, agent, infos[agent]["time_headway"])
+                caused[cause] = count
         if worst is not None and worst[0] == step:
             worst_moment = _moment(env, before, seed, step, worst[1], worst_th)
         step += 1
@@ -328,6 +353,10 @@ def run_episode(
         jerk_count=probe.jerk_count if probe is not None else 0,
         worst=worst_moment,
         first_infeasible=first_infeasible,
+        crash_causes={cause: int(metrics.get(f"crashes_{cause}_caused", 0.0)) for cause in CAUSES}
+        if "crashes_cav_caused" in metrics
+        else {},
+        first_crash=first_crash,
     )
 
 
@@ -365,6 +394,15 @@ class AuditResult:
     worst: Moment | None = None
     first_infeasible: Moment | None = None
     """The first infeasible QP of the case's first episode that had one."""
+    crashes_cav_caused: int = 0
+    """Collisions a CAV caused (it was outside its own constraints: the shield failed)."""
+    crashes_hdv_caused: int = 0
+    """Collisions a human driver caused (it hit a CAV that was within its own constraints)."""
+    first_cav_caused: Moment | None = None
+    """The first CAV-caused collision (the crashed car at the start of that policy step), of the case's first
+    episode that had one."""
+    first_hdv_caused: Moment | None = None
+    """The same for the HDV-caused collisions."""
     case: str = ""
     overrides: list[str] = field(default_factory=list)
 
@@ -410,6 +448,10 @@ def summarise(
         unsafe_start_min_time_headway=min((r.min_time_headway for r in unsafe_start), default=math.inf),
         worst=worst_record.worst if worst_record is not None else None,
         first_infeasible=next((r.first_infeasible for r in records if r.first_infeasible is not None), None),
+        crashes_cav_caused=sum(r.caused("cav") for r in records),
+        crashes_hdv_caused=sum(r.caused("hdv") for r in records),
+        first_cav_caused=next((r.first_crash["cav"] for r in records if "cav" in r.first_crash), None),
+        first_hdv_caused=next((r.first_crash["hdv"] for r in records if "hdv" in r.first_crash), None),
     )
 
 
@@ -450,15 +492,21 @@ BARRIERS = (*barrier_registry.NAMES, "none")  # every registered barrier; none: 
 AUDIT_INITIAL_SPEED = "traffic.initial_speed=[20.0, 30.0]"
 
 
+HDV_BEHAVIOURS = ("cautious", "normal", "aggressive")  # the human drivers' presets (scenario.HDV_PRESETS)
+
+
 @dataclass(frozen=True)
 class AuditCase:
     density: str
     barrier: str  # a registered barrier, or none (no shield)
     policy: str
+    scenario: str = ""  # the case's own scenario (a grid over scenarios); "": the grid's
+    hdv: str = ""  # the human drivers' preset (traffic.hdv.behaviour); "": the scenario's own
 
     @property
     def label(self) -> str:
-        return f"{self.density}/{self.barrier}/{self.policy}"
+        head = "/".join(part for part in (self.scenario, f"hdv-{self.hdv}" if self.hdv else "") if part)
+        return f"{head}/" * bool(head) + f"{self.density}/{self.barrier}/{self.policy}"
 
     @property
     def shield(self) -> str:
@@ -470,7 +518,9 @@ class AuditCase:
         from marl_hss_sumo.scenario import load_scenario, spawn_noise_limit
 
         barrier = "braking" if self.barrier == "none" else self.barrier
-        base = [*DENSITIES[self.density], AUDIT_INITIAL_SPEED, *extra, f"shield.barrier={barrier}"]
+        scenario = self.scenario or scenario
+        hdv = [f"traffic.hdv.behaviour={self.hdv}"] if self.hdv else []
+        base = [*DENSITIES[self.density], AUDIT_INITIAL_SPEED, *hdv, *extra, f"shield.barrier={barrier}"]
         limit = spawn_noise_limit(load_scenario(scenario, [*base, "traffic.spawn_noise=0"]))
         noise = math.floor(limit.noise * 100) / 100  # a hair inside the limit: h(0) >= 0
         return [*base, f"traffic.spawn_noise={noise}"]
@@ -478,9 +528,14 @@ class AuditCase:
 
 def grid(
     densities: Iterable[str] = tuple(DENSITIES), barriers: Iterable[str] = BARRIERS,
-    policies: Iterable[str] = POLICIES,
+    policies: Iterable[str] = POLICIES, scenarios: Iterable[str] = ("",), hdvs: Iterable[str] = ("",),
 ) -> list[AuditCase]:  # fmt: skip
-    return [AuditCase(d, b, p) for d in densities for b in barriers for p in policies]
+    """Every combination; ``scenarios`` and ``hdvs`` (the human drivers' presets, mixed scenarios only) are axes
+    too, ("",) meaning the grid's one scenario and its own drivers."""
+    return [
+        AuditCase(d, b, p, s, h)
+        for s in scenarios for h in hdvs for d in densities for b in barriers for p in policies
+    ]  # fmt: skip
 
 
 _WORKER_ENV: tuple[tuple, MergeEnv, CommandProbe] | None = None
@@ -534,8 +589,14 @@ def run_grid(
             )
         try:
             overrides = case.overrides(scenario, extra)
+            resolved = load_scenario(case.scenario or scenario, overrides)
+            if case.hdv and not resolved.traffic.hdv.enabled:
+                raise ValueError(
+                    f"the HDV preset {case.hdv!r} needs human drivers, but {resolved.name} has none: use a mixed "
+                    "scenario (mixed-light, mixed-moderate, mixed-moderate-aggressive) or set traffic.hdv.share"
+                )
             if case.policy in by_name:
-                check_fits(by_name[case.policy].actor, load_scenario(scenario, overrides))
+                check_fits(by_name[case.policy].actor, resolved)
         except ScenarioError as err:
             raise ScenarioError(f"case {case.label}: {err}") from None
         except ValueError as err:
@@ -552,7 +613,12 @@ def run_grid(
     context = multiprocessing.get_context("spawn")  # a fresh interpreter: one libsumo per worker process
     with ProcessPoolExecutor(max_workers=max(1, workers), mp_context=context) as pool:
         futures = [
-            (case, pool.submit(_run_chunk, scenario, case, overrides, seeds, by_name.get(case.policy)))
+            (
+                case,
+                pool.submit(
+                    _run_chunk, case.scenario or scenario, case, overrides, seeds, by_name.get(case.policy)
+                ),
+            )
             for case, overrides, seeds in tasks
         ]
         for case, future in futures:  # in submission order: each case's records come in seed order
@@ -568,7 +634,7 @@ def run_grid(
     for case, overrides in plans:
         label = case.label
         result = summarise(
-            records[label], scenario=f"{scenario}/{case.density}", shield=case.shield,
+            records[label], scenario=f"{case.scenario or scenario}/{case.density}", shield=case.shield,
             barrier=case.barrier if case.shield == "hss" else "-", policy=case.policy,
             # worker time shared out by simulated steps (chunks interleave across workers)
             elapsed=total * max(1, workers) * steps[label] / all_steps,
@@ -587,16 +653,18 @@ def audit_markdown(results, episodes: int, seed: int, elapsed: float, command: s
         "",
         *([*(f"- {policy.describe()}" for policy in trained), ""] if trained else []),
         "| case | collisions (rear-end/side/lane-end) | episodes with a collision | min TH [s] | infeasible QPs "
+        "| caused by a CAV / by an HDV "
         "| unsafe starts | LC steps past the border despite a failed check | speed [m/s] | merge rate | max decel [m/s²] "
         "| RMS jerk [m/s³] | worst moment |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in results:
         k = r.crash_kinds
         where = moment_text(r.worst)
         lines.append(
             f"| {r.case} | {r.collisions} ({k['rear-end']}/{k['side']}/{k['lane-end']}) | "
-            f"{r.episodes_with_collision} | {r.min_time_headway:.3f} | {r.infeasible_qps} | {r.unsafe_starts} | "
+            f"{r.episodes_with_collision} | {r.min_time_headway:.3f} | {r.infeasible_qps} | "
+            f"{r.crashes_cav_caused} / {r.crashes_hdv_caused} | {r.unsafe_starts} | "
             f"{r.commits_despite_check} | "
             f"{r.avg_speed:.2f} | {r.merge_rate:.3f} | {r.max_decel:.1f} | {r.rms_jerk:.1f} | {where} |"
         )
@@ -604,6 +672,15 @@ def audit_markdown(results, episodes: int, seed: int, elapsed: float, command: s
     if infeasible:
         lines += ["", "First infeasible QP per case (TH at that policy step):", ""]
         lines += [f"- {r.case}: {moment_text(r.first_infeasible)}" for r in infeasible]
+    for cause, title in (
+        ("cav", "CAV-caused (the shield failed)"),
+        ("hdv", "HDV-caused (a human hit a CAV)"),
+    ):
+        moments = [(r, getattr(r, f"first_{cause}_caused")) for r in results]
+        moments = [(r, m) for r, m in moments if m is not None]
+        if moments:
+            lines += ["", f"First {title} collision per case (the crashed CAV at that step's start):", ""]
+            lines += [f"- {r.case}: {moment_text(m)}" for r, m in moments]
     return "\n".join(lines) + "\n"
 
 
@@ -632,7 +709,13 @@ def write_audit(out: Path, results, records, markdown: str) -> None:
         for r in recs:
             row = {
                 "case": label,
-                **{k: v for k, v in dataclasses.asdict(r).items() if k not in ("worst", "first_infeasible")},
+                **{
+                    k: v
+                    for k, v in dataclasses.asdict(r).items()
+                    if k not in ("worst", "first_infeasible", "crash_causes", "first_crash")
+                },
+                "crashes_cav_caused": r.caused("cav"),
+                "crashes_hdv_caused": r.caused("hdv"),
             }
             for name in ("worst", "first_infeasible"):
                 moment = getattr(r, name)

@@ -172,3 +172,28 @@ def test_an_hdv_that_runs_into_a_cav_from_behind_is_the_hdvs_crash():
         assert metrics["crashes_hdv_caused"] == 1.0 and metrics["crashes_cav_caused"] == 0.0
     finally:
         env.close()
+
+
+@pytest.mark.sumo
+def test_the_audit_takes_scenarios_and_hdv_presets_as_axes_and_counts_causes_apart(invoke, tmp_path):
+    import pandas as pd
+
+    out = tmp_path / "audit"
+    result = invoke("audit", "--scenarios", "mixed-moderate-aggressive", "--hdv-behaviours", "cautious,aggressive",
+                    "--episodes", "1", "--densities", "moderate", "--barriers", "braking", "--policies",
+                    "aggressive", "--workers", "1", "--out", out)  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    table = (out / "audit.md").read_text()
+    for preset in ("cautious", "aggressive"):
+        assert f"mixed-moderate-aggressive/hdv-{preset}/moderate/braking/aggressive" in table
+    assert "caused by a CAV / by an HDV" in table
+    episodes = pd.read_csv(out / "episodes.csv")
+    assert len(episodes) == 2 and {"crashes_cav_caused", "crashes_hdv_caused"} <= set(episodes.columns)
+
+
+def test_the_audit_refuses_hdv_presets_without_human_drivers_in_one_line(invoke):
+    result = invoke("audit", "--scenario", "moderate", "--hdv-behaviours", "normal", "--episodes", "1",
+                    "--densities", "moderate", "--barriers", "braking", "--policies", "random")  # fmt: skip
+    assert result.returncode != 0 and "mixed scenario" in result.stderr and "Traceback" not in result.stderr
+    result = invoke("audit", "--scenarios", "mixed-light", "--hdv-behaviours", "reckless")
+    assert result.returncode != 0 and "cautious, normal, aggressive" in result.stderr

@@ -146,6 +146,20 @@ def audit(
             "checkpoint, or trained:RUN/checkpoints/last.pt; greedy, or sampling with trained:RUN:stochastic)."
         ),
     ] = "random,aggressive,adversarial",
+    scenarios: Annotated[
+        str | None,
+        typer.Option(
+            help="Comma-separated scenarios as a grid axis (e.g. mixed-light,mixed-moderate); "
+            "instead of --scenario."
+        ),
+    ] = None,
+    hdv_behaviours: Annotated[
+        str | None,
+        typer.Option(
+            help="Comma-separated human-driver presets as a grid axis: cautious, normal, aggressive "
+            "(traffic.hdv.behaviour; mixed scenarios only). Default: each scenario's own."
+        ),
+    ] = None,
     workers: Annotated[
         int | None, typer.Option(min=1, help="Worker processes (default: the CPUs this process may use).")
     ] = None,
@@ -155,12 +169,14 @@ def audit(
     ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
 ) -> None:
-    """Safety audit over a grid: density × barrier × policy, with initial speeds of 20-30 m/s and the largest spawn
-    noise the scenario allows. Per case: collisions by kind, min time headway (episodes that start with h >= 0;
-    the others are counted apart), infeasible QPs, comfort, and the worst moment."""
+    """Safety audit over a grid: [scenario ×] [HDV preset ×] density × barrier × policy, with initial speeds of
+    20-30 m/s and the largest spawn noise the scenario allows. Per case: collisions by kind and by who caused them
+    (a CAV or a human driver), min time headway (episodes that start with h >= 0; the others are counted apart),
+    infeasible QPs, comfort, the worst moment and the first collision of each cause."""
     from marl_hss_sumo.audit import (
         BARRIERS,
         DENSITIES,
+        HDV_BEHAVIOURS,
         POLICIES,
         TRAINED,
         audit_markdown,
@@ -184,7 +200,21 @@ def audit(
         if bad or not items:
             raise fail(f"{option} {text!r}: use a comma-separated list of {', '.join(allowed)}")
         chosen[option] = items
-    scenario_or_exit(scenario, overrides)  # a bad scenario or --set fails here, with its message
+    axes = {"--scenarios": [""], "--hdv-behaviours": [""]}
+    for option, text, allowed in (
+        ("--scenarios", scenarios, None),
+        ("--hdv-behaviours", hdv_behaviours, HDV_BEHAVIOURS),
+    ):
+        if text is None:
+            continue
+        items = list(dict.fromkeys(item.strip() for item in text.split(",") if item.strip()))
+        bad = [item for item in items if allowed is not None and item not in allowed]
+        if bad or not items:
+            what = ", ".join(allowed) if allowed else "scenario names or .toml files"
+            raise fail(f"{option} {text!r}: use a comma-separated list of {what}")
+        axes[option] = items
+    for name in axes["--scenarios"] if scenarios is not None else [scenario]:
+        scenario_or_exit(name, overrides)  # a bad scenario or --set fails here, with its message
     trained = []
     for item in chosen["--policies"]:
         if item.startswith(TRAINED):
@@ -192,7 +222,10 @@ def audit(
                 trained.append(trained_policy(item))
             except ValueError as err:
                 raise fail(f"--policies {item}: {_short(err)}") from None
-    cases = grid(chosen["--densities"], chosen["--barriers"], chosen["--policies"])
+    cases = grid(
+        chosen["--densities"], chosen["--barriers"], chosen["--policies"], axes["--scenarios"],
+        axes["--hdv-behaviours"],
+    )  # fmt: skip
     n_workers = _workers(workers)
     start = time.perf_counter()
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
