@@ -80,7 +80,9 @@ def lane_change(s, v, c, v_safe, tl_gap, tl_v, tl_brake, tr_gap, tr_v, tr_tau, t
     k, w, bound, h_tl = leader_row(s, tl_gap, v, tl_v, c, tl_brake)
     tl_decay = bound - lhs(s, k, w, v_safe)
     if tr_tau == tr_tau:  # a human follower: it does not cooperate, its own reaction time and braking
-        h_tr, h_tr_next, tr_decay = braking.follower_row(s, tr_gap, tr_v, v, c, v_safe, tr_tau, tr_brake)
+        # no shield keeps a human's barrier from decaying: it must hold now and at the worst-case next state
+        h_tr, h_tr_next, _ = braking.follower_row(s, tr_gap, tr_v, v, c, v_safe, tr_tau, tr_brake)
+        tr_decay = h_tr_next
     else:
         h_tr, h_tr_next, tr_decay = rear_row(s, tr_gap, tr_v, v, c, v_safe)
     worst = _min(_min(h_tl, tl_decay), _min(h_tr, tr_decay))
