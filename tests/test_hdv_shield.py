@@ -197,3 +197,18 @@ def test_the_audit_refuses_hdv_presets_without_human_drivers_in_one_line(invoke)
     assert result.returncode != 0 and "mixed scenario" in result.stderr and "Traceback" not in result.stderr
     result = invoke("audit", "--scenarios", "mixed-light", "--hdv-behaviours", "reckless")
     assert result.returncode != 0 and "cautious, normal, aggressive" in result.stderr
+
+
+@pytest.mark.slow
+@pytest.mark.sumo
+def test_the_mixed_audit_grid_has_no_cav_caused_collision_under_the_braking_barrier():
+    from marl_hss_sumo.audit import HDV_BEHAVIOURS, grid, run_grid
+
+    cases = grid(
+        ["moderate"], ["braking", "none"], ["aggressive", "adversarial"], ["mixed-moderate"], HDV_BEHAVIOURS
+    )
+    results, _ = run_grid("mixed-moderate", cases, 40, workers=2)
+    for r in results:
+        if r.shield == "hss":
+            assert r.crashes_cav_caused == 0 and r.min_time_headway >= 0.5 - 0.01, r
+    assert sum(r.collisions for r in results if r.shield == "none") > 0
