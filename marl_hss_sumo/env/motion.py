@@ -38,12 +38,13 @@ Rows = namedtuple(
     "Rows",
     [
         "v", "c", "v_ll", "owner", "gap", "lead_v", "lead_brake", "tl_gap", "tl_v", "tl_brake", "tr_gap", "tr_v",
-        "tr_tau", "tr_brake", "changing",
+        "tr_tau", "tr_brake", "tr2_gap", "tr2_v", "tr2_tau", "tr2_brake", "changing",
     ],
 )  # fmt: skip
 """What the shield certifies (:func:`~marl_hss_sumo.shield.barriers.certify_rows`' arguments, in its order): per car
 its speed, direction cosine, requested speed, the target lane's leader (gap, speed, worst-case braking) and rear
-(gap, speed, and a human driver's reaction time and braking; nan: a CAV) and whether a lane change is requested;
+(gap, speed, and a human driver's reaction time and braking; nan: a CAV), the same for a second rear (the target
+lane's own car behind an HDV that is half in it; gap inf: none) and whether a lane change is requested;
 per obstacle row its owner, the gap, the obstacle's speed and its own worst-case braking (0: |a_min|)."""
 Commands = namedtuple("Commands", ["speed", "lateral", "sideways"])
 """What reaches SUMO: per car the speed to command and the sideways distance (nan: none), and how many sideways
@@ -81,6 +82,7 @@ def prepare(road, cars, lane_changes, counts, idx, snap):
     v, c, v_ll = columns[2].copy(), np.ones(n), np.empty(n)
     tl_gap, tl_v, tr_gap, tr_v = np.empty(n), np.zeros(n), np.empty(n), np.zeros(n)
     tl_brake, tr_tau, tr_brake = np.zeros(n), np.full(n, math.nan), np.zeros(n)
+    tr2_gap, tr2_v, tr2_tau, tr2_brake = np.full(n, math.inf), np.zeros(n), np.full(n, math.nan), np.zeros(n)
     changing = np.zeros(n, np.bool_)
     owner, gap, lead_v = np.empty(4 * n, np.int64), np.empty(4 * n), np.empty(4 * n)
     lead_brake = np.zeros(4 * n)
@@ -109,6 +111,11 @@ def prepare(road, cars, lane_changes, counts, idx, snap):
             rear = cars[idx[t.target_rear]]
             if rear.background:  # a human follower: the lateral rule takes its reaction time and braking
                 tr_tau[i], tr_brake[i] = rear.tau, rear.decel
+        if t.target_rear2 >= 0:
+            tr2_gap[i], tr2_v[i] = t.target_rear2_gap, v[t.target_rear2]
+            rear = cars[idx[t.target_rear2]]
+            if rear.background:
+                tr2_tau[i], tr2_brake[i] = rear.tau, rear.decel
     # more obstacles: the leaders of the lanes a sideways-moving car is between (when not its own leader), then
     # the dead end; in this order, all cars per kind (cvxpy solves the rows as one batch, whose numerics it sets)
     rows = n
@@ -126,7 +133,7 @@ def prepare(road, cars, lane_changes, counts, idx, snap):
                 rows += 1
     return Rows(
         v, c, v_ll, owner[:rows], gap[:rows], lead_v[:rows], lead_brake[:rows], tl_gap, tl_v, tl_brake, tr_gap,
-        tr_v, tr_tau, tr_brake, changing,
+        tr_v, tr_tau, tr_brake, tr2_gap, tr2_v, tr2_tau, tr2_brake, changing,
     )  # fmt: skip
 
 
@@ -135,7 +142,8 @@ def certify(shield, rows, solved, out):
     """:func:`~marl_hss_sumo.shield.barriers.certify_rows` of the :data:`Rows` ``rows`` into ``out``."""
     certify_rows(
         shield, rows.v, rows.c, rows.v_ll, rows.owner, rows.gap, rows.lead_v, rows.lead_brake, rows.tl_gap,
-        rows.tl_v, rows.tl_brake, rows.tr_gap, rows.tr_v, rows.tr_tau, rows.tr_brake, rows.changing, solved, out,
+        rows.tl_v, rows.tl_brake, rows.tr_gap, rows.tr_v, rows.tr_tau, rows.tr_brake, rows.tr2_gap, rows.tr2_v,
+        rows.tr2_tau, rows.tr2_brake, rows.changing, solved, out,
     )  # fmt: skip
 
 

@@ -26,6 +26,8 @@ TOPOLOGY = record_dtype([
     ("physical_leader", "i8"), ("physical_gap", "f8"),  # the nearest car whose *body* overlaps: the TH metric
     ("origin_leader", "i8"), ("origin_gap", "f8"), ("goal_leader", "i8"), ("goal_gap", "f8"),  # moving sideways
     ("follower", "i8"),  # own path, for the regional reward
+    # behind a target rear that is an HDV between lanes: the nearest car whose body is in the target lane
+    ("target_rear2", "i8"), ("target_rear2_gap", "f8"),
 ])  # fmt: skip
 """Per car (indices into the search's cars, NONE when absent; gaps inf when absent)."""
 
@@ -49,7 +51,7 @@ def neighbours(road, cars, lane_changes, idx, followers, out):
     n, hw, m, inf = idx.shape[0], road.half_width, LATERAL_MARGIN, math.inf
     x, rear, neg = np.empty(n), np.empty(n), np.empty(n)
     blo, bhi, olo, ohi = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
-    moving, changing = np.zeros(n, np.bool_), np.zeros(n, np.bool_)
+    moving, changing, spread = np.zeros(n, np.bool_), np.zeros(n, np.bool_), np.zeros(n, np.bool_)
     for i in range(n):
         car, change = cars[idx[i]], lane_changes[idx[i]]
         x[i], rear[i], neg[i] = car.x, car.x - car.length, -car.length
@@ -64,11 +66,13 @@ def neighbours(road, cars, lane_changes, idx, followers, out):
             # an HDV off both lane centres is moving between them (its intention is not sent): it occupies both
             # lanes, as an agent does while it moves sideways, so that the cars of either lane see it in time
             olo[i], ohi[i] = min(blo[i], road.accel_y - hw), max(bhi[i], road.main_y + hw)
+            spread[i] = True
     ohm, bhm = ohi + m, bhi + m
     for i in range(n):
         o = out[i]
         o.leader = o.follower = o.target_lead = o.target_rear = o.origin_leader = o.goal_leader = NONE
-        o.physical_leader = NONE
+        o.physical_leader = o.target_rear2 = NONE
+        o.target_rear2_gap = inf
         o.leader_gap = o.wall_gap = o.target_lead_gap = o.target_rear_gap = o.physical_gap = inf
         o.origin_gap = o.goal_gap = fg = inf
         for j in range(n):
@@ -101,6 +105,14 @@ def neighbours(road, cars, lane_changes, idx, followers, out):
                     g = rear[i] - x[j]
                     if g < o.target_rear_gap and lo < ohm[j] and olo[j] < hi_m:
                         o.target_rear, o.target_rear_gap = j, g
+            if o.target_rear >= 0 and spread[o.target_rear]:
+                # an HDV half in the target lane does not hide the target lane's own cars behind it: SUMO lets
+                # them pass it, and the lane change must be safe for the nearest of them too
+                for j in range(n):
+                    if j != i and j != o.target_rear and not rear[j] - x[i] > neg[j]:
+                        g = rear[i] - x[j]
+                        if g < o.target_rear2_gap and lo < bhm[j] and blo[j] < hi_m:
+                            o.target_rear2, o.target_rear2_gap = j, g
         # the dead end matters to cars whose centre may still be on the acceleration lane when they reach it:
         # on it (or on the ramp), steering back to it, or changing lanes but still able to abort
         sees_wall = y < road.band_hi or change.goal == road.accel_y

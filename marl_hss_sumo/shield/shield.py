@@ -71,9 +71,11 @@ class HybridSafetyShield:
         owner, gap, lead_v, lead_brake = state.rows()
         solved, fallback = self.solve(s, v, state.cos_heading, v_request, owner, gap, lead_v, lead_brake)
         out = np.empty(v.shape[0], RESULT)
+        n, none = v.shape[0], np.full(v.shape[0], np.inf)
         certify_rows(
             s, v, state.cos_heading, v_request, owner, gap, lead_v, lead_brake, state.tl_gap, state.tl_v,
-            state.tl_brake, state.tr_gap, state.tr_v, state.tr_tau, state.tr_brake, state.lane_change, solved, out,
+            state.tl_brake, state.tr_gap, state.tr_v, state.tr_tau, state.tr_brake, none, np.zeros(n),
+            np.full(n, np.nan), np.zeros(n), state.lane_change, solved, out,
         )  # fmt: skip
         refused = state.lane_change & ~out["lc_allowed"]
         return ShieldResult(

@@ -72,27 +72,39 @@ def next_barrier(s, h_now, decay):
 
 
 @jit
-def lane_change(s, v, c, v_safe, tl_gap, tl_v, tl_brake, tr_gap, tr_v, tr_tau, tr_brake):
+def rear_check(s, v, c, v_safe, tr_gap, tr_v, tr_tau, tr_brake):
+    """(h, h(t+1), the invariance condition) of a target-rear vehicle. One with a reaction time ``tr_tau`` (a
+    human driver; nan: a CAV, the barrier's own rule) must stay safe keeping its speed for ``tr_tau`` and then
+    braking at ``tr_brake``; no shield keeps a human's barrier from decaying, so it must hold now and at the
+    worst-case next state."""
+    if tr_tau == tr_tau:  # a human follower: it does not cooperate, its own reaction time and braking
+        h_tr, h_tr_next, _ = braking.follower_row(s, tr_gap, tr_v, v, c, v_safe, tr_tau, tr_brake)
+        return h_tr, h_tr_next, h_tr_next
+    return rear_row(s, tr_gap, tr_v, v, c, v_safe)
+
+
+@jit
+def lane_change(
+    s, v, c, v_safe, tl_gap, tl_v, tl_brake, tr_gap, tr_v, tr_tau, tr_brake, tr2_gap, tr2_v, tr2_tau, tr2_brake
+):  # fmt: skip
     """Paper Eq. 20-21 at the certified speed: (allowed, h_tl, h_tl(t+1), h_tr, h_tr(t+1)). Both neighbours need
     h(t) >= 0 and the invariance condition (+inf: nobody there). The target lead brakes at worst at
-    max(``tl_brake``, |a_min|). A rear vehicle with a reaction time ``tr_tau`` (a human driver; nan: a CAV, the
-    barrier's own rule) must stay safe keeping its speed for ``tr_tau`` and then braking at ``tr_brake``."""
+    max(``tl_brake``, |a_min|); the target rear is checked by :func:`rear_check`, and so is a second rear
+    (``tr2_*``, gap +inf: none), the target lane's own car behind an HDV that is only half in it."""
     k, w, bound, h_tl = leader_row(s, tl_gap, v, tl_v, c, tl_brake)
     tl_decay = bound - lhs(s, k, w, v_safe)
-    if tr_tau == tr_tau:  # a human follower: it does not cooperate, its own reaction time and braking
-        # no shield keeps a human's barrier from decaying: it must hold now and at the worst-case next state
-        h_tr, h_tr_next, _ = braking.follower_row(s, tr_gap, tr_v, v, c, v_safe, tr_tau, tr_brake)
-        tr_decay = h_tr_next
-    else:
-        h_tr, h_tr_next, tr_decay = rear_row(s, tr_gap, tr_v, v, c, v_safe)
+    h_tr, h_tr_next, tr_decay = rear_check(s, v, c, v_safe, tr_gap, tr_v, tr_tau, tr_brake)
     worst = _min(_min(h_tl, tl_decay), _min(h_tr, tr_decay))
+    if tr2_gap < math.inf:
+        h_tr2, _, tr2_decay = rear_check(s, v, c, v_safe, tr2_gap, tr2_v, tr2_tau, tr2_brake)
+        worst = _min(worst, _min(h_tr2, tr2_decay))
     return worst >= -s.tolerance, h_tl, next_barrier(s, h_tl, tl_decay), h_tr, h_tr_next
 
 
 @jit
 def certify_rows(
-    s, v, c, v_ll, owner, gap, lead_v, lead_brake, tl_gap, tl_v, tl_brake, tr_gap, tr_v, tr_tau, tr_brake, changing,
-    solved, out,
+    s, v, c, v_ll, owner, gap, lead_v, lead_brake, tl_gap, tl_v, tl_brake, tr_gap, tr_v, tr_tau, tr_brake, tr2_gap,
+    tr2_v, tr2_tau, tr2_brake, changing, solved, out,
 ):  # fmt: skip
     """The shield for n cars (``v``, ``c``, ``v_ll``, the target-lane neighbours and ``changing``: length n) and
     their obstacle rows (``owner``, ``gap``, ``lead_v``, ``lead_brake``: row r is an obstacle ahead of car
@@ -129,7 +141,7 @@ def certify_rows(
         if changing[i]:
             row.lc_allowed, row.h_tl, row.h_tl_next, row.h_tr, row.h_tr_next = lane_change(
                 s, v[i], c[i], row.v_safe, tl_gap[i], tl_v[i], tl_brake[i], tr_gap[i], tr_v[i], tr_tau[i],
-                tr_brake[i],
+                tr_brake[i], tr2_gap[i], tr2_v[i], tr2_tau[i], tr2_brake[i],
             )  # fmt: skip
     for r in range(owner.shape[0]):  # telemetry at the certified speed
         row = out[owner[r]]
