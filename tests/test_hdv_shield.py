@@ -106,13 +106,46 @@ def test_a_cut_in_in_front_of_an_hdv_is_refused_in_front_of_a_cav_allowed(barrie
     assert verdicts == [True, False]
 
 
+def test_an_hdv_half_in_the_target_lane_does_not_hide_the_fast_car_behind_it():
+    """A CAV merges at 20 m/s; 13 m behind it a slow HDV squeezes out of the acceleration lane (between lanes), and
+    55 m behind, a human driver comes along the main lane at 28 m/s, which SUMO lets pass the squeezing one."""
+    scenario = load_scenario("mixed-moderate", ["shield.barrier=braking"])
+    road, shield = (
+        road_constants(scenario, scenario.step_length),
+        constants(scenario.shield, scenario.step_length),
+    )
+    verdicts = []
+    for fast in (False, True):
+        n = 3 if fast else 2
+        cars = np.zeros(n, CAR)
+        cars["x"], cars["y"] = [300.0, 282.0, 240.0][:n], [ACCEL_LANE_Y, -4.5, MAIN_LANE_Y][:n]
+        cars["length"], cars["speed"] = 5.0, [20.0, 5.0, 28.0][:n]
+        cars["target_speed"], cars["background"] = 20.0, [False, True, True][:n]
+        cars["tau"][1:], cars["decel"][1:], cars["emergency_decel"][1:] = 1.0, 4.5, 9.0
+        lane_changes = np.full(n, np.nan, LANE_CHANGE)
+        lane_changes["target"][0], lane_changes["origin"][0] = MAIN_LANE_Y, ACCEL_LANE_Y
+        columns = np.array([cars["x"], cars["y"], cars["speed"], cars["heading"]])
+        lanes = np.array([ACCEL, ACCEL, MAIN][:n], np.int8)
+        snap = motion.Readings(columns, lanes, cars["length"].copy(), np.ones(n))
+        rows = motion.prepare(road, cars, lane_changes, np.zeros(n, COUNTS), np.arange(n), snap)
+        assert rows.tr_gap[0] == pytest.approx(13.0)  # the squeezing HDV is the nearest rear
+        assert rows.tr2_gap[0] == (pytest.approx(55.0) if fast else np.inf)
+        out = np.empty(n, RESULT)
+        motion.certify(shield, rows, CLOSED_FORM, out)
+        verdicts.append(bool(out["lc_allowed"][0]))
+    assert verdicts == [True, False]
+
+
 def test_crash_cause_is_the_follower_or_the_car_that_moved_sideways():
     cav, hdv = False, True
     assert crash_cause("rear-end", ((cav, 100.0, -2.0), (hdv, 90.0, -2.0)), True) == "hdv"  # hit from behind
     assert crash_cause("rear-end", ((cav, 100.0, -2.0), (hdv, 110.0, -2.0)), False) == "cav"  # ran into it
     assert crash_cause("side", ((cav, 100.0, -2.0), (hdv, 101.0, -3.6)), False) == "hdv"  # the HDV cut in
     assert crash_cause("side", ((cav, 100.0, -4.4), (hdv, 101.0, -2.0)), True) == "cav"  # the CAV cut in
-    assert crash_cause("side", ((cav, 100.0, -4.4), (hdv, 101.0, -3.6)), True) == "hdv"  # both: the collider
+    assert (
+        crash_cause("side", ((cav, 100.0, -2.9), (hdv, 101.0, -1.9)), True) == "cav"
+    )  # lane change vs drift
+    assert crash_cause("side", ((cav, 100.0, -2.0), (hdv, 101.0, -2.0)), True) == "hdv"  # neither: collider
     assert crash_cause("rear-end", ((cav, 100.0, -2.0), (cav, 90.0, -2.0)), False) == "cav"
     assert crash_cause("rear-end", ((hdv, 100.0, -2.0), (hdv, 90.0, -2.0)), True) == "hdv"
 

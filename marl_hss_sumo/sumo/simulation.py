@@ -125,26 +125,27 @@ class Crash:
     constraints: a human driver ran into it from behind, or moved sideways into it). :func:`crash_cause`."""
 
 
-def _moving_sideways(y: float) -> bool:
-    """Whether a car at lateral position ``y`` is between lanes (off both lane centres by more than OFF_CENTRE)."""
-    return min(abs(y - road.MAIN_LANE_Y), abs(y - road.ACCEL_LANE_Y)) > OFF_CENTRE
+def _off_centre(y: float) -> float:
+    """How far a car at lateral position ``y`` is from the nearest lane centre [m]."""
+    return min(abs(y - road.MAIN_LANE_Y), abs(y - road.ACCEL_LANE_Y))
 
 
 def crash_cause(kind: str, cars: tuple[tuple[bool, float, float], ...], collider_is_hdv: bool) -> str:
     """Who caused a crash of ``kind`` between ``cars`` ((is an HDV, x, y) each, the step before): "hdv" only when a
     human driver did it to a CAV that stayed within its own constraints, else "cav" (docs/shield.md, among human
     drivers). A rear-end is the follower's (the car behind, by its front bumper); a side collision is the car's
-    that was moving sideways (off both lane centres) while the other was not; when both or neither were, the
-    kind of SUMO's collider decides."""
+    that was moving sideways (off both lane centres), or of the two that were, the one further off its lane centre
+    (a lane change, against a drift within a lane); when neither was, the kind of SUMO's collider decides."""
     if len(cars) != 2 or cars[0][0] == cars[1][0]:  # one kind: two CAVs, or two human drivers
         return "hdv" if all(car[0] for car in cars) else "cav"
     if kind == "rear-end":
         follower = min(cars, key=lambda car: car[1])
         return "hdv" if follower[0] else "cav"
-    moving = [car for car in cars if _moving_sideways(car[2])]
-    if len(moving) == 1:
-        return "hdv" if moving[0][0] else "cav"
-    return "hdv" if collider_is_hdv else "cav"
+    off = [_off_centre(car[2]) for car in cars]
+    if max(off) <= OFF_CENTRE or off[0] == off[1]:
+        return "hdv" if collider_is_hdv else "cav"
+    mover = cars[0] if off[0] > off[1] else cars[1]
+    return "hdv" if mover[0] else "cav"
 
 
 @dataclass
