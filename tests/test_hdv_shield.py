@@ -136,6 +136,24 @@ def test_an_hdv_half_in_the_target_lane_does_not_hide_the_fast_car_behind_it():
     assert verdicts == [True, False]
 
 
+def test_an_hdv_squeezing_out_of_the_acceleration_lane_is_an_obstacle_behind_a_nearer_leader():
+    """A CAV on the main lane at 30 m/s: its nearest leader is a car 27 m ahead at 28 m/s, which will pass the HDV
+    that squeezes out of the acceleration lane 38 m ahead. That HDV and where it stops at the dead end are rows."""
+    scenario = load_scenario("mixed-moderate", ["shield.barrier=braking"])
+    road = road_constants(scenario, scenario.step_length)
+    cars = np.zeros(3, CAR)
+    cars["x"], cars["y"], cars["length"] = [359.3, 391.3, 402.3], [MAIN_LANE_Y, MAIN_LANE_Y, -4.26], 5.0
+    cars["speed"], cars["target_speed"], cars["background"] = [30.0, 28.3, 20.3], 30.0, [False, False, True]
+    cars["emergency_decel"][2] = 9.0
+    lane_changes = np.full(3, np.nan, LANE_CHANGE)
+    columns = np.array([cars["x"], cars["y"], cars["speed"], cars["heading"]])
+    snap = motion.Readings(columns, np.array([MAIN, MAIN, ACCEL], np.int8), cars["length"].copy(), np.ones(3))
+    rows = motion.prepare(road, cars, lane_changes, np.zeros(3, COUNTS), np.arange(3), snap)
+    mine = rows.owner == 0
+    assert sorted(np.round(rows.gap[mine], 1).tolist()) == [27.0, 38.0, 55.7]  # leader, the HDV, its dead end
+    assert sorted(rows.lead_v[mine].tolist()) == [0.0, 20.3, 28.3]
+
+
 def test_crash_cause_is_the_follower_or_the_car_that_moved_sideways():
     cav, hdv = False, True
     assert crash_cause("rear-end", ((cav, 100.0, -2.0), (hdv, 90.0, -2.0)), True) == "hdv"  # hit from behind

@@ -84,8 +84,8 @@ def prepare(road, cars, lane_changes, counts, idx, snap):
     tl_brake, tr_tau, tr_brake = np.zeros(n), np.full(n, math.nan), np.zeros(n)
     tr2_gap, tr2_v, tr2_tau, tr2_brake = np.full(n, math.inf), np.zeros(n), np.full(n, math.nan), np.zeros(n)
     changing = np.zeros(n, np.bool_)
-    owner, gap, lead_v = np.empty(4 * n, np.int64), np.empty(4 * n), np.empty(4 * n)
-    lead_brake = np.zeros(4 * n)
+    owner, gap, lead_v = np.empty(6 * n, np.int64), np.empty(6 * n), np.empty(6 * n)
+    lead_brake = np.zeros(6 * n)
     for i in range(n):  # each car's own leader (or nobody: gap inf) is its first row
         t, car = topo[i], cars[idx[i]]
         car.headway_gap = t.physical_gap
@@ -117,9 +117,12 @@ def prepare(road, cars, lane_changes, counts, idx, snap):
             if rear.background:
                 tr2_tau[i], tr2_brake[i] = rear.tau, rear.decel
     # more obstacles: the leaders of the lanes a sideways-moving car is between (when not its own leader), then
-    # the dead end; in this order, all cars per kind (cvxpy solves the rows as one batch, whose numerics it sets)
+    # the dead end, then the nearest HDV between lanes in the path (when not the leader: a car of either lane may
+    # pass it, so the nearest leader does not cover it) and where it stops if it ends at the dead end (SUMO
+    # stops it at the lane's end at once, however fast: no emergencyDecel bounds that); in this order, all cars
+    # per kind (cvxpy solves the rows as one batch, whose numerics it sets)
     rows = n
-    for kind in range(3):
+    for kind in range(5):
         for i in range(n):
             if cars[idx[i]].background:
                 continue
@@ -127,6 +130,12 @@ def prepare(road, cars, lane_changes, counts, idx, snap):
             j, g = (t.origin_leader, t.origin_gap) if kind == 0 else (t.goal_leader, t.goal_gap)
             if kind == 2:
                 j, g = NONE, t.wall_gap
+            if kind == 3:
+                j, g = t.squeezer, t.squeezer_gap
+            if kind == 4:
+                j, g = NONE, math.inf
+                if t.squeezer >= 0 and cars[idx[t.squeezer]].x <= road.wall_x:
+                    g = road.wall_x - cars[idx[t.squeezer]].length - cars[idx[i]].x
             if (j >= 0 and j != t.leader) or (j == NONE and g < math.inf):
                 owner[rows], gap[rows], lead_v[rows] = i, g, v[j] if j >= 0 else 0.0
                 lead_brake[rows] = cars[idx[j]].emergency_decel if j >= 0 else 0.0

@@ -28,6 +28,8 @@ TOPOLOGY = record_dtype([
     ("follower", "i8"),  # own path, for the regional reward
     # behind a target rear that is an HDV between lanes: the nearest car whose body is in the target lane
     ("target_rear2", "i8"), ("target_rear2_gap", "f8"),
+    # the nearest HDV between lanes ahead in the own path (cars of either lane may pass it): the barrier
+    ("squeezer", "i8"), ("squeezer_gap", "f8"),
 ])  # fmt: skip
 """Per car (indices into the search's cars, NONE when absent; gaps inf when absent)."""
 
@@ -71,8 +73,8 @@ def neighbours(road, cars, lane_changes, idx, followers, out):
     for i in range(n):
         o = out[i]
         o.leader = o.follower = o.target_lead = o.target_rear = o.origin_leader = o.goal_leader = NONE
-        o.physical_leader = o.target_rear2 = NONE
-        o.target_rear2_gap = inf
+        o.physical_leader = o.target_rear2 = o.squeezer = NONE
+        o.target_rear2_gap = o.squeezer_gap = inf
         o.leader_gap = o.wall_gap = o.target_lead_gap = o.target_rear_gap = o.physical_gap = inf
         o.origin_gap = o.goal_gap = fg = inf
         for j in range(n):
@@ -83,6 +85,8 @@ def neighbours(road, cars, lane_changes, idx, followers, out):
                 # j occupies a lane i's body is in
                 if g < o.leader_gap and blo[i] < ohm[j] and olo[j] < bhm[i]:
                     o.leader, o.leader_gap = j, g
+                if spread[j] and g < o.squeezer_gap and blo[i] < ohm[j] and olo[j] < bhm[i]:
+                    o.squeezer, o.squeezer_gap = j, g
                 if g < o.physical_gap and blo[i] < bhm[j] and blo[j] < bhm[i]:  # bodies overlap
                     o.physical_leader, o.physical_gap = j, g
             elif followers:
