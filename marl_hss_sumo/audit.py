@@ -233,7 +233,12 @@ class EpisodeRecord:
         return int(self.crash_causes.get(cause, 0))
 
 
-CAUSES = ("cav", "hdv")
+CAUSES = ("cav", "hdv", "hdvs")  # caused by a CAV, by an HDV (to a CAV), among HDVs (no CAV)
+
+
+def _metric(cause: str) -> str:
+    """The episode metric that counts the crashes of ``cause``."""
+    return "crashes_among_hdvs" if cause == "hdvs" else f"crashes_{cause}_caused"
 
 
 class CommandProbe:
@@ -321,7 +326,7 @@ def run_episode(
         if crashed:  # who caused it: the episode's counts by cause, before and after this step
             now = env.episode_metrics()
             for cause in CAUSES:
-                count = now.get(f"crashes_{cause}_caused", now["crashes"] if cause == "cav" else 0.0)
+                count = now.get(_metric(cause), now["crashes"] if cause == "cav" else 0.0)
                 if count > caused[cause] and cause not in first_crash:
                     agent = crashed[0]
                     first_crash[cause] = _moment(env, before, seed, step, agent, infos[agent]["time_headway"])
@@ -353,7 +358,7 @@ def run_episode(
         jerk_count=probe.jerk_count if probe is not None else 0,
         worst=worst_moment,
         first_infeasible=first_infeasible,
-        crash_causes={cause: int(metrics.get(f"crashes_{cause}_caused", 0.0)) for cause in CAUSES}
+        crash_causes={cause: int(metrics.get(_metric(cause), 0.0)) for cause in CAUSES}
         if "crashes_cav_caused" in metrics
         else {},
         first_crash=first_crash,
@@ -398,6 +403,8 @@ class AuditResult:
     """Collisions a CAV caused (it was outside its own constraints: the shield failed)."""
     crashes_hdv_caused: int = 0
     """Collisions a human driver caused (it hit a CAV that was within its own constraints)."""
+    crashes_among_hdvs: int = 0
+    """Collisions of two human drivers (no CAV involved)."""
     first_cav_caused: Moment | None = None
     """The first CAV-caused collision (the crashed car at the start of that policy step), of the case's first
     episode that had one."""
@@ -450,6 +457,7 @@ def summarise(
         first_infeasible=next((r.first_infeasible for r in records if r.first_infeasible is not None), None),
         crashes_cav_caused=sum(r.caused("cav") for r in records),
         crashes_hdv_caused=sum(r.caused("hdv") for r in records),
+        crashes_among_hdvs=sum(r.caused("hdvs") for r in records),
         first_cav_caused=next((r.first_crash["cav"] for r in records if "cav" in r.first_crash), None),
         first_hdv_caused=next((r.first_crash["hdv"] for r in records if "hdv" in r.first_crash), None),
     )
@@ -653,7 +661,7 @@ def audit_markdown(results, episodes: int, seed: int, elapsed: float, command: s
         "",
         *([*(f"- {policy.describe()}" for policy in trained), ""] if trained else []),
         "| case | collisions (rear-end/side/lane-end) | episodes with a collision | min TH [s] | infeasible QPs "
-        "| caused by a CAV / by an HDV "
+        "| caused by a CAV / by an HDV / among HDVs "
         "| unsafe starts | LC steps past the border despite a failed check | speed [m/s] | merge rate | max decel [m/s²] "
         "| RMS jerk [m/s³] | worst moment |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
@@ -664,7 +672,7 @@ def audit_markdown(results, episodes: int, seed: int, elapsed: float, command: s
         lines.append(
             f"| {r.case} | {r.collisions} ({k['rear-end']}/{k['side']}/{k['lane-end']}) | "
             f"{r.episodes_with_collision} | {r.min_time_headway:.3f} | {r.infeasible_qps} | "
-            f"{r.crashes_cav_caused} / {r.crashes_hdv_caused} | {r.unsafe_starts} | "
+            f"{r.crashes_cav_caused} / {r.crashes_hdv_caused} / {r.crashes_among_hdvs} | {r.unsafe_starts} | "
             f"{r.commits_despite_check} | "
             f"{r.avg_speed:.2f} | {r.merge_rate:.3f} | {r.max_decel:.1f} | {r.rms_jerk:.1f} | {where} |"
         )
@@ -716,6 +724,7 @@ def write_audit(out: Path, results, records, markdown: str) -> None:
                 },
                 "crashes_cav_caused": r.caused("cav"),
                 "crashes_hdv_caused": r.caused("hdv"),
+                "crashes_among_hdvs": r.caused("hdvs"),
             }
             for name in ("worst", "first_infeasible"):
                 moment = getattr(r, name)

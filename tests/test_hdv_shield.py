@@ -165,7 +165,7 @@ def test_crash_cause_is_the_follower_or_the_car_that_moved_sideways():
     )  # lane change vs drift
     assert crash_cause("side", ((cav, 100.0, -2.0), (hdv, 101.0, -2.0)), True) == "hdv"  # neither: collider
     assert crash_cause("rear-end", ((cav, 100.0, -2.0), (cav, 90.0, -2.0)), False) == "cav"
-    assert crash_cause("rear-end", ((hdv, 100.0, -2.0), (hdv, 90.0, -2.0)), True) == "hdv"
+    assert crash_cause("rear-end", ((hdv, 100.0, -2.0), (hdv, 90.0, -2.0)), True) == "hdvs"  # no CAV hit
 
 
 def _cav_and_hdv(extra: list[str], spawns: list[Spawn]) -> MergeEnv:
@@ -221,6 +221,7 @@ def test_an_hdv_that_runs_into_a_cav_from_behind_is_the_hdvs_crash():
         assert infos["cav_0"]["crash"] == "rear-end"
         metrics = env.episode_metrics()
         assert metrics["crashes_hdv_caused"] == 1.0 and metrics["crashes_cav_caused"] == 0.0
+        assert metrics["crashes_among_hdvs"] == 0.0
     finally:
         env.close()
 

@@ -163,7 +163,9 @@ def test_pure_cav_metrics_keep_their_keys():
     env = MergeEnv("light", seed=0, backend="traci")
     try:
         env.reset(seed=0)
-        assert not {"hdvs", "crashes_cav_caused", "crashes_hdv_caused"} & set(env.episode_metrics())
+        assert not {"hdvs", "crashes_cav_caused", "crashes_hdv_caused", "crashes_among_hdvs"} & set(
+            env.episode_metrics()
+        )
     finally:
         env.close()
 

@@ -25,7 +25,7 @@ class Episode:
     )
     agents: list[str] = field(default_factory=list)
     crash_counter: Counter[str] = field(default_factory=Counter)
-    crash_causes: Counter[str] = field(default_factory=Counter)  # "cav" or "hdv": who caused it (Crash.cause)
+    crash_causes: Counter[str] = field(default_factory=Counter)  # "cav", "hdv" or "hdvs": Crash.cause
     hdvs: int = 0  # background cars at the start
     totals: dict[str, int] = field(default_factory=lambda: dict.fromkeys(COUNTS.names[:-1], 0))
     policy_steps: int = 0
@@ -83,11 +83,12 @@ class Episode:
         """Mixed traffic only (a pure-CAV episode's metrics, and the CSV columns they become, stay 0.3.0's): the
         HDVs at the start, and the crashes by who caused them (``Crash.cause``: a CAV outside its own constraints,
         e.g. it ran into the car ahead or cut in, or a lane end; or a human driver that hit a CAV within its own,
-        e.g. from behind or by moving sideways into it)."""
+        e.g. from behind or by moving sideways into it; or two human drivers among themselves)."""
         return {
             "hdvs": float(self.hdvs),
             "crashes_cav_caused": float(self.crash_causes["cav"]),
             "crashes_hdv_caused": float(self.crash_causes["hdv"]),
+            "crashes_among_hdvs": float(self.crash_causes["hdvs"]),
         }
 
 

@@ -121,8 +121,9 @@ class Crash:
     time: float
     cause: str = "cav"
     """Who caused it: "cav" (a CAV was outside its own constraints: it ran into the car ahead, or moved sideways
-    into the other; a lane end; any crash between two CAVs) or "hdv" (the CAV was hit while within its own
-    constraints: a human driver ran into it from behind, or moved sideways into it). :func:`crash_cause`."""
+    into the other; a lane end; any crash between two CAVs), "hdv" (the CAV was hit while within its own
+    constraints: a human driver ran into it from behind, or moved sideways into it) or "hdvs" (two human drivers,
+    no CAV). :func:`crash_cause`."""
 
 
 def _off_centre(y: float) -> float:
@@ -136,8 +137,8 @@ def crash_cause(kind: str, cars: tuple[tuple[bool, float, float], ...], collider
     drivers). A rear-end is the follower's (the car behind, by its front bumper); a side collision is the car's
     that was moving sideways (off both lane centres), or of the two that were, the one further off its lane centre
     (a lane change, against a drift within a lane); when neither was, the kind of SUMO's collider decides."""
-    if len(cars) != 2 or cars[0][0] == cars[1][0]:  # one kind: two CAVs, or two human drivers
-        return "hdv" if all(car[0] for car in cars) else "cav"
+    if len(cars) != 2 or cars[0][0] == cars[1][0]:  # one kind: two CAVs, or two human drivers (no CAV hit)
+        return "hdvs" if all(car[0] for car in cars) else "cav"
     if kind == "rear-end":
         follower = min(cars, key=lambda car: car[1])
         return "hdv" if follower[0] else "cav"
@@ -697,6 +698,8 @@ class Simulation:
             kind = "side" if collision.type == "side" else "rear-end"
             collider = self._name.get(collision.collider)
             cause = "hdv" if collider in self._background else "cav"
+            if len(pair) == 2 and all(name in self._background for name in pair):
+                cause = "hdvs"
             if before is not None and len(pair) == 2:
                 where = before.index()
                 if pair[0] in where and pair[1] in where:
