@@ -4,7 +4,8 @@ is changing between or into.
 Lanes are found from lateral positions, not from SUMO's lane ids, because SUMO's neighbour queries do not look
 from the ramp onto the main road (docs/architecture.md §4) and a car in the middle of a lane change is in two
 lanes at once. A car *occupies* the lateral band its body covers, plus both lanes while it moves between them;
-car j is in car i's path when j's occupancy overlaps i's body.
+car j is in car i's path when j's occupancy overlaps i's body. A background car (an HDV) sends no intention:
+off both lane centres, it occupies both lanes it is between (docs/shield.md, "Among human drivers").
 """
 
 from __future__ import annotations
@@ -25,6 +26,10 @@ TOPOLOGY = record_dtype([
     ("physical_leader", "i8"), ("physical_gap", "f8"),  # the nearest car whose *body* overlaps: the TH metric
     ("origin_leader", "i8"), ("origin_gap", "f8"), ("goal_leader", "i8"), ("goal_gap", "f8"),  # moving sideways
     ("follower", "i8"),  # own path, for the regional reward
+    # behind a target rear that is an HDV between lanes: the nearest car whose body is in the target lane
+    ("target_rear2", "i8"), ("target_rear2_gap", "f8"),
+    # the nearest HDV between lanes ahead in the own path (cars of either lane may pass it): the barrier
+    ("squeezer", "i8"), ("squeezer_gap", "f8"),
 ])  # fmt: skip
 """Per car (indices into the search's cars, NONE when absent; gaps inf when absent)."""
 
@@ -48,7 +53,7 @@ def neighbours(road, cars, lane_changes, idx, followers, out):
     n, hw, m, inf = idx.shape[0], road.half_width, LATERAL_MARGIN, math.inf
     x, rear, neg = np.empty(n), np.empty(n), np.empty(n)
     blo, bhi, olo, ohi = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
-    moving, changing = np.zeros(n, np.bool_), np.zeros(n, np.bool_)
+    moving, changing, spread = np.zeros(n, np.bool_), np.zeros(n, np.bool_), np.zeros(n, np.bool_)
     for i in range(n):
         car, change = cars[idx[i]], lane_changes[idx[i]]
         x[i], rear[i], neg[i] = car.x, car.x - car.length, -car.length
@@ -59,11 +64,17 @@ def neighbours(road, cars, lane_changes, idx, followers, out):
             a, b = change.origin, change.goal
             olo[i] = min(blo[i], min(a, b) - hw)
             ohi[i] = max(bhi[i], max(a, b) + hw)
+        elif car.background and road.accel_y + road.settle < car.y < road.main_y - road.settle:
+            # an HDV off both lane centres is moving between them (its intention is not sent): it occupies both
+            # lanes, as an agent does while it moves sideways, so that the cars of either lane see it in time
+            olo[i], ohi[i] = min(blo[i], road.accel_y - hw), max(bhi[i], road.main_y + hw)
+            spread[i] = True
     ohm, bhm = ohi + m, bhi + m
     for i in range(n):
         o = out[i]
         o.leader = o.follower = o.target_lead = o.target_rear = o.origin_leader = o.goal_leader = NONE
-        o.physical_leader = NONE
+        o.physical_leader = o.target_rear2 = o.squeezer = NONE
+        o.target_rear2_gap = o.squeezer_gap = inf
         o.leader_gap = o.wall_gap = o.target_lead_gap = o.target_rear_gap = o.physical_gap = inf
         o.origin_gap = o.goal_gap = fg = inf
         for j in range(n):
@@ -74,6 +85,8 @@ def neighbours(road, cars, lane_changes, idx, followers, out):
                 # j occupies a lane i's body is in
                 if g < o.leader_gap and blo[i] < ohm[j] and olo[j] < bhm[i]:
                     o.leader, o.leader_gap = j, g
+                if spread[j] and g < o.squeezer_gap and blo[i] < ohm[j] and olo[j] < bhm[i]:
+                    o.squeezer, o.squeezer_gap = j, g
                 if g < o.physical_gap and blo[i] < bhm[j] and blo[j] < bhm[i]:  # bodies overlap
                     o.physical_leader, o.physical_gap = j, g
             elif followers:
@@ -96,6 +109,14 @@ def neighbours(road, cars, lane_changes, idx, followers, out):
                     g = rear[i] - x[j]
                     if g < o.target_rear_gap and lo < ohm[j] and olo[j] < hi_m:
                         o.target_rear, o.target_rear_gap = j, g
+            if o.target_rear >= 0 and spread[o.target_rear]:
+                # an HDV half in the target lane does not hide the target lane's own cars behind it: SUMO lets
+                # them pass it, and the lane change must be safe for the nearest of them too
+                for j in range(n):
+                    if j != i and j != o.target_rear and not rear[j] - x[i] > neg[j]:
+                        g = rear[i] - x[j]
+                        if g < o.target_rear2_gap and lo < bhm[j] and blo[j] < hi_m:
+                            o.target_rear2, o.target_rear2_gap = j, g
         # the dead end matters to cars whose centre may still be on the acceleration lane when they reach it:
         # on it (or on the ramp), steering back to it, or changing lanes but still able to abort
         sees_wall = y < road.band_hi or change.goal == road.accel_y
