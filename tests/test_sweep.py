@@ -274,11 +274,12 @@ def _free_port() -> int:
 def test_reproduce_paper_on_a_local_ray_cluster(tmp_path):
     pytest.importorskip("ray")
     out = tmp_path / "paper"
-    script = [sys.executable, str(ROOT / "scripts" / "reproduce_paper.py"), "--seeds", "0,1", "--barriers", "paper",
+    # one seed (4 cells): the 8-cell pipeline with its intervals is the local executor's test above
+    script = [sys.executable, str(ROOT / "scripts" / "reproduce_paper.py"), "--seeds", "0", "--barriers", "paper",
               "--out", str(out), *TINY]  # fmt: skip
     proc = subprocess.run(script, capture_output=True, text=True, timeout=1200, check=False)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    _check_sweep(out, cells=8)
+    _check_sweep(out, cells=4)
     meta = json.loads((out / "sweep.json").read_text())
     assert meta["executor"] == "ray" and meta["resources"]["CPU"] >= 1
 
